@@ -1,0 +1,239 @@
+"""Zenoh: opening sessions from config, the key-expression layout, QoS per topic kind.
+
+The only module that imports zenoh. Data and weights travel reliable with BLOCK congestion
+control (the default, DROP, loses data silently); metrics are best-effort by nature but sent
+the same way since they are small.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+PREFIX = "marl"
+# A receiver paused longer than this (checkpoint, GC) gets its link closed by the router and
+# loses what was queued for it; zenoh's 5 s default is too short for a learner.
+BLOCK_WAIT_US = 60_000_000
+
+
+class BusError(RuntimeError):
+    """The bus could not be reached or configured; the message says what to check."""
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Run-scoped key expressions. Versions and sequence numbers live in messages, not keys."""
+
+    run: str
+    prefix: str = PREFIX
+
+    def _k(self, *parts: str) -> str:
+        return "/".join((self.prefix, self.run, *parts))
+
+    def transitions(self, worker: str) -> str:
+        return self._k("transitions", worker)
+
+    @property
+    def all_transitions(self) -> str:
+        return self._k("transitions", "*")
+
+    @property
+    def weights(self) -> str:
+        return self._k("weights")
+
+    @property
+    def status(self) -> str:
+        return self._k("learner", "status")
+
+    def metrics(self, component: str) -> str:
+        return self._k("metrics", component)
+
+    @property
+    def all_metrics(self) -> str:
+        return self._k("metrics", "**")
+
+    def alive(self, role: str, ident: str) -> str:
+        return self._k("alive", role, ident)
+
+    def alive_role(self, role: str) -> str:
+        return self._k("alive", role, "*")
+
+    @property
+    def all_alive(self) -> str:
+        return self._k("alive", "**")
+
+    def ctl(self, name: str) -> str:
+        return self._k("ctl", name)
+
+    @property
+    def everything(self) -> str:
+        return self._k("**")
+
+    def topic_of(self, key: str) -> str:
+        """The topic kind of a concrete key: transitions, weights, metrics, ctl, ..."""
+        parts = key.split("/")
+        return parts[2] if len(parts) > 2 else key
+
+
+def _base_config(config_file: str | None) -> zenoh.Config:
+    if not config_file:
+        return zenoh.Config()
+    try:
+        return zenoh.Config.from_file(config_file)
+    except Exception as e:
+        raise BusError(f"zenoh config {config_file}: {e}") from None
+
+
+def _insert(cfg: zenoh.Config, key: str, value: Any) -> None:
+    cfg.insert_json5(key, json.dumps(value))
+
+
+def router_config(listen: list[str], config_file: str | None = None) -> zenoh.Config:
+    cfg = _base_config(config_file)
+    _insert(cfg, "mode", "router")
+    if listen:
+        _insert(cfg, "listen/endpoints", listen)
+    if not config_file:
+        _insert(cfg, "scouting/multicast/enabled", False)
+        _insert(cfg, "adminspace/enabled", True)
+        _insert(
+            cfg, "transport/link/tx/queue/congestion_control/block/wait_before_close", BLOCK_WAIT_US
+        )
+    return cfg
+
+
+def client_config(connect: list[str], config_file: str | None = None) -> zenoh.Config:
+    cfg = _base_config(config_file)
+    _insert(cfg, "mode", "client")
+    _insert(cfg, "connect/endpoints", connect)
+    _insert(cfg, "scouting/multicast/enabled", False)
+    _insert(
+        cfg, "transport/link/tx/queue/congestion_control/block/wait_before_close", BLOCK_WAIT_US
+    )
+    return cfg
+
+
+def open_router(listen: list[str], config_file: str | None = None) -> zenoh.Session:
+    try:
+        return zenoh.open(router_config(listen, config_file))
+    except BusError:
+        raise
+    except Exception as e:
+        raise BusError(f"cannot start a router on {listen}: {e}") from None
+
+
+def open_client(
+    connect: list[str], config_file: str | None = None, wait_s: float = 30.0
+) -> zenoh.Session:
+    """A client session; retries with backoff for `wait_s` so processes may start before the
+    router (a client that cannot reach a router otherwise fails at once)."""
+    cfg_error: Exception | None = None
+    deadline = time.monotonic() + wait_s
+    delay = 0.1
+    while True:
+        try:
+            return zenoh.open(client_config(connect, config_file))
+        except BusError:
+            raise
+        except Exception as e:
+            cfg_error = e
+        if time.monotonic() + delay > deadline:
+            raise BusError(
+                f"cannot reach a Zenoh router at {', '.join(connect)} within {wait_s:.0f} s "
+                f"({cfg_error}); is `marl router` running there?"
+            )
+        time.sleep(delay)
+        delay = min(delay * 2, 2.0)
+
+
+def data_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """Transitions and weights: reliable and BLOCK, so nothing is dropped on congestion."""
+    return session.declare_publisher(
+        key,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+        priority=zenoh.Priority.DATA,
+    )
+
+
+def control_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """Control: reliable, BLOCK, express (not batched) and at a higher priority than data."""
+    return session.declare_publisher(
+        key,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+        priority=zenoh.Priority.INTERACTIVE_HIGH,
+        express=True,
+    )
+
+
+def metrics_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    return session.declare_publisher(
+        key,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+        encoding=zenoh.Encoding.APPLICATION_JSON,
+    )
+
+
+def payload(sample: Any) -> bytes:
+    return bytes(sample.payload.to_bytes())
+
+
+def subscribe(session: zenoh.Session, key: str, fn: Callable[[str, bytes], None]) -> Any:
+    """Callback subscriber: fn(key, payload). Callbacks must be quick (decode or enqueue)."""
+    return session.declare_subscriber(key, lambda s: fn(str(s.key_expr), payload(s)))
+
+
+def serve(session: zenoh.Session, key: str, fn: Callable[[], bytes | None]) -> Any:
+    """A queryable answering every get with fn()'s bytes (nothing when it returns None)."""
+
+    def on_query(query: Any) -> None:
+        data = fn()
+        if data is not None:
+            query.reply(key, data)
+
+    return session.declare_queryable(key, on_query)
+
+
+def query(session: zenoh.Session, key: str, timeout_s: float = 2.0) -> list[tuple[str, bytes]]:
+    """Every ok reply to a get on `key` within the timeout."""
+    out = []
+    for reply in session.get(key, timeout=timeout_s):
+        if reply.ok is not None:
+            out.append((str(reply.ok.key_expr), payload(reply.ok)))
+    return out
+
+
+def declare_token(session: zenoh.Session, key: str) -> Any:
+    return session.liveliness().declare_token(key)
+
+
+def watch_alive(session: zenoh.Session, key: str, on_change: Callable[[str, bool], None]) -> Any:
+    """fn(key, alive) for every token matching key, including those already present."""
+
+    def cb(sample: Any) -> None:
+        on_change(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+    return session.liveliness().declare_subscriber(key, cb, history=True)
+
+
+def alive_now(session: zenoh.Session, key: str, timeout_s: float = 2.0) -> list[str]:
+    return [str(r.ok.key_expr) for r in session.liveliness().get(key, timeout=timeout_s) if r.ok]
+
+
+def admin_sessions(session: zenoh.Session, timeout_s: float = 2.0) -> list[dict[str, Any]]:
+    """What the router's admin space says about its sessions (empty if admin space is off)."""
+    out = []
+    for reply in session.get("@/**", timeout=timeout_s):
+        if reply.ok is not None:
+            try:
+                out.append({"key": str(reply.ok.key_expr), **json.loads(payload(reply.ok))})
+            except (ValueError, TypeError):
+                continue
+    return out

@@ -1,0 +1,260 @@
+"""Run configuration: frozen dataclasses loaded from TOML, with command-line overrides.
+
+Each component receives only its own section. Every error names the file, the key and
+what was expected, in one line, so a typo is a message and never a traceback.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A configuration problem, with a message meant for the person who wrote the file."""
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    name: str = "simple_speaker_listener_v4"
+    """An mpe2 scenario (e.g. simple_spread_v3) or 'module:factory' returning a ParallelEnv."""
+    max_cycles: int = 25
+    """Episode length; episodes end by truncation here."""
+    options: Mapping[str, Any] = field(default_factory=dict)
+    """Extra keyword arguments for the env constructor (e.g. N = 3 for simple_spread)."""
+
+
+@dataclass(frozen=True)
+class AlgoConfig:
+    name: str = "maddpg"
+    """maddpg (centralized critics) or ddpg (each critic sees only its own obs and action)."""
+    hidden: int = 128
+    """Units in each of the two hidden layers of actors and critics."""
+    actor_lr: float = 1e-3
+    """Adam learning rate of the actors."""
+    critic_lr: float = 1e-3
+    """Adam learning rate of the critics."""
+    gamma: float = 0.95
+    """Discount factor."""
+    tau: float = 0.01
+    """Soft target update rate: target <- tau * online + (1 - tau) * target."""
+    batch_size: int = 1024
+    """Transitions per update, the same indices for every agent."""
+    grad_clip: float = 0.5
+    """Max gradient norm for actor and critic steps (0 disables)."""
+    logit_reg: float = 1e-3
+    """Weight of mean(logits^2) in the actor loss (the reference code's regulariser)."""
+    temperature: float = 1.0
+    """Gumbel-softmax temperature for sampled (soft) actions."""
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    capacity: int = 1_000_000
+    """Joint transitions kept; the oldest are overwritten."""
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    samples_per_insert: float = 20.0
+    """Sampled transitions per inserted transition, held whatever the number of workers."""
+    learning_starts: int = 25_600
+    """Transitions in replay before the first update."""
+    insert_slack: int = 20_000
+    """How many transitions workers may run ahead of the ratio (their credit)."""
+    publish_every: int = 10
+    """Publish actor weights every this many updates."""
+    max_env_steps: int = 0
+    """Stop after this many inserted transitions (0: no limit)."""
+    max_seconds: float = 0.0
+    """Stop after this many seconds of wall time (0: no limit)."""
+    checkpoint_every_s: float = 300.0
+    """Seconds between periodic checkpoints (0: only the final one)."""
+    metrics_every_s: float = 2.0
+    """Seconds between metrics records and publications."""
+    save_replay: bool = False
+    """Also store the replay buffer in checkpoints (large)."""
+
+
+@dataclass(frozen=True)
+class WorkerConfig:
+    envs: int = 8
+    """Envs stepped in lockstep per worker, with one batched inference per step."""
+    batch_transitions: int = 200
+    """Joint transitions per published message."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    episodes: int = 100
+    """Episodes per evaluation, each on its own fixed seed."""
+    seed: int = 1_000_000
+    """First evaluation seed; episode i uses seed + i."""
+    every_s: float = 30.0
+    """Seconds between evaluations by the evaluator process."""
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    seed: int = 0
+    """Fixes network init, sampling and every worker's env seeds."""
+    env: EnvConfig = field(default_factory=EnvConfig)
+    algo: AlgoConfig = field(default_factory=AlgoConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    worker: WorkerConfig = field(default_factory=WorkerConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+
+_POSITIVE = {
+    "max_cycles",
+    "hidden",
+    "actor_lr",
+    "critic_lr",
+    "batch_size",
+    "temperature",
+    "capacity",
+    "samples_per_insert",
+    "publish_every",
+    "envs",
+    "batch_transitions",
+    "episodes",
+    "every_s",
+}
+_NON_NEGATIVE = {
+    "tau",
+    "grad_clip",
+    "logit_reg",
+    "learning_starts",
+    "insert_slack",
+    "max_env_steps",
+    "max_seconds",
+    "checkpoint_every_s",
+    "metrics_every_s",
+    "seed",
+}
+_CHOICES = {("algo", "name"): ("maddpg", "ddpg")}
+
+
+def _check_value(where: str, name: str, value: Any, hint: Any) -> Any:
+    origin = typing.get_origin(hint)
+    if hint is bool:
+        ok = isinstance(value, bool)
+    elif hint is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif hint is float:
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        value = float(value) if ok else value
+    elif hint is str:
+        ok = isinstance(value, str)
+    elif origin in (Mapping, dict) or hint is Mapping:
+        ok = isinstance(value, Mapping)
+        value = types.MappingProxyType(dict(value)) if ok else value
+    else:  # pragma: no cover - only the types above are used in this module
+        raise TypeError(f"unsupported config type {hint}")
+    if not ok:
+        want = getattr(hint, "__name__", str(hint))
+        raise ConfigError(f"{where}{name} must be {want}, got {value!r}")
+    if name in _POSITIVE and value <= 0:
+        raise ConfigError(f"{where}{name} must be > 0, got {value!r}")
+    if name in _NON_NEGATIVE and value < 0:
+        raise ConfigError(f"{where}{name} must be >= 0, got {value!r}")
+    if name == "tau" and value > 1:
+        raise ConfigError(f"{where}tau must be in [0, 1], got {value!r}")
+    if name == "gamma" and not 0 <= value <= 1:
+        raise ConfigError(f"{where}gamma must be in [0, 1], got {value!r}")
+    return value
+
+
+def _build(cls: type, data: Mapping[str, Any], where: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        if key not in fields:
+            known = ", ".join(sorted(fields))
+            raise ConfigError(f"{where}unknown key {key!r} (known: {known})")
+        hint = hints[key]
+        if dataclasses.is_dataclass(hint):
+            if not isinstance(value, Mapping):
+                raise ConfigError(f"{where}[{key}] must be a table, got {value!r}")
+            kwargs[key] = _build(hint, value, f"{where}{key}.")  # type: ignore[arg-type]
+        else:
+            kwargs[key] = _check_value(where, key, value, hint)
+            section = where.rstrip(".")
+            choices = _CHOICES.get((section, key))
+            if choices and kwargs[key] not in choices:
+                raise ConfigError(f"{where}{key} must be one of {choices}, got {value!r}")
+    return cls(**kwargs)
+
+
+def _parse_override(text: str) -> tuple[list[str], Any]:
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} must look like section.key=value")
+    path, raw = text.split("=", 1)
+    keys = [k.strip() for k in path.split(".") if k.strip()]
+    if not keys:
+        raise ConfigError(f"override {text!r} has no key")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()  # a bare word is taken as a string
+    return keys, value
+
+
+def _merge(data: dict[str, Any], keys: list[str], value: Any) -> None:
+    node = data
+    for k in keys[:-1]:
+        child = node.setdefault(k, {})
+        if not isinstance(child, dict):
+            raise ConfigError(f"override {'.'.join(keys)}: {k!r} is not a table")
+        node = child
+    node[keys[-1]] = value
+
+
+def from_dict(
+    data: Mapping[str, Any], overrides: Iterable[str] = (), source: str = ""
+) -> RunConfig:
+    """Build a RunConfig from nested mappings plus 'section.key=value' overrides."""
+    merged = _to_plain(data)
+    for text in overrides:
+        keys, value = _parse_override(text)
+        _merge(merged, keys, value)
+    where = f"{source}: " if source else ""
+    return typing.cast(RunConfig, _build(RunConfig, merged, where))
+
+
+def _to_plain(data: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: _to_plain(v) if isinstance(v, Mapping) else v for k, v in data.items()}
+
+
+def load(path: str | Path, overrides: Iterable[str] = ()) -> RunConfig:
+    """Load a TOML run config; raises ConfigError with a one-line reason."""
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file {p} not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: not valid TOML: {e}") from None
+    return from_dict(data, overrides, source=str(p))
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """A plain, JSON- and TOML-friendly view of a config (for status and checkpoints)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            out[f.name] = to_dict(v)
+        elif isinstance(v, Mapping):
+            out[f.name] = dict(v)
+        else:
+            out[f.name] = v
+    return out

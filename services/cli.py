@@ -1,0 +1,197 @@
+"""The `marl` command: one subcommand per process."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import sys
+from pathlib import Path
+
+from common import config as config_mod
+from common.bus import BusError
+from common.config import ConfigError
+from services.runtime import setup_logging
+
+DEFAULT_RUN = "default"
+
+
+def _endpoints(text: str) -> list[str]:
+    return [e.strip() for e in text.split(",") if e.strip()]
+
+
+def _add_bus(p: argparse.ArgumentParser, connect_required: bool = True) -> None:
+    p.add_argument(
+        "--connect",
+        type=_endpoints,
+        required=connect_required,
+        help="router endpoint(s), e.g. tcp/127.0.0.1:7447 (comma-separated)",
+    )
+    p.add_argument("--run", default=DEFAULT_RUN, help="run name: keys are marl/<run>/...")
+    p.add_argument("--zenoh-config", help="a Zenoh client config file (credentials, TLS)")
+
+
+def _add_config(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", required=True, help="run config TOML (see configs/)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override a config value, e.g. --set algo.actor_lr=1e-3 (repeatable)",
+    )
+
+
+def _config_args(a: argparse.Namespace) -> list[str]:
+    out = ["--config", a.config]
+    for s in a.set:
+        out += ["--set", s]
+    return out
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="marl", description=__doc__)
+    ap.add_argument("--log-level", default="INFO")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    p = sub.add_parser("router", help="a Zenoh router for the run's processes")
+    p.add_argument("--listen", action="append", default=[], help="endpoint, e.g. tcp/0.0.0.0:7447")
+    p.add_argument("--config", help="a plain Zenoh config file (e.g. deploy/zenoh/router.json5)")
+
+    p = sub.add_parser("learner", help="replay, critics and updates; publishes actor weights")
+    _add_config(p)
+    _add_bus(p)
+    p.add_argument("--run-dir", help="where metrics and checkpoints go (default runs/<run>)")
+    p.add_argument("--resume", action="store_true", help="continue from <run-dir>/checkpoint.pt")
+
+    p = sub.add_parser("worker", help="steps envs with the latest actors, publishes transitions")
+    _add_config(p)
+    _add_bus(p)
+    p.add_argument("--id", help="worker id (default <host>-<pid>)")
+    p.add_argument("--envs", type=int, help="envs stepped in lockstep (default: worker.envs)")
+
+    p = sub.add_parser("eval", help="evaluate actors without noise on fixed seeds")
+    p.add_argument("--checkpoint", help="evaluate this checkpoint once and print the result")
+    p.add_argument("--config", help="run config (needed with --connect)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    _add_bus(p, connect_required=False)
+    p.add_argument("--out", help="also append each evaluation as a JSON line to this file")
+    p.add_argument("--episodes", type=int, help="episodes (default: eval.episodes)")
+    p.add_argument("--seed", type=int, help="first seed (default: eval.seed)")
+
+    p = sub.add_parser("monitor", help="live view of a run's topics, workers and learner")
+    _add_bus(p)
+    p.add_argument("--once", action="store_true", help="print one snapshot and exit")
+    p.add_argument("--json", action="store_true", help="JSON instead of the text view")
+    p.add_argument("--window", type=float, default=2.0, help="seconds per rate window")
+
+    p = sub.add_parser("up", help="router, learner and N workers on this machine")
+    _add_config(p)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--envs", type=int, help="envs per worker (default: worker.envs)")
+    p.add_argument("--run", default=DEFAULT_RUN)
+    p.add_argument("--run-dir", help="default runs/<run>")
+    p.add_argument("--listen", help="router endpoint (default: a free loopback port)")
+    p.add_argument("--eval", action="store_true", help="also run an evaluator process")
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--every", type=float, default=5.0, help="seconds between progress lines")
+
+    p = sub.add_parser("scale", help="ask a running `marl up` for N workers")
+    p.add_argument("workers", type=int)
+    _add_bus(p)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = parser().parse_args(argv)
+    setup_logging(a.cmd, a.log_level)
+    try:
+        return _dispatch(a)
+    except (ConfigError, BusError) as e:
+        print(f"marl {a.cmd}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+def _dispatch(a: argparse.Namespace) -> int:
+    if a.cmd == "router":
+        from services import router
+
+        if not a.listen and not a.config:
+            a.listen = ["tcp/127.0.0.1:7447"]
+        return router.run(a.listen, a.config)
+    if a.cmd == "learner":
+        from services import learner
+
+        cfg = config_mod.load(a.config, a.set)
+        run_dir = Path(a.run_dir or f"runs/{a.run}")
+        return learner.run(cfg, a.connect, a.run, run_dir, a.zenoh_config, a.resume)
+    if a.cmd == "worker":
+        from services import worker
+
+        cfg = config_mod.load(a.config, a.set)
+        envs = a.envs if a.envs is not None else cfg.worker.envs
+        if envs < 1:
+            raise ConfigError(f"--envs must be >= 1, got {envs}")
+        ident = a.id or f"{socket.gethostname()}-{os.getpid()}"
+        return worker.run(cfg, a.connect, a.run, ident, envs, a.zenoh_config)
+    if a.cmd == "eval":
+        return _eval(a)
+    if a.cmd == "monitor":
+        from services import monitor
+
+        return monitor.run(a.connect, a.run, a.zenoh_config, a.once, a.json, a.window)
+    if a.cmd == "up":
+        from services import launcher
+
+        if a.workers < 0:
+            raise ConfigError(f"--workers must be >= 0, got {a.workers}")
+        config_mod.load(a.config, a.set)  # fail here, not in every child
+        run_dir = Path(a.run_dir or f"runs/{a.run}")
+        if not a.resume and (run_dir / "checkpoint.pt").exists():
+            raise ConfigError(
+                f"{run_dir} already holds a run: pass --resume to continue it, or "
+                "choose another --run / --run-dir"
+            )
+        return launcher.run(
+            _config_args(a), a.workers, a.envs, a.run, run_dir, a.listen, a.eval, a.resume, a.every
+        )
+    if a.cmd == "scale":
+        from common import bus, wire
+
+        session = bus.open_client(a.connect, a.zenoh_config, wait_s=5.0)
+        try:
+            bus.control_publisher(session, bus.Keys(a.run).ctl("scale")).put(
+                wire.encode_json({"workers": a.workers})
+            )
+        finally:
+            session.close()
+        print(f"asked run {a.run!r} for {a.workers} workers")
+        return 0
+    raise AssertionError(a.cmd)
+
+
+def _eval(a: argparse.Namespace) -> int:
+    if a.checkpoint:
+        from common.evaluation import evaluate
+        from common.learner import policy_from_checkpoint
+
+        cfg, spec, policy = policy_from_checkpoint(Path(a.checkpoint))
+        episodes = a.episodes or cfg.eval.episodes
+        seed = cfg.eval.seed if a.seed is None else a.seed
+        result = evaluate(policy, cfg.env, spec, episodes, seed)
+        print(json.dumps({"checkpoint": a.checkpoint, "env": spec.env, "seed": seed, **result}))
+        return 0
+    if not a.connect or not a.config:
+        raise ConfigError("eval needs --checkpoint, or --config and --connect for a live run")
+    from services import worker
+
+    cfg = config_mod.load(a.config, a.set)
+    out = Path(a.out) if a.out else None
+    return worker.run_evaluator(cfg, a.connect, a.run, a.zenoh_config, out)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

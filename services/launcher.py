@@ -1,0 +1,249 @@
+"""`marl up`: router, learner and N workers (and optionally an evaluator) as separate OS
+processes on this machine, with progress, runtime scaling and a clean shutdown."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import IO, Any
+
+from common import bus, wire
+from services.runtime import StopFlag, log
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Child:
+    def __init__(self, name: str, args: list[str], log_dir: Path):
+        self.name = name
+        self.log_path = log_dir / f"{name}.log"
+        self.log_file: IO[bytes] = self.log_path.open("ab")
+        cmd = [sys.executable, "-m", "services.cli", *args]
+        # Own process group: a terminal's Ctrl-C reaches only the launcher, which then stops the
+        # children in order (learner first, so it checkpoints and tells workers to stop).
+        self.proc = subprocess.Popen(
+            cmd,
+            stdout=self.log_file,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def signal(self, sig: int) -> None:
+        if self.alive():
+            self.proc.send_signal(sig)
+
+    def wait(self, timeout: float) -> int:
+        try:
+            return self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            log.warning("%s did not stop within %.0f s: killing it", self.name, timeout)
+            self.proc.kill()
+            return self.proc.wait()
+        finally:
+            self.log_file.close()
+
+    def tail(self, lines: int = 5) -> str:
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
+        except OSError:
+            return ""
+
+
+class Launcher:
+    def __init__(
+        self,
+        config_args: list[str],
+        run_name: str,
+        run_dir: Path,
+        endpoint: str,
+        envs: int | None,
+        evaluator: bool,
+        resume: bool,
+    ):
+        self.config_args = config_args
+        self.run_name = run_name
+        self.run_dir = run_dir
+        self.endpoint = endpoint
+        self.envs = envs
+        self.evaluator = evaluator
+        self.resume = resume
+        self.log_dir = run_dir / "logs"
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.workers: list[Child] = []
+        self.next_worker = 0
+        self.wanted = 0
+        self.others: dict[str, Child] = {}
+
+    def common(self) -> list[str]:
+        return ["--connect", self.endpoint, "--run", self.run_name]
+
+    def start_router(self) -> None:
+        self.others["router"] = Child("router", ["router", "--listen", self.endpoint], self.log_dir)
+
+    def start_learner(self) -> None:
+        args = ["learner", *self.config_args, *self.common(), "--run-dir", str(self.run_dir)]
+        if self.resume:
+            args.append("--resume")
+        self.others["learner"] = Child("learner", args, self.log_dir)
+        if self.evaluator:
+            out = ["--out", str(self.run_dir / "eval.jsonl")]
+            self.others["evaluator"] = Child(
+                "evaluator", ["eval", *self.config_args, *self.common(), *out], self.log_dir
+            )
+
+    def scale(self, n: int) -> None:
+        self.wanted = n
+        self.workers = [w for w in self.workers if w.alive()]
+        while len(self.workers) < n:
+            name = f"w{self.next_worker}"
+            self.next_worker += 1
+            args = ["worker", *self.config_args, *self.common(), "--id", name]
+            if self.envs:
+                args += ["--envs", str(self.envs)]
+            self.workers.append(Child(name, args, self.log_dir))
+            log.info("started worker %s (pid %d)", name, self.workers[-1].proc.pid)
+        while len(self.workers) > n:
+            w = self.workers.pop()
+            w.signal(signal.SIGTERM)
+            w.wait(20)
+            log.info("stopped worker %s", w.name)
+
+    def shutdown(self) -> dict[str, int]:
+        codes: dict[str, int] = {}
+        learner = self.others.get("learner")
+        if learner:
+            learner.signal(signal.SIGINT)
+            codes["learner"] = learner.wait(120)
+        for child in [*self.workers, *(c for n, c in self.others.items() if n != "router")]:
+            child.signal(signal.SIGTERM)
+        for child in [
+            *self.workers,
+            *(c for n, c in self.others.items() if n not in ("router", "learner")),
+        ]:
+            codes[child.name] = child.wait(20)
+        router = self.others.get("router")
+        if router:
+            router.signal(signal.SIGTERM)
+            codes["router"] = router.wait(10)
+        return codes
+
+
+def progress_line(st: dict[str, Any], ev: dict[str, Any] | None) -> str:
+    ret = st.get("return_recent")
+    alive = sum(w["alive"] for w in st["workers"].values())
+    gaps = sum(w["gaps"] for w in st["workers"].values())
+    line = (
+        f"[{st['elapsed_s']:7.1f}s] {st['state']:<8} steps {st['transitions']:>9} "
+        f"({st['transitions_per_s']:>7.0f}/s)  "
+        f"updates {st['updates']:>7} ({st['updates_per_s']:>5.1f}/s)"
+        f"  v{st['version']}  spi {st['samples_per_insert']:.1f}  "
+        f"return(100) {'-' if ret is None else f'{ret:7.2f}'}  workers {alive}  gaps {gaps}"
+    )
+    if st["rejected"]:
+        line += f"  rejected {sum(st['rejected'].values())}"
+    if ev:
+        line += f"  | eval {ev['return']:.2f}"
+        if "reach" in ev:
+            line += f" reach {ev['reach']:.2f}"
+    return line
+
+
+def run(
+    config_args: list[str],
+    workers: int,
+    envs: int | None,
+    run_name: str,
+    run_dir: Path,
+    listen: str | None,
+    evaluator: bool,
+    resume: bool,
+    every_s: float = 5.0,
+) -> int:
+    stop = StopFlag().install()
+    endpoint = listen or f"tcp/127.0.0.1:{free_port()}"
+    launcher = Launcher(config_args, run_name, run_dir, endpoint, envs, evaluator, resume)
+    print(
+        f"run {run_name!r} in {run_dir}; router {endpoint}; logs in {launcher.log_dir}", flush=True
+    )
+    print(f"  watch: marl monitor --connect {endpoint} --run {run_name}", flush=True)
+    print(f"  scale: marl scale N --connect {endpoint} --run {run_name}", flush=True)
+    codes: dict[str, int] = {}
+    session = None
+    try:
+        launcher.start_router()
+        session = bus.open_client([endpoint], wait_s=30.0)
+        keys = bus.Keys(run_name)
+        latest: dict[str, Any] = {}
+
+        def on_scale(_key: str, data: bytes) -> None:
+            try:
+                n = int(wire.decode_json(data)["workers"])
+                if not 0 <= n <= 256:
+                    raise ValueError(n)
+                latest["scale"] = n
+            except (wire.WireError, KeyError, TypeError, ValueError) as e:
+                log.warning("ignored scale request %r: %s", data[:80], e)
+
+        def on_eval(_key: str, data: bytes) -> None:
+            with contextlib.suppress(wire.WireError):
+                latest["eval"] = wire.decode_json(data)
+
+        entities = [
+            bus.subscribe(session, keys.ctl("scale"), on_scale),
+            bus.subscribe(session, keys.metrics("eval"), on_eval),
+        ]
+        launcher.start_learner()
+        launcher.scale(workers)
+        next_print = time.monotonic() + every_s
+        learner = launcher.others["learner"]
+        while not stop.wait(0.2):
+            if not learner.alive():
+                break
+            if "scale" in latest:
+                n = latest.pop("scale")
+                print(f"scaling to {n} workers", flush=True)
+                launcher.scale(n)
+            for w in [w for w in launcher.workers if not w.alive()]:
+                print(f"worker {w.name} exited with {w.proc.returncode}: {w.tail(2)}", flush=True)
+                launcher.workers.remove(w)
+            if time.monotonic() >= next_print:
+                next_print += every_s
+                for _, data in bus.query(session, keys.status, timeout_s=1.0):
+                    print(progress_line(wire.decode_json(data), latest.get("eval")), flush=True)
+        del entities
+    finally:
+        if session is not None:
+            session.close()
+        codes = launcher.shutdown()
+    learner_code = codes.get("learner", 1)
+    for name, code in codes.items():
+        if code not in (0, 130, -signal.SIGTERM, -signal.SIGINT):
+            print(
+                f"{name} exited with {code}; see {launcher.log_dir / (name + '.log')}", flush=True
+            )
+    if stop.signal is not None:
+        print("stopped by signal; final checkpoint in", run_dir / "checkpoint.pt", flush=True)
+        return 130
+    if learner_code == 0:
+        print("done; final checkpoint in", run_dir / "checkpoint.pt", flush=True)
+    else:
+        print(
+            f"learner failed (exit {learner_code}):\n{launcher.others['learner'].tail()}",
+            flush=True,
+        )
+    return learner_code

@@ -1,0 +1,302 @@
+"""`marl worker`: steps K envs in lockstep with the latest actors, publishes stamped transition
+batches within the credit the learner grants; `marl eval`: the same actors without noise."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+import zlib
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from common import bus, wire
+from common.config import ConfigError, RunConfig
+from common.evaluation import evaluate
+from common.replay import Transitions, concat
+from common.rollout import Policy, Rollout, VectorEnv, env_seeds
+from common.specs import EnvSpec, env_spec
+from services.runtime import OncePerReason, StopFlag, incarnation, log
+
+WAIT_LOG_S = 5.0
+
+
+class WeightsInbox:
+    """Holds the newest weights message seen (subscription or query), decoded on take()."""
+
+    def __init__(self, spec: EnvSpec, policy: Policy):
+        self.digest = spec.digest()
+        self.shapes = policy.shapes()
+        self.lock = threading.Lock()
+        self.latest: bytes | None = None
+        self.arrived = threading.Event()
+        self.refused = OncePerReason("weights message")
+        self.mismatch = ""
+
+    def offer(self, _key: str, data: bytes) -> None:
+        with self.lock:
+            self.latest = data
+        self.arrived.set()
+
+    def take(self, current: int) -> wire.WeightsMsg | None:
+        with self.lock:
+            data, self.latest = self.latest, None
+            self.arrived.clear()
+        if data is None:
+            return None
+        try:
+            msg = wire.decode_weights(data, self.digest, self.shapes)
+        except wire.WireError as e:
+            if e.reason == "spec_mismatch":
+                self.mismatch = e.detail
+            self.refused(e.reason, e.detail)
+            return None
+        return msg if msg.version > current else None
+
+
+class Credit:
+    """This worker's credit from the learner: how many transitions it may have sent."""
+
+    def __init__(self, worker: str):
+        self.worker = worker
+        self.cond = threading.Condition()
+        self.epoch: tuple[str, int] = ("", 0)
+        self.limit = 0
+        self.sent = 0  # in the current epoch
+        self.refused = OncePerReason("credit message")
+
+    def offer(self, _key: str, data: bytes) -> None:
+        try:
+            obj = wire.decode_json(data)
+            learner, mine = str(obj["learner"]), obj["workers"].get(self.worker)
+            if mine is None:
+                return
+            epoch, limit = (learner, int(mine[0])), int(mine[1])
+        except (wire.WireError, KeyError, TypeError, ValueError, AttributeError, IndexError) as e:
+            self.refused("malformed", str(e))
+            return
+        with self.cond:
+            if epoch != self.epoch:  # a new learner, or it saw us (re)join: count afresh
+                self.epoch, self.sent = epoch, 0
+            self.limit = limit
+            self.cond.notify_all()
+
+    def room(self) -> int:
+        with self.cond:
+            return self.limit - self.sent
+
+    def wait(self, need: int, timeout: float) -> bool:
+        with self.cond:
+            return self.cond.wait_for(lambda: self.limit - self.sent >= need, timeout)
+
+    def spend(self, n: int) -> None:
+        with self.cond:
+            self.sent += n
+
+
+def worker_seed(cfg: RunConfig, worker: str) -> int:
+    return cfg.seed * 7919 + zlib.crc32(worker.encode()) % 100_000
+
+
+def run(
+    cfg: RunConfig,
+    connect: list[str],
+    run_name: str,
+    worker: str,
+    envs: int,
+    zenoh_config: str | None,
+) -> int:
+    if not wire.valid_name(worker):
+        raise ConfigError(f"--id {worker!r}: use 1-64 of A-Z a-z 0-9 _ . -")
+    torch.set_num_threads(1)
+    stop = StopFlag().install()
+    keys = bus.Keys(run_name)
+    spec = env_spec(cfg.env)
+    policy = Policy(spec, cfg.algo.hidden, cfg.algo.temperature, worker_seed(cfg, worker))
+    weights = WeightsInbox(spec, policy)
+    credit = Credit(worker)
+    session = bus.open_client(connect, zenoh_config)
+    me = incarnation()
+    try:
+        entities = [
+            bus.subscribe(session, keys.weights, weights.offer),
+            bus.subscribe(session, keys.ctl("credit"), credit.offer),
+            bus.subscribe(session, keys.ctl("stop"), lambda _k, d: stop.set("learner stopped")),
+            bus.declare_token(session, keys.alive("worker", worker)),
+        ]
+        pub = bus.data_publisher(session, keys.transitions(worker))
+        metrics_pub = bus.metrics_publisher(session, keys.metrics(f"worker/{worker}"))
+        log.info("worker %s: %d x %s, waiting for weights on %s", worker, envs, spec.env, connect)
+        if _await_weights(session, keys, weights, policy, stop) is None:
+            return 130 if stop.signal is not None else 1
+        log.info("got weights version %d", policy.version)
+        venv = VectorEnv(cfg.env, spec, env_seeds(cfg.seed, worker, envs))
+        rollout = Rollout(venv, policy)
+        try:
+            _loop(cfg, worker, me, rollout, weights, credit, pub, metrics_pub, stop)
+        finally:
+            venv.close()
+        del entities
+    finally:
+        session.close()
+    log.info("worker %s stopped: %s", worker, stop.reason)
+    return 130 if stop.signal is not None else 0
+
+
+def _await_weights(
+    session: Any, keys: bus.Keys, weights: WeightsInbox, policy: Policy, stop: StopFlag
+) -> wire.WeightsMsg | None:
+    """Loads weights newer than the policy's, by query (a late joiner gets the latest at once)
+    or by the subscription; None when stopped or the learner trains another spec."""
+    next_query = time.monotonic()
+    last_log = time.monotonic()
+    while not stop:
+        if time.monotonic() >= next_query:
+            for key, data in bus.query(session, keys.weights, timeout_s=1.0):
+                weights.offer(key, data)
+            next_query = time.monotonic() + 1.0
+        weights.arrived.wait(0.2)
+        msg = weights.take(policy.version)
+        if msg is not None:
+            policy.load(msg.actors, msg.version)
+            return msg
+        if weights.mismatch:
+            log.error(
+                "the learner of run %r trains another env spec (%s): check --config",
+                keys.run,
+                weights.mismatch,
+            )
+            return None
+        if time.monotonic() - last_log > WAIT_LOG_S:
+            log.info("still waiting for the learner of run %r", keys.run)
+            last_log = time.monotonic()
+    return None
+
+
+def _loop(
+    cfg: RunConfig,
+    worker: str,
+    me: str,
+    rollout: Rollout,
+    weights: WeightsInbox,
+    credit: Credit,
+    pub: Any,
+    metrics_pub: Any,
+    stop: StopFlag,
+) -> None:
+    k = rollout.venv.n
+    batch_n = cfg.worker.batch_transitions
+    pending: list[Transitions] = []
+    pending_n = 0
+    episodes: list[tuple[float, int]] = []
+    recent: deque[float] = deque(maxlen=100)
+    seq = 0
+    last_report = time.monotonic()
+    steps_at_report = 0
+
+    def flush() -> None:
+        nonlocal pending, pending_n, episodes, seq
+        if not pending_n:
+            return
+        msg = wire.TransitionMsg(
+            worker, me, seq, rollout.steps - pending_n, concat(pending), episodes
+        )
+        pub.put(wire.encode_transitions(msg))
+        credit.spend(pending_n)
+        seq += 1
+        pending, pending_n, episodes = [], 0, []
+
+    while not stop:
+        msg = weights.take(rollout.policy.version)  # swap weights only between steps
+        if msg is not None:
+            rollout.policy.load(msg.actors, msg.version)
+        if credit.room() - pending_n < k:
+            flush()  # send what credit covers, then wait for more
+            while not stop and not credit.wait(k, 0.5):
+                pass
+            continue
+        t, done = rollout.step()
+        pending.append(t)
+        pending_n += len(t)
+        for e in done:
+            episodes.append((e.ret, e.length))
+            recent.append(e.ret)
+        if pending_n >= batch_n:
+            flush()
+        now = time.monotonic()
+        if now - last_report >= 10.0:
+            rate = (rollout.steps - steps_at_report) / (now - last_report)
+            ret = float(np.mean(recent)) if recent else float("nan")
+            log.info(
+                "%d steps (%.0f/s), weights v%d, return(100) %.2f",
+                rollout.steps,
+                rate,
+                rollout.policy.version,
+                ret,
+            )
+            report = {
+                "steps": rollout.steps,
+                "steps_per_s": round(rate, 1),
+                "version": rollout.policy.version,
+                "seq": seq,
+                "return_recent": None if np.isnan(ret) else round(ret, 3),
+            }
+            metrics_pub.put(wire.encode_json(report))
+            last_report, steps_at_report = now, rollout.steps
+    flush()
+
+
+def run_evaluator(
+    cfg: RunConfig,
+    connect: list[str],
+    run_name: str,
+    zenoh_config: str | None,
+    out: Path | None,
+) -> int:
+    """Evaluate each new weight version (at most every eval.every_s) and publish the result."""
+    torch.set_num_threads(1)
+    stop = StopFlag().install()
+    keys = bus.Keys(run_name)
+    spec = env_spec(cfg.env)
+    policy = Policy(spec, cfg.algo.hidden, cfg.algo.temperature, cfg.seed)
+    weights = WeightsInbox(spec, policy)
+    session = bus.open_client(connect, zenoh_config)
+    started = time.monotonic()
+    try:
+        entities = [
+            bus.subscribe(session, keys.weights, weights.offer),
+            bus.subscribe(session, keys.ctl("stop"), lambda _k, d: stop.set("learner stopped")),
+            bus.declare_token(session, keys.alive("evaluator", incarnation())),
+        ]
+        pub = bus.metrics_publisher(session, keys.metrics("eval"))
+        while not stop:
+            msg = _await_weights(session, keys, weights, policy, stop)
+            if msg is None:
+                break
+            result = evaluate(policy, cfg.env, spec, cfg.eval.episodes, cfg.eval.seed)
+            record = {
+                "version": msg.version,
+                "updates": msg.updates,
+                "time": time.time(),
+                "wall_s": round(time.monotonic() - started, 1),
+                **result,
+            }
+            pub.put(wire.encode_json(record))
+            if out is not None:
+                with out.open("a") as f:
+                    f.write(json.dumps(record) + "\n")
+            log.info(
+                "eval v%d: return %.2f %s",
+                policy.version,
+                result["return"],
+                {k: round(v, 3) for k, v in result.items() if k not in ("return", "episodes")},
+            )
+            stop.wait(cfg.eval.every_s)
+        del entities
+    finally:
+        session.close()
+    return 130 if stop.signal is not None else 0
