@@ -127,25 +127,35 @@ def open_router(listen: list[str], config_file: str | None = None) -> zenoh.Sess
         raise BusError(f"cannot start a router on {listen}: {e}") from None
 
 
-def open_client(
-    connect: list[str], config_file: str | None = None, wait_s: float = 30.0
-) -> zenoh.Session:
-    """A client session; retries with backoff for `wait_s` so processes may start before the
-    router (a client that cannot reach a router otherwise fails at once)."""
-    cfg_error: Exception | None = None
-    deadline = time.monotonic() + wait_s
+@dataclass(frozen=True)
+class Link:
+    """How a client process reaches the bus."""
+
+    connect: tuple[str, ...]
+    """Router endpoints, e.g. ("tcp/127.0.0.1:7447",)."""
+    zenoh_config: str | None = None
+    """A Zenoh client config file (credentials, TLS); mode and endpoints are set on top."""
+    wait_s: float = 30.0
+    """How long to keep trying to reach a router before giving up."""
+
+
+def open_client(link: Link) -> zenoh.Session:
+    """A client session; retries with backoff for `link.wait_s` so processes may start before
+    the router (a client that cannot reach a router otherwise fails at once)."""
+    last_error: Exception | None = None
+    deadline = time.monotonic() + link.wait_s
     delay = 0.1
     while True:
         try:
-            return zenoh.open(client_config(connect, config_file))
+            return zenoh.open(client_config(list(link.connect), link.zenoh_config))
         except BusError:
             raise
         except Exception as e:
-            cfg_error = e
+            last_error = e
         if time.monotonic() + delay > deadline:
             raise BusError(
-                f"cannot reach a Zenoh router at {', '.join(connect)} within {wait_s:.0f} s "
-                f"({cfg_error}); is `marl router` running there?"
+                f"cannot reach a Zenoh router at {', '.join(link.connect)} within "
+                f"{link.wait_s:.0f} s ({last_error}); is `marl router` running there?"
             )
         time.sleep(delay)
         delay = min(delay * 2, 2.0)

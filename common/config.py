@@ -139,10 +139,12 @@ _NON_NEGATIVE = {
     "metrics_every_s",
     "seed",
 }
-_CHOICES = {("algo", "name"): ("maddpg", "ddpg")}
+_CHOICES = {"algo.name": ("maddpg", "ddpg")}
 
 
-def _check_value(where: str, name: str, value: Any, hint: Any) -> Any:
+def _check_value(name: str, value: Any, hint: Any) -> Any:
+    """`name` is the dotted key (e.g. algo.actor_lr) used in messages."""
+    key = name.rsplit(".", 1)[-1]
     origin = typing.get_origin(hint)
     if hint is bool:
         ok = isinstance(value, bool)
@@ -160,37 +162,35 @@ def _check_value(where: str, name: str, value: Any, hint: Any) -> Any:
         raise TypeError(f"unsupported config type {hint}")
     if not ok:
         want = getattr(hint, "__name__", str(hint))
-        raise ConfigError(f"{where}{name} must be {want}, got {value!r}")
-    if name in _POSITIVE and value <= 0:
-        raise ConfigError(f"{where}{name} must be > 0, got {value!r}")
-    if name in _NON_NEGATIVE and value < 0:
-        raise ConfigError(f"{where}{name} must be >= 0, got {value!r}")
-    if name == "tau" and value > 1:
-        raise ConfigError(f"{where}tau must be in [0, 1], got {value!r}")
-    if name == "gamma" and not 0 <= value <= 1:
-        raise ConfigError(f"{where}gamma must be in [0, 1], got {value!r}")
+        raise ConfigError(f"{name} must be {want}, got {value!r}")
+    if key in _POSITIVE and value <= 0:
+        raise ConfigError(f"{name} must be > 0, got {value!r}")
+    if key in _NON_NEGATIVE and value < 0:
+        raise ConfigError(f"{name} must be >= 0, got {value!r}")
+    if key in ("tau", "gamma") and not 0 <= value <= 1:
+        raise ConfigError(f"{name} must be in [0, 1], got {value!r}")
+    choices = _CHOICES.get(name)
+    if choices and value not in choices:
+        raise ConfigError(f"{name} must be one of {', '.join(choices)}, got {value!r}")
     return value
 
 
-def _build(cls: type, data: Mapping[str, Any], where: str) -> Any:
+def _build(cls: type, data: Mapping[str, Any], section: str) -> Any:
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     kwargs: dict[str, Any] = {}
     for key, value in data.items():
+        name = f"{section}.{key}" if section else key
         if key not in fields:
-            known = ", ".join(sorted(fields))
-            raise ConfigError(f"{where}unknown key {key!r} (known: {known})")
+            where = f" in [{section}]" if section else ""
+            raise ConfigError(f"unknown key {name!r} (known{where}: {', '.join(sorted(fields))})")
         hint = hints[key]
         if dataclasses.is_dataclass(hint):
             if not isinstance(value, Mapping):
-                raise ConfigError(f"{where}[{key}] must be a table, got {value!r}")
-            kwargs[key] = _build(hint, value, f"{where}{key}.")  # type: ignore[arg-type]
+                raise ConfigError(f"[{name}] must be a table, got {value!r}")
+            kwargs[key] = _build(hint, value, name)  # type: ignore[arg-type]
         else:
-            kwargs[key] = _check_value(where, key, value, hint)
-            section = where.rstrip(".")
-            choices = _CHOICES.get((section, key))
-            if choices and kwargs[key] not in choices:
-                raise ConfigError(f"{where}{key} must be one of {choices}, got {value!r}")
+            kwargs[key] = _check_value(name, value, hint)
     return cls(**kwargs)
 
 
@@ -226,8 +226,10 @@ def from_dict(
     for text in overrides:
         keys, value = _parse_override(text)
         _merge(merged, keys, value)
-    where = f"{source}: " if source else ""
-    return typing.cast(RunConfig, _build(RunConfig, merged, where))
+    try:
+        return typing.cast(RunConfig, _build(RunConfig, merged, ""))
+    except ConfigError as e:
+        raise ConfigError(f"{source}: {e}" if source else str(e)) from None
 
 
 def _to_plain(data: Mapping[str, Any]) -> dict[str, Any]:

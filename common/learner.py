@@ -40,6 +40,10 @@ class LearnerCore:
         self.inserted = 0
         self.updates = 0
         self.version = 0  # of the actor weights last handed out
+        # Where the replay now held began filling: the ratio counts from here. Zero, unless a
+        # checkpoint was resumed without its replay, which then refills from scratch.
+        self.base_inserted = 0
+        self.base_sampled = 0
 
     @property
     def sampled(self) -> int:
@@ -49,22 +53,28 @@ class LearnerCore:
         self.replay.add(t)
         self.inserted += len(t)
 
+    def _since_base(self) -> tuple[int, int]:
+        """(transitions inserted, samples drawn) since the ratio's base."""
+        return self.inserted - self.base_inserted, self.sampled - self.base_sampled
+
     def ready(self) -> bool:
         lc = self.cfg.learner
-        if self.inserted < max(lc.learning_starts, 1):
+        inserted, sampled = self._since_base()
+        if inserted < max(lc.learning_starts, 1):
             return False
-        return self.sampled <= lc.samples_per_insert * (self.inserted - lc.learning_starts)
+        return sampled <= lc.samples_per_insert * (inserted - lc.learning_starts)
 
     def insert_limit(self) -> int:
         lc = self.cfg.learner
-        return (
-            lc.learning_starts + math.floor(self.sampled / lc.samples_per_insert) + lc.insert_slack
-        )
+        _, sampled = self._since_base()
+        allowed = lc.learning_starts + math.floor(sampled / lc.samples_per_insert)
+        return self.base_inserted + allowed + lc.insert_slack
 
     def achieved_ratio(self) -> float:
         """Samples drawn per transition inserted since learning started."""
-        after = self.inserted - self.cfg.learner.learning_starts
-        return self.sampled / after if after > 0 else 0.0
+        inserted, sampled = self._since_base()
+        after = inserted - self.cfg.learner.learning_starts
+        return sampled / after if after > 0 else 0.0
 
     def update(self) -> dict[str, float]:
         sample = self.replay.sample(self.cfg.algo.batch_size, self.rng)
@@ -90,6 +100,8 @@ class LearnerCore:
                 "inserted": self.inserted,
                 "updates": self.updates,
                 "version": self.version,
+                "base_inserted": self.base_inserted,
+                "base_sampled": self.base_sampled,
             },
             "rng": self.rng.bit_generator.state,
             "extra": extra or {},
@@ -111,6 +123,9 @@ class LearnerCore:
         replay = path.with_suffix(".replay.npz")
         if replay.exists():
             self.replay.load(replay)
+            self.base_inserted, self.base_sampled = c["base_inserted"], c["base_sampled"]
+        else:  # refill before training again, holding the ratio from here
+            self.base_inserted, self.base_sampled = self.inserted, self.sampled
         return dict(state["extra"])
 
 
@@ -119,8 +134,8 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise ConfigError(f"checkpoint {path} not found") from None
-    except Exception as e:  # a truncated or foreign file
-        raise ConfigError(f"{path}: not a readable checkpoint ({e})") from None
+    except Exception as e:  # a truncated or foreign file; torch's own message is pages long
+        raise ConfigError(f"{path}: not a readable checkpoint ({type(e).__name__})") from None
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise ConfigError(f"{path}: not a checkpoint of this program (format {CHECKPOINT_FORMAT})")
     return state

@@ -51,6 +51,7 @@ class WeightsMsg:
     version: int
     updates: int
     spec: str  # EnvSpec.digest() of the learner's run
+    learner: str  # the learner's incarnation: versions restart with a new learner
     actors: list[dict[str, np.ndarray]]
 
 
@@ -99,6 +100,8 @@ def _uint(obj: dict[str, Any], key: str) -> int:
 
 
 def _array(raw: Any, key: str, dtype: str, shape: tuple[int, ...], finite: bool) -> np.ndarray:
+    if raw is None:
+        raise WireError("missing_field", key)
     if not isinstance(raw, bytes):
         raise WireError("bad_type", f"{key} is {type(raw).__name__}, not bytes")
     expected = int(np.prod(shape)) * np.dtype(dtype).itemsize
@@ -203,6 +206,7 @@ def encode_weights(m: WeightsMsg) -> bytes:
             "version": m.version,
             "updates": m.updates,
             "spec": m.spec,
+            "learner": m.learner,
             "actors": actors,
         }
     )
@@ -228,7 +232,8 @@ def decode_weights(data: bytes, spec: str, shapes: list[dict[str, tuple[int, ...
                 raise WireError("bad_shape", f"actor {i}.{k}: expected shape {shape}")
             params[k] = _array(entry[1], f"actor {i}.{k}", "<f4", shape, True)
         out.append(params)
-    return WeightsMsg(_uint(obj, "version"), _uint(obj, "updates"), digest, out)
+    learner = _get(obj, "learner", str)
+    return WeightsMsg(_uint(obj, "version"), _uint(obj, "updates"), digest, learner, out)
 
 
 def encode_json(obj: dict[str, Any]) -> bytes:

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from common import config as config_mod
-from common.bus import BusError
+from common.bus import BusError, Link
 from common.config import ConfigError
 from services.runtime import setup_logging
 
@@ -30,6 +30,12 @@ def _add_bus(p: argparse.ArgumentParser, connect_required: bool = True) -> None:
     )
     p.add_argument("--run", default=DEFAULT_RUN, help="run name: keys are marl/<run>/...")
     p.add_argument("--zenoh-config", help="a Zenoh client config file (credentials, TLS)")
+    p.add_argument(
+        "--wait",
+        type=float,
+        default=30.0,
+        help="seconds to keep trying to reach the router (default 30)",
+    )
 
 
 def _add_config(p: argparse.ArgumentParser) -> None:
@@ -48,6 +54,10 @@ def _config_args(a: argparse.Namespace) -> list[str]:
     for s in a.set:
         out += ["--set", s]
     return out
+
+
+def _link(a: argparse.Namespace) -> Link:
+    return Link(tuple(a.connect), a.zenoh_config, a.wait)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -127,7 +137,7 @@ def _dispatch(a: argparse.Namespace) -> int:
 
         cfg = config_mod.load(a.config, a.set)
         run_dir = Path(a.run_dir or f"runs/{a.run}")
-        return learner.run(cfg, a.connect, a.run, run_dir, a.zenoh_config, a.resume)
+        return learner.run(cfg, _link(a), a.run, run_dir, a.resume)
     if a.cmd == "worker":
         from services import worker
 
@@ -136,19 +146,21 @@ def _dispatch(a: argparse.Namespace) -> int:
         if envs < 1:
             raise ConfigError(f"--envs must be >= 1, got {envs}")
         ident = a.id or f"{socket.gethostname()}-{os.getpid()}"
-        return worker.run(cfg, a.connect, a.run, ident, envs, a.zenoh_config)
+        return worker.run(cfg, _link(a), a.run, ident, envs)
     if a.cmd == "eval":
         return _eval(a)
     if a.cmd == "monitor":
         from services import monitor
 
-        return monitor.run(a.connect, a.run, a.zenoh_config, a.once, a.json, a.window)
+        return monitor.run(_link(a), a.run, a.once, a.json, a.window)
     if a.cmd == "up":
         from services import launcher
 
         if a.workers < 0:
             raise ConfigError(f"--workers must be >= 0, got {a.workers}")
-        config_mod.load(a.config, a.set)  # fail here, not in every child
+        from common.specs import env_spec
+
+        env_spec(config_mod.load(a.config, a.set).env)  # fail here, not in every child
         run_dir = Path(a.run_dir or f"runs/{a.run}")
         if not a.resume and (run_dir / "checkpoint.pt").exists():
             raise ConfigError(
@@ -161,7 +173,7 @@ def _dispatch(a: argparse.Namespace) -> int:
     if a.cmd == "scale":
         from common import bus, wire
 
-        session = bus.open_client(a.connect, a.zenoh_config, wait_s=5.0)
+        session = bus.open_client(_link(a))
         try:
             bus.control_publisher(session, bus.Keys(a.run).ctl("scale")).put(
                 wire.encode_json({"workers": a.workers})
@@ -190,7 +202,7 @@ def _eval(a: argparse.Namespace) -> int:
 
     cfg = config_mod.load(a.config, a.set)
     out = Path(a.out) if a.out else None
-    return worker.run_evaluator(cfg, a.connect, a.run, a.zenoh_config, out)
+    return worker.run_evaluator(cfg, _link(a), a.run, out)
 
 
 if __name__ == "__main__":

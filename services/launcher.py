@@ -186,7 +186,7 @@ def run(
     session = None
     try:
         launcher.start_router()
-        session = bus.open_client([endpoint], wait_s=30.0)
+        session = bus.open_client(bus.Link((endpoint,)))
         keys = bus.Keys(run_name)
         latest: dict[str, Any] = {}
 

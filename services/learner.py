@@ -25,6 +25,9 @@ from services.runtime import OncePerReason, StopFlag, incarnation, log
 INBOX_MESSAGES = 4096  # bounded; a full inbox blocks the callback: back-pressure, not growth
 CREDIT_EVERY_S = 0.02
 CREDIT_HEARTBEAT_S = 1.0
+PUBLIC_WORKER_FIELDS = (
+    "alive", "transitions", "last_seq", "gaps", "messages", "env_steps", "version", "lag", "limit",
+)  # fmt: skip
 
 
 @dataclass
@@ -40,12 +43,13 @@ class WorkerInfo:
     messages: int = 0
     env_steps: int = 0
     lag: float = 0.0  # weight versions behind, last batch
+    version: int = -1  # newest weight version stamped on its transitions
     last_seen: float = 0.0
 
     def public(self) -> dict[str, Any]:
-        keys = ("alive", "transitions", "last_seq", "gaps", "messages", "env_steps", "lag", "limit")
+        """What the status query shows of a worker."""
         d = asdict(self)
-        return {k: d[k] for k in keys}
+        return {k: d[k] for k in PUBLIC_WORKER_FIELDS}
 
 
 class Learner:
@@ -135,6 +139,7 @@ class Learner:
             info.messages += 1
             info.env_steps = msg.env_steps + n
             info.lag = float(now_version - msg.transitions.version.mean())
+            info.version = int(msg.transitions.version.max())
             info.last_seen = time.monotonic()
             self.returns.extend(ret for ret, _ in msg.episodes)
             self.episodes += len(msg.episodes)
@@ -171,7 +176,9 @@ class Learner:
     # --- data out -------------------------------------------------------------------------
     def publish_weights(self) -> None:
         version, arrays = self.core.next_weights()
-        msg = wire.WeightsMsg(version, self.core.updates, self.spec.digest(), arrays)
+        msg = wire.WeightsMsg(
+            version, self.core.updates, self.spec.digest(), self.incarnation, arrays
+        )
         self.weights_bytes = wire.encode_weights(msg)
         self.weights_pub.put(self.weights_bytes)
 
@@ -287,10 +294,9 @@ class Learner:
 
 def run(
     cfg: RunConfig,
-    connect: list[str],
+    link: bus.Link,
     run_name: str,
     run_dir: Path,
-    zenoh_config: str | None,
     resume: bool,
 ) -> int:
     torch.set_num_threads(1)
@@ -303,7 +309,7 @@ def run(
             "choose another --run-dir"
         )
     (run_dir / "config.json").write_text(json.dumps(config_mod.to_dict(cfg), indent=2))
-    session = bus.open_client(connect, zenoh_config)
+    session = bus.open_client(link)
     try:
         learner = Learner(cfg, bus.Keys(run_name), run_dir, session)
         if resume:
@@ -322,7 +328,7 @@ def run(
         log.info(
             "learner for run %r on %s: env %s, %d agents, spec %s",
             run_name,
-            connect,
+            link.connect,
             learner.spec.env,
             learner.spec.n_agents,
             learner.spec.digest(),

@@ -117,15 +117,14 @@ def render(snap: dict[str, Any]) -> str:
 
 
 def run(
-    connect: list[str],
+    link: bus.Link,
     run_name: str,
-    zenoh_config: str | None,
     once: bool,
     as_json: bool,
     window_s: float,
 ) -> int:
     stop = StopFlag().install()
-    session = bus.open_client(connect, zenoh_config, wait_s=5.0)
+    session = bus.open_client(link)
     try:
         watch = Watch(session, bus.Keys(run_name))
         if once:

@@ -36,6 +36,7 @@ class WeightsInbox:
         self.arrived = threading.Event()
         self.refused = OncePerReason("weights message")
         self.mismatch = ""
+        self.learner = ""  # incarnation of the learner whose weights we hold
 
     def offer(self, _key: str, data: bytes) -> None:
         with self.lock:
@@ -43,6 +44,7 @@ class WeightsInbox:
         self.arrived.set()
 
     def take(self, current: int) -> wire.WeightsMsg | None:
+        """The newest weights if they are news: a higher version, or a new learner."""
         with self.lock:
             data, self.latest = self.latest, None
             self.arrived.clear()
@@ -55,7 +57,10 @@ class WeightsInbox:
                 self.mismatch = e.detail
             self.refused(e.reason, e.detail)
             return None
-        return msg if msg.version > current else None
+        if msg.learner == self.learner and msg.version <= current:
+            return None
+        self.learner = msg.learner
+        return msg
 
 
 class Credit:
@@ -104,11 +109,10 @@ def worker_seed(cfg: RunConfig, worker: str) -> int:
 
 def run(
     cfg: RunConfig,
-    connect: list[str],
+    link: bus.Link,
     run_name: str,
     worker: str,
     envs: int,
-    zenoh_config: str | None,
 ) -> int:
     if not wire.valid_name(worker):
         raise ConfigError(f"--id {worker!r}: use 1-64 of A-Z a-z 0-9 _ . -")
@@ -119,7 +123,7 @@ def run(
     policy = Policy(spec, cfg.algo.hidden, cfg.algo.temperature, worker_seed(cfg, worker))
     weights = WeightsInbox(spec, policy)
     credit = Credit(worker)
-    session = bus.open_client(connect, zenoh_config)
+    session = bus.open_client(link)
     me = incarnation()
     try:
         entities = [
@@ -130,7 +134,9 @@ def run(
         ]
         pub = bus.data_publisher(session, keys.transitions(worker))
         metrics_pub = bus.metrics_publisher(session, keys.metrics(f"worker/{worker}"))
-        log.info("worker %s: %d x %s, waiting for weights on %s", worker, envs, spec.env, connect)
+        log.info(
+            "worker %s: %d x %s, waiting for weights on %s", worker, envs, spec.env, link.connect
+        )
         if _await_weights(session, keys, weights, policy, stop) is None:
             return 130 if stop.signal is not None else 1
         log.info("got weights version %d", policy.version)
@@ -252,9 +258,8 @@ def _loop(
 
 def run_evaluator(
     cfg: RunConfig,
-    connect: list[str],
+    link: bus.Link,
     run_name: str,
-    zenoh_config: str | None,
     out: Path | None,
 ) -> int:
     """Evaluate each new weight version (at most every eval.every_s) and publish the result."""
@@ -264,7 +269,7 @@ def run_evaluator(
     spec = env_spec(cfg.env)
     policy = Policy(spec, cfg.algo.hidden, cfg.algo.temperature, cfg.seed)
     weights = WeightsInbox(spec, policy)
-    session = bus.open_client(connect, zenoh_config)
+    session = bus.open_client(link)
     started = time.monotonic()
     try:
         entities = [

@@ -1,0 +1,85 @@
+"""What a user sees when something is wrong: one clear line and an exit code, no traceback."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import ROOT, free_port, status, wait_for
+
+
+def marl(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=timeout)  # fmt: skip
+
+
+def assert_clean_error(out: subprocess.CompletedProcess[str], message: str) -> None:
+    assert out.returncode == 2, out
+    assert "Traceback" not in out.stderr
+    errors = [line for line in out.stderr.splitlines() if "error:" in line]
+    assert len(errors) == 1 and message in errors[0], out.stderr
+
+
+def test_missing_config_file() -> None:
+    out = marl("learner", "--config", "nope.toml", "--connect", "tcp/127.0.0.1:1")
+    assert_clean_error(out, "marl learner: error: config file nope.toml not found")
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ('[algo]\nactor_lr = "fast"\n', "algo.actor_lr must be float, got 'fast'"),
+        ("[env]\nname = 'pong_v3'\n", "unknown env 'pong_v3'"),
+        ("[learner]\nsamples_per_insert = 0\n", "learner.samples_per_insert must be > 0"),
+    ],
+)
+def test_bad_config_stops_up_before_anything_starts(
+    tmp_path: Path, text: str, message: str
+) -> None:
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(text)
+    out = marl("up", "--config", str(cfg), "--run-dir", str(tmp_path / "run"))
+    assert_clean_error(out, message)
+    assert not (tmp_path / "run").exists()
+
+
+def test_unknown_override_key(small_config: Path) -> None:
+    out = marl("worker", "--config", str(small_config), "--connect", "tcp/127.0.0.1:1",
+               "--set", "worker.env=3")  # fmt: skip
+    assert_clean_error(out, "unknown key 'worker.env'")
+
+
+def test_no_router_to_reach(small_config: Path) -> None:
+    out = marl("worker", "--config", str(small_config), "--wait", "1",
+               "--connect", f"tcp/127.0.0.1:{free_port()}")  # fmt: skip
+    assert_clean_error(out, "cannot reach a Zenoh router at tcp/127.0.0.1:")
+
+
+def test_bad_checkpoint(tmp_path: Path) -> None:
+    assert_clean_error(marl("eval", "--checkpoint", str(tmp_path / "x.pt")), "not found")
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    assert_clean_error(marl("eval", "--checkpoint", str(junk)), "not a readable checkpoint")
+
+
+def test_existing_run_dir_needs_resume(tmp_path: Path, small_config: Path) -> None:
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "checkpoint.pt").write_bytes(b"")
+    out = marl("up", "--config", str(small_config), "--run-dir", str(tmp_path / "run"))
+    assert_clean_error(out, "already holds a run: pass --resume")
+
+
+def test_worker_for_another_env_refuses_the_weights(procs, router, client, endpoint,
+                                                    small_config, tmp_path) -> None:  # fmt: skip
+    procs("learner", ["learner", "--config", str(small_config), "--connect", endpoint,
+                      "--run-dir", str(tmp_path / "run")])  # fmt: skip
+    wait_for(lambda: status(client), 60, "the learner")
+    other = tmp_path / "other.toml"
+    other.write_text('[env]\nname = "simple_v3"\n')
+    w = procs("wrong", ["worker", "--config", str(other), "--connect", endpoint, "--id", "x"])
+    assert w.wait(60) == 1
+    assert "trains another env spec" in w.output()
+    assert "Traceback" not in w.output()

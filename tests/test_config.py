@@ -1,0 +1,76 @@
+from pathlib import Path
+
+import pytest
+
+from common import config
+from common.config import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "configs").glob("*.toml")), ids=lambda p: p.name)
+def test_shipped_configs_load_and_name_real_envs(path: Path) -> None:
+    from common.specs import env_spec
+
+    cfg = config.load(path)
+    assert env_spec(cfg.env).n_agents >= 1
+
+
+def test_defaults_and_overrides() -> None:
+    cfg = config.from_dict({}, ["algo.actor_lr=3e-4", "worker.envs=3", "env.name=simple_v3"])
+    assert cfg.algo.actor_lr == 3e-4
+    assert cfg.worker.envs == 3
+    assert cfg.env.name == "simple_v3"
+    assert cfg.algo.gamma == 0.95  # untouched defaults stay
+
+
+def test_int_accepted_for_float_but_not_the_reverse() -> None:
+    assert config.from_dict({"algo": {"actor_lr": 1}}).algo.actor_lr == 1.0
+    with pytest.raises(ConfigError, match=r"algo\.batch_size must be int, got 1.5"):
+        config.from_dict({"algo": {"batch_size": 1.5}})
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        ({"algo": {"lrr": 1}}, r"unknown key 'algo.lrr' \(known in \[algo\]: actor_lr, "),
+        ({"nonsense": {}}, r"unknown key 'nonsense'"),
+        ({"algo": 3}, r"\[algo\] must be a table"),
+        ({"algo": {"gamma": 1.5}}, r"gamma must be in \[0, 1\]"),
+        ({"algo": {"hidden": 0}}, r"hidden must be > 0"),
+        ({"algo": {"name": "ppo"}}, r"algo\.name must be one of maddpg, ddpg, got 'ppo'"),
+        ({"learner": {"insert_slack": -1}}, r"insert_slack must be >= 0"),
+        ({"worker": {"envs": True}}, r"worker\.envs must be int, got True"),
+    ],
+)
+def test_errors_name_the_key(data: dict, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        config.from_dict(data)
+
+
+def test_file_errors_are_one_line(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[algo\nx=1")
+    with pytest.raises(ConfigError, match="not valid TOML") as e:
+        config.load(bad)
+    assert "\n" not in str(e.value)
+    with pytest.raises(ConfigError, match="not found"):
+        config.load(tmp_path / "missing.toml")
+    typo = tmp_path / "typo.toml"
+    typo.write_text("[learner]\nsample_per_insert = 3\n")
+    with pytest.raises(ConfigError, match=r"typo\.toml: unknown key 'learner.sample_per_insert'"):
+        config.load(typo)
+
+
+def test_bad_override_syntax() -> None:
+    with pytest.raises(ConfigError, match="section.key=value"):
+        config.from_dict({}, ["algo.actor_lr"])
+
+
+def test_unknown_env_is_a_clear_error() -> None:
+    from common.specs import env_spec
+
+    with pytest.raises(ConfigError, match="unknown env 'cartpole'"):
+        env_spec(config.from_dict({"env": {"name": "cartpole"}}).env)
+    with pytest.raises(ConfigError, match="mpe2 has no scenario"):
+        env_spec(config.from_dict({"env": {"name": "simple_nothing_v1"}}).env)

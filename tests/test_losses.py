@@ -1,0 +1,171 @@
+"""MADDPG's equations: gradient isolation, frozen targets, soft updates, Gumbel-softmax."""
+
+import copy
+import io
+
+import numpy as np
+import pytest
+import torch
+
+from common import config
+from common.algorithms.maddpg import (
+    MADDPG,
+    actor_loss,
+    critic_loss,
+    soft_update,
+    target_actions,
+    to_batch,
+)
+from common.networks import gumbel_softmax
+from common.replay import Transitions
+from common.specs import AgentSpec, EnvSpec
+
+SPEC = EnvSpec(
+    "test",
+    25,
+    (AgentSpec("speaker", 3, 3, False), AgentSpec("listener", 11, 5, False)),
+)
+
+
+def random_transitions(n: int, seed: int = 0, spec: EnvSpec = SPEC) -> Transitions:
+    rng = np.random.default_rng(seed)
+
+    def soft(dim: int) -> np.ndarray:
+        x = rng.random((n, dim)).astype(np.float32)
+        return x / x.sum(axis=1, keepdims=True)
+
+    return Transitions(
+        obs=tuple(rng.normal(size=(n, a.obs_dim)).astype(np.float32) for a in spec.agents),
+        act=tuple(soft(a.act_dim) for a in spec.agents),
+        rew=tuple(rng.normal(size=n).astype(np.float32) for _ in spec.agents),
+        next_obs=tuple(rng.normal(size=(n, a.obs_dim)).astype(np.float32) for a in spec.agents),
+        term=tuple(rng.random(n) < 0.2 for _ in spec.agents),
+        trunc=rng.random(n) < 0.1,
+        version=np.zeros(n, np.int64),
+    )
+
+
+def make(name: str = "maddpg") -> MADDPG:
+    return MADDPG(SPEC, config.AlgoConfig(name=name, hidden=16), seed=0)
+
+
+def zero_grads(algo: MADDPG) -> None:
+    for m in (algo.actors, algo.critics, algo.target_actors, algo.target_critics):
+        m.zero_grad(set_to_none=True)
+
+
+def grads(module: torch.nn.Module) -> list[torch.Tensor | None]:
+    return [p.grad for p in module.parameters()]
+
+
+def test_actor_loss_puts_no_gradient_into_critics() -> None:
+    algo = make()
+    batch = to_batch(random_transitions(32), algo.device)
+    zero_grads(algo)
+    loss, _ = actor_loss(1, batch, algo.actors[1], algo.critics[1], algo.seen[1], 1.0, 1e-3, None)
+    loss.backward()
+    assert all(g is None for g in grads(algo.critics))
+    assert all(g is not None and g.abs().sum() > 0 for g in grads(algo.actors[1]))
+    assert all(g is None for g in grads(algo.actors[0]))  # only agent 1's actor is in this loss
+
+
+def test_critic_loss_puts_no_gradient_into_actors_or_targets() -> None:
+    algo = make()
+    batch = to_batch(random_transitions(32), algo.device)
+    zero_grads(algo)
+    nxt = target_actions(algo.target_actors, batch.next_obs, 1.0, None)
+    loss, m = critic_loss(
+        0, batch, algo.critics[0], algo.target_critics[0], nxt, algo.seen[0], 0.95
+    )
+    loss.backward()
+    for module in (algo.actors, algo.target_actors, algo.target_critics, algo.critics[1]):
+        assert all(g is None for g in grads(module))
+    assert all(g is not None for g in grads(algo.critics[0]))
+    assert np.isfinite(m["critic_loss"])
+
+
+def test_critic_target_is_the_bellman_backup() -> None:
+    """y = r + gamma (1 - terminated) Q'(x', a'): truncation alone still bootstraps."""
+    algo = make()
+    t = random_transitions(64)
+    batch = to_batch(t, algo.device)
+    torch.manual_seed(1)
+    nxt = target_actions(algo.target_actors, batch.next_obs, 1.0, None)
+    _, m = critic_loss(0, batch, algo.critics[0], algo.target_critics[0], nxt, algo.seen[0], 0.9)
+    with torch.no_grad():
+        q_next = algo.target_critics[0](list(batch.next_obs), nxt)
+    y = batch.rew[0] + 0.9 * (1 - batch.term[0]) * q_next
+    assert m["target"] == pytest.approx(y.mean().item(), rel=1e-5)
+    assert bool((t.trunc & ~t.term[0]).any())  # the batch holds truncated, unterminated rows
+
+
+def test_targets_stay_frozen_until_the_soft_update() -> None:
+    algo = make()
+    before = copy.deepcopy(algo.target_critics.state_dict())
+    online_before = copy.deepcopy(algo.critics.state_dict())
+    algo.cfg = config.AlgoConfig(hidden=16, tau=0.0)  # tau 0: the soft update changes nothing
+    algo.update(random_transitions(64))
+    after = algo.target_critics.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+    assert any(not torch.equal(online_before[k], algo.critics.state_dict()[k]) for k in before)
+
+
+def test_soft_update_moves_tau_of_the_way() -> None:
+    a, b = torch.nn.Linear(3, 2), torch.nn.Linear(3, 2)
+    wa, wb = a.weight.detach().clone(), b.weight.detach().clone()
+    soft_update(a, b, 0.25)
+    assert torch.allclose(a.weight, 0.75 * wa + 0.25 * wb)
+
+
+def test_update_changes_every_network_and_reports_finite_metrics() -> None:
+    algo = make()
+    nets = {n: copy.deepcopy(getattr(algo, n).state_dict()) for n in
+            ("actors", "critics", "target_actors", "target_critics")}  # fmt: skip
+    metrics = algo.update(random_transitions(128))
+    for name, before in nets.items():
+        now = getattr(algo, name).state_dict()
+        assert any(not torch.equal(before[k], now[k]) for k in before), name
+    assert all(np.isfinite(v) for v in metrics.values())
+    assert {"speaker/critic_loss", "listener/actor_loss"} <= set(metrics)
+
+
+def test_ddpg_critics_see_only_their_own_agent() -> None:
+    algo = make("ddpg")
+    assert algo.seen == [[0], [1]]
+    first = algo.critics[0].net[0]
+    assert first.in_features == 3 + 3  # speaker obs + speaker action
+    assert make().critics[0].net[0].in_features == 3 + 3 + 11 + 5
+
+
+def test_gumbel_softmax_is_a_soft_sample_with_gradients() -> None:
+    leaf = torch.tensor([2.0, 0.0, -1.0], requires_grad=True)
+    logits = leaf.repeat(20000, 1)
+    g = torch.Generator().manual_seed(0)
+    y = gumbel_softmax(logits, 1.0, g)
+    assert torch.allclose(y.sum(dim=1), torch.ones(20000))
+    assert (y >= 0).all() and (y < 1).all()  # soft: not one-hot
+    # argmax of a Gumbel-perturbed softmax is distributed as softmax(logits)
+    freq = torch.bincount(y.argmax(dim=1), minlength=3).float() / 20000
+    assert torch.allclose(freq, torch.softmax(logits[0], 0), atol=0.015)
+    y[:, 0].sum().backward()
+    assert leaf.grad is not None and leaf.grad.abs().sum() > 0
+
+
+def test_low_temperature_sharpens() -> None:
+    logits = torch.zeros(1000, 4)
+    g = torch.Generator().manual_seed(0)
+    hot = gumbel_softmax(logits, 5.0, g).max(dim=1).values.mean()
+    cold = gumbel_softmax(logits, 0.1, g).max(dim=1).values.mean()
+    assert cold > 0.9 > 0.5 > hot
+
+
+def test_state_dict_round_trip_restores_the_learner() -> None:
+    """Through bytes, as a checkpoint goes, and loadable with weights_only=True (no pickle code)."""
+    a, b = make(), make()
+    a.update(random_transitions(64))
+    buf = io.BytesIO()
+    torch.save(a.state_dict(), buf)
+    buf.seek(0)
+    b.load_state_dict(torch.load(buf, weights_only=True))
+    t = random_transitions(64, seed=3)
+    assert a.update(t) == b.update(t)

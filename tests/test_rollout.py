@@ -1,0 +1,109 @@
+"""Acting and the in-process loop: real mpe2 envs, exact episode boundaries, determinism."""
+
+import numpy as np
+import torch
+
+from common import config
+from common.evaluation import evaluate
+from common.learner import LearnerCore, learn
+from common.rollout import Policy, Rollout, VectorEnv, env_actions, env_seeds
+from common.specs import env_spec, make_env
+
+SL = config.from_dict({"env": {"name": "simple_speaker_listener_v4", "max_cycles": 25}})
+
+
+def test_spec_of_speaker_listener() -> None:
+    spec = env_spec(SL.env)
+    assert [(a.name, a.obs_dim, a.act_dim, a.discrete) for a in spec.agents] == [
+        ("speaker_0", 3, 3, False), ("listener_0", 11, 5, False),
+    ]  # fmt: skip
+    assert spec.digest() == env_spec(SL.env).digest()
+
+
+def test_last_transition_keeps_the_real_final_observation() -> None:
+    """Auto-reset must not hand the new episode's first obs back as the last next_obs."""
+    spec = env_spec(SL.env)
+    venv = VectorEnv(SL.env, spec, [7])
+    ref = make_env(SL.env)
+    ref_obs, _ = ref.reset(seed=7)
+    venv.reset()
+    assert np.array_equal(venv.obs[1][0], ref_obs["listener_0"])
+    rng = np.random.default_rng(0)
+    total = 0.0
+    for step in range(25):
+        acts = [rng.random((1, a.act_dim)).astype(np.float32) for a in spec.agents]
+        t, done = venv.step(acts)
+        ref_obs, r, te, tr, _ = ref.step({a.name: acts[i][0] for i, a in enumerate(spec.agents)})
+        total += sum(r.values())
+        for i, a in enumerate(spec.agents):
+            assert np.array_equal(t.next_obs[i][0], ref_obs[a.name])
+            assert t.rew[i][0] == np.float32(r[a.name])
+        assert not t.term[0][0] and not t.term[1][0]  # MPE never terminates ...
+        assert bool(t.trunc[0]) == (step == 24)  # ... it truncates at max_cycles
+    assert len(done) == 1 and done[0].length == 25
+    assert abs(done[0].ret - total) < 1e-4
+    # After the reset the env continues from a fresh episode, not from the final obs.
+    assert not np.array_equal(venv.obs[1][0], t.next_obs[1][0])
+    venv.close()
+    ref.close()
+
+
+def test_env_seeds_are_reproducible_and_distinct() -> None:
+    a, b = env_seeds(0, "w0", 4), env_seeds(0, "w0", 4)
+    assert a == b and len(set(a)) == 4
+    assert set(a).isdisjoint(env_seeds(0, "w1", 4)) and a != env_seeds(1, "w0", 4)
+
+
+def test_exploration_is_applied_and_eval_is_deterministic() -> None:
+    spec = env_spec(SL.env)
+    policy = Policy(spec, 16, 1.0, seed=0)
+    policy.version = 4
+    obs = [np.zeros((3, a.obs_dim), np.float32) for a in spec.agents]
+    noisy = policy.act(obs, explore=True)
+    assert not np.allclose(noisy[0][0], noisy[0][1])  # same obs, different samples
+    clean = policy.act(obs, explore=False)
+    assert np.allclose(clean[0][0], clean[0][1])
+    assert all(np.allclose(a.sum(axis=1), 1.0) for a in noisy + clean)
+    rollout = Rollout(VectorEnv(SL.env, spec, [1, 2]), policy)
+    t, _ = rollout.step()
+    assert (t.version == 4).all() and len(t) == 2
+    r1 = evaluate(policy, SL.env, spec, 5, seed=3)
+    r2 = evaluate(policy, SL.env, spec, 5, seed=3)
+    assert r1 == r2 and {"return", "reach", "distance"} <= set(r1)
+
+
+def test_discrete_agents_store_one_hot_of_the_executed_action() -> None:
+    cfg = config.from_dict({"env": {"name": "simple_v3", "options": {"continuous_actions": False}}})
+    spec = env_spec(cfg.env)
+    assert spec.agents[0].discrete and spec.agents[0].act_dim == 5
+    soft = [np.array([[0.1, 0.6, 0.1, 0.1, 0.1]], np.float32)]
+    assert env_actions(spec, soft)[0].tolist() == [[0, 1, 0, 0, 0]]
+    policy = Policy(spec, 16, 1.0, 0)
+    t, _ = Rollout(VectorEnv(cfg.env, spec, [0]), policy).step()
+    assert t.act[0].sum() == 1.0 and set(np.unique(t.act[0])) <= {0.0, 1.0}
+
+
+def test_replay_ratio_is_held() -> None:
+    cfg = config.from_dict({"env": {"name": "simple_v3"}, "algo": {"batch_size": 32, "hidden": 8},
+                            "learner": {"samples_per_insert": 8.0, "learning_starts": 100,
+                                        "insert_slack": 50}})  # fmt: skip
+    core = LearnerCore(cfg, env_spec(cfg.env))
+    assert not core.ready() and core.insert_limit() == 150
+    trained = learn(cfg, 1000, envs=2)
+    core = trained.core
+    assert core.inserted == 1000
+    # sampled / (inserted - learning_starts) is within one batch of the target ratio
+    assert abs(core.sampled - 8.0 * (core.inserted - 100)) <= 32
+    assert core.inserted <= core.insert_limit()
+
+
+def test_in_process_training_is_deterministic() -> None:
+    cfg = config.from_dict({"env": {"name": "simple_v3"}, "algo": {"batch_size": 32, "hidden": 8},
+                            "learner": {"learning_starts": 100}})  # fmt: skip
+    a = learn(cfg, 600, envs=2)
+    b = learn(cfg, 600, envs=2)
+    sa, sb = a.core.algo.state_dict(), b.core.algo.state_dict()
+    assert all(torch.equal(sa["critics"][k], sb["critics"][k]) for k in sa["critics"])
+    assert [e.ret for e in a.episodes] == [e.ret for e in b.episodes]
+    c = learn(config.from_dict({**config.to_dict(cfg), "seed": 1}), 600, envs=2)
+    assert [e.ret for e in c.episodes] != [e.ret for e in a.episodes]

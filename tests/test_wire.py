@@ -1,0 +1,164 @@
+"""The codec: round trips, and every kind of malformed input refused with a reason."""
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common import wire
+from common.replay import Transitions
+from common.specs import AgentSpec, EnvSpec
+from common.wire import WireError
+
+SPEC = EnvSpec("test", 25, (AgentSpec("a", 3, 3, False), AgentSpec("b", 11, 5, True)))
+floats = st.floats(-1e6, 1e6, allow_nan=False, width=32)
+
+
+@st.composite
+def transition_msgs(draw: st.DrawFn) -> wire.TransitionMsg:
+    n = draw(st.integers(1, 40))
+    seed = draw(st.integers(0, 2**32 - 1))
+    rng = np.random.default_rng(seed)
+    t = Transitions(
+        obs=tuple(rng.normal(size=(n, a.obs_dim)).astype(np.float32) for a in SPEC.agents),
+        act=tuple(rng.random((n, a.act_dim)).astype(np.float32) for a in SPEC.agents),
+        rew=tuple(rng.normal(size=n).astype(np.float32) for _ in SPEC.agents),
+        next_obs=tuple(rng.normal(size=(n, a.obs_dim)).astype(np.float32) for a in SPEC.agents),
+        term=tuple(rng.random(n) < 0.5 for _ in SPEC.agents),
+        trunc=rng.random(n) < 0.5,
+        version=rng.integers(0, 10**6, n),
+    )
+    episodes = draw(st.lists(st.tuples(floats.map(float), st.integers(1, 1000)), max_size=5))
+    worker = draw(st.from_regex(r"[A-Za-z0-9_.\-]{1,64}", fullmatch=True))
+    return wire.TransitionMsg(
+        worker, "inc-1", draw(st.integers(0, 2**40)), draw(st.integers(0, 2**40)), t, episodes
+    )
+
+
+@given(transition_msgs())
+@settings(max_examples=60, deadline=None)
+def test_transitions_round_trip(m: wire.TransitionMsg) -> None:
+    out = wire.decode_transitions(wire.encode_transitions(m), SPEC)
+    assert (out.worker, out.incarnation, out.seq, out.env_steps) == (
+        m.worker, m.incarnation, m.seq, m.env_steps,
+    )  # fmt: skip
+    for a, b in zip(out.transitions, m.transitions, strict=True):
+        if isinstance(a, tuple):
+            assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+        else:
+            assert np.array_equal(a, b)
+    assert out.episodes == m.episodes
+
+
+@given(st.binary(max_size=2000))
+@settings(max_examples=200, deadline=None)
+def test_arbitrary_bytes_are_refused_never_crash(data: bytes) -> None:
+    with pytest.raises(WireError):
+        wire.decode_transitions(data, SPEC)
+
+
+def _valid_obj(n: int = 4) -> dict:
+    m = wire.TransitionMsg(
+        "w0", "inc", 0, 0,
+        Transitions(
+            obs=tuple(np.zeros((n, a.obs_dim), np.float32) for a in SPEC.agents),
+            act=tuple(np.zeros((n, a.act_dim), np.float32) for a in SPEC.agents),
+            rew=tuple(np.zeros(n, np.float32) for _ in SPEC.agents),
+            next_obs=tuple(np.zeros((n, a.obs_dim), np.float32) for a in SPEC.agents),
+            term=tuple(np.zeros(n, bool) for _ in SPEC.agents),
+            trunc=np.zeros(n, bool),
+            version=np.zeros(n, np.int64),
+        ),
+    )  # fmt: skip
+    return msgpack.unpackb(wire.encode_transitions(m))
+
+
+def _nan_obs(o: dict) -> None:
+    arr = np.frombuffer(o["agents"][0]["obs"], np.float32).copy()
+    arr[1] = np.nan
+    o["agents"][0]["obs"] = arr.tobytes()
+
+
+MUTATIONS = {
+    "bad_schema": lambda o: o.update(schema=99),
+    "bad_kind": lambda o: o.update(kind="weights"),
+    "missing_field": lambda o: o.pop("seq"),
+    "bad_type": lambda o: o.update(seq="7"),
+    "bad_value": lambda o: o.update(seq=-1),
+    "bad_shape": lambda o: o["agents"][1].update(obs=b"\x00" * 12),
+    "non_finite": _nan_obs,
+    "wrong_agents": lambda o: o["agents"].pop(),
+    "bool_field": lambda o: o.update(trunc=b"\x02" * 4),
+    "bad_worker": lambda o: o.update(worker="../etc"),
+    "bad_episodes": lambda o: o.update(episodes=[["x", 1]]),
+    "n_mismatch": lambda o: o.update(n=5),
+}
+
+
+@pytest.mark.parametrize("name", sorted(MUTATIONS))
+def test_malformed_fields_are_refused_with_a_reason(name: str) -> None:
+    obj = _valid_obj()
+    MUTATIONS[name](obj)
+    with pytest.raises(WireError) as e:
+        wire.decode_transitions(msgpack.packb(obj), SPEC)
+    expected = {"wrong_agents": "bad_shape", "bool_field": "bad_value", "bad_worker": "bad_value",
+                "bad_episodes": "bad_value", "n_mismatch": "bad_shape"}  # fmt: skip
+    assert e.value.reason == expected.get(name, name)
+
+
+def test_oversized_and_non_map_messages() -> None:
+    with pytest.raises(WireError) as e:
+        wire.decode_transitions(b"\x00" * (wire.MAX_MESSAGE_BYTES + 1), SPEC)
+    assert e.value.reason == "too_large"
+    with pytest.raises(WireError) as e:
+        wire.decode_transitions(msgpack.packb([1, 2, 3]), SPEC)
+    assert e.value.reason == "bad_type"
+
+
+def _weights(version: int = 3) -> wire.WeightsMsg:
+    rng = np.random.default_rng(0)
+    actors = [{"w": rng.normal(size=(4, 3)).astype(np.float32), "b": np.ones(4, np.float32)}]
+    return wire.WeightsMsg(version, 10, SPEC.digest(), "L1", actors)
+
+
+def test_weights_round_trip_and_checks() -> None:
+    m = _weights()
+    shapes = [{"w": (4, 3), "b": (4,)}]
+    data = wire.encode_weights(m)
+    out = wire.decode_weights(data, SPEC.digest(), shapes)
+    assert (out.version, out.updates, out.learner) == (3, 10, "L1")
+    assert np.array_equal(out.actors[0]["w"], m.actors[0]["w"])
+    assert wire.peek_version(data) == 3
+    with pytest.raises(WireError) as e:
+        wire.decode_weights(data, "another-spec", shapes)
+    assert e.value.reason == "spec_mismatch"
+    with pytest.raises(WireError) as e:
+        wire.decode_weights(data, SPEC.digest(), [{"w": (4, 4), "b": (4,)}])
+    assert e.value.reason == "bad_shape"
+    with pytest.raises(WireError) as e:
+        wire.decode_weights(data, SPEC.digest(), [{"w": (4, 3)}])
+    assert e.value.reason == "bad_shape"
+    bad = _weights()
+    bad.actors[0]["b"][0] = np.inf
+    with pytest.raises(WireError) as e:
+        wire.decode_weights(wire.encode_weights(bad), SPEC.digest(), shapes)
+    assert e.value.reason == "non_finite"
+
+
+@given(st.binary(max_size=500))
+@settings(max_examples=100, deadline=None)
+def test_weights_decoder_refuses_garbage(data: bytes) -> None:
+    with pytest.raises(WireError):
+        wire.decode_weights(data, SPEC.digest(), [{"w": (4, 3)}])
+    assert wire.peek_version(data) is None
+
+
+def test_json_codec() -> None:
+    assert wire.decode_json(wire.encode_json({"a": [1, 2]})) == {"a": [1, 2]}
+    for bad, reason in ((b"{", "not_json"), (b"[1]", "bad_type"), (b"\xff", "not_json")):
+        with pytest.raises(WireError) as e:
+            wire.decode_json(bad)
+        assert e.value.reason == reason
+    with pytest.raises(ValueError):
+        wire.encode_json({"x": float("nan")})  # never put NaN on the wire
