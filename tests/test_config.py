@@ -63,7 +63,7 @@ def test_file_errors_are_one_line(tmp_path: Path) -> None:
 
 
 def test_bad_override_syntax() -> None:
-    with pytest.raises(ConfigError, match="section.key=value"):
+    with pytest.raises(ConfigError, match=r"section\.key=value"):
         config.from_dict({}, ["algo.actor_lr"])
 
 

@@ -186,8 +186,8 @@ def test_up_runs_scales_and_finishes(small_config, tmp_path, endpoint) -> None:
     assert "step budget of 12000 transitions reached" in (run_dir / "logs/learner.log").read_text()
     assert "steps" in out and "updates" in out and "done; final checkpoint" in out
     ev = subprocess.run(
-        [sys.executable, "-m", "services.cli", "eval", "--checkpoint", str(run_dir / "checkpoint.pt"),
-         "--episodes", "5"],
+        [sys.executable, "-m", "services.cli", "eval", "--episodes", "5",
+         "--checkpoint", str(run_dir / "checkpoint.pt")],
         cwd=ROOT, capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert ev.returncode == 0, ev.stderr

@@ -33,7 +33,7 @@ def test_last_transition_keeps_the_real_final_observation() -> None:
     for step in range(25):
         acts = [rng.random((1, a.act_dim)).astype(np.float32) for a in spec.agents]
         t, done = venv.step(acts)
-        ref_obs, r, te, tr, _ = ref.step({a.name: acts[i][0] for i, a in enumerate(spec.agents)})
+        ref_obs, r, _, _, _ = ref.step({a.name: acts[i][0] for i, a in enumerate(spec.agents)})
         total += sum(r.values())
         for i, a in enumerate(spec.agents):
             assert np.array_equal(t.next_obs[i][0], ref_obs[a.name])
