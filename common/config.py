@@ -52,6 +52,13 @@ class AlgoConfig:
     """Weight of mean(logits^2) in the actor loss (the reference code's regulariser)."""
     temperature: float = 1.0
     """Gumbel-softmax temperature for sampled (soft) actions."""
+    gumbel_in_loss: bool = True
+    """Gumbel samples in the actor loss and critic target (the paper's code); False: the
+    deterministic softmax(logits) evaluation acts with, Gumbel noise only for exploration."""
+    lr_final_fraction: float = 1.0
+    """Learning rates decay linearly to this fraction of their start value ..."""
+    lr_decay_updates: int = 0
+    """... over this many updates, then stay there (0: constant learning rates)."""
 
 
 @dataclass(frozen=True)
@@ -119,6 +126,7 @@ _POSITIVE = {
     "critic_lr",
     "batch_size",
     "temperature",
+    "lr_final_fraction",
     "capacity",
     "samples_per_insert",
     "publish_every",
@@ -131,6 +139,7 @@ _NON_NEGATIVE = {
     "tau",
     "grad_clip",
     "logit_reg",
+    "lr_decay_updates",
     "learning_starts",
     "insert_slack",
     "max_env_steps",

@@ -38,12 +38,15 @@ class LearnerCore:
         self.replay = JointReplay(spec, cfg.replay.capacity)
         self.rng = np.random.default_rng(cfg.seed + 2)
         self.inserted = 0
-        self.updates = 0
         self.version = 0  # of the actor weights last handed out
         # Where the replay now held began filling: the ratio counts from here. Zero, unless a
         # checkpoint was resumed without its replay, which then refills from scratch.
         self.base_inserted = 0
         self.base_sampled = 0
+
+    @property
+    def updates(self) -> int:
+        return self.algo.updates
 
     @property
     def sampled(self) -> int:
@@ -78,9 +81,7 @@ class LearnerCore:
 
     def update(self) -> dict[str, float]:
         sample = self.replay.sample(self.cfg.algo.batch_size, self.rng)
-        metrics = self.algo.update(sample)
-        self.updates += 1
-        return metrics
+        return self.algo.update(sample)
 
     def next_weights(self) -> tuple[int, list[dict[str, np.ndarray]]]:
         """A new version of the actor weights to hand out."""
@@ -118,7 +119,7 @@ class LearnerCore:
             raise ConfigError(f"{path}: checkpoint is for env spec {state['spec']}, not this run's")
         self.algo.load_state_dict(state["algo"])
         c = state["counters"]
-        self.inserted, self.updates, self.version = c["inserted"], c["updates"], c["version"]
+        self.inserted, self.version = c["inserted"], c["version"]
         self.rng.bit_generator.state = state["rng"]
         replay = path.with_suffix(".replay.npz")
         if replay.exists():

@@ -70,3 +70,12 @@ def gumbel_softmax(
     u = torch.rand(logits.shape, generator=generator, device=logits.device, dtype=logits.dtype)
     gumbel = -torch.log(-torch.log(u.clamp(1e-10, 1.0 - 1e-7)))
     return torch.softmax((logits + gumbel) / temperature, dim=-1)
+
+
+def soft_action(
+    logits: torch.Tensor, temperature: float | None, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """A Gumbel-softmax sample, or with temperature None the deterministic softmax(logits)."""
+    if temperature is None:
+        return torch.softmax(logits, dim=-1)
+    return gumbel_softmax(logits, temperature, generator)

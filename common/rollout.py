@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from common.config import EnvConfig
-from common.networks import gumbel_softmax, make_actors
+from common.networks import make_actors, soft_action
 from common.replay import Transitions
 from common.specs import EnvSpec, make_env
 
@@ -40,11 +40,8 @@ class Policy:
         out = []
         with torch.no_grad():
             for actor, o in zip(self.actors, obs, strict=True):
-                logits = actor(torch.from_numpy(o))
-                if explore:
-                    a = gumbel_softmax(logits, self.temperature, self.generator)
-                else:
-                    a = torch.softmax(logits, dim=-1)
+                temperature = self.temperature if explore else None
+                a = soft_action(actor(torch.from_numpy(o)), temperature, self.generator)
                 out.append(a.numpy())
         return out
 

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from common import bus, wire
-from services.runtime import StopFlag, log
+from services.runtime import PARENT_ENV, StopFlag, log
 
 
 def free_port() -> int:
@@ -37,7 +37,7 @@ class Child:
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
             start_new_session=True,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            env={**os.environ, "PYTHONUNBUFFERED": "1", PARENT_ENV: str(os.getpid())},
         )
 
     def alive(self) -> bool:

@@ -207,7 +207,7 @@ class Learner:
             "episodes": self.episodes,
             "return_recent": round(float(np.mean(returns)), 3) if returns else None,
             "workers": workers,
-            "rejected": dict(self.rejected.counts),
+            "rejected": self.rejected.snapshot(),
             "elapsed_s": round(self.elapsed(), 1),
             "env": self.spec.env,
             "spec": self.spec.digest(),

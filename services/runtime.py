@@ -12,6 +12,7 @@ from collections import Counter
 from types import FrameType
 
 log = logging.getLogger("marl")
+PARENT_ENV = "MARL_PARENT_PID"  # set by `marl up` for its children
 
 
 def setup_logging(component: str, level: str = "INFO") -> None:
@@ -33,7 +34,15 @@ class StopFlag:
     def install(self) -> StopFlag:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._on_signal)
+        parent = os.environ.get(PARENT_ENV)
+        if parent:  # started by `marl up`: do not outlive it, even if it was SIGKILLed
+            threading.Thread(target=self._watch_parent, args=(int(parent),), daemon=True).start()
         return self
+
+    def _watch_parent(self, pid: int) -> None:
+        while not self.event.wait(1.0):
+            if os.getppid() != pid:
+                self.set(f"parent process {pid} exited")
 
     def _on_signal(self, signum: int, frame: FrameType | None) -> None:
         self.signal = signum
@@ -57,15 +66,22 @@ def incarnation() -> str:
 
 
 class OncePerReason:
-    """Count events by reason and log the first of each reason only."""
+    """Count events by reason and log the first of each reason only (thread-safe)."""
 
     def __init__(self, what: str):
         self.what = what
         self.counts: Counter[str] = Counter()
+        self.lock = threading.Lock()
+
+    def snapshot(self) -> dict[str, int]:
+        with self.lock:
+            return dict(self.counts)
 
     def __call__(self, reason: str, detail: str) -> None:
-        self.counts[reason] += 1
-        if self.counts[reason] == 1:
+        with self.lock:
+            self.counts[reason] += 1
+            first = self.counts[reason] == 1
+        if first:
             log.warning(
                 "%s refused (%s): %s; further ones are only counted", self.what, reason, detail
             )

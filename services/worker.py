@@ -222,8 +222,12 @@ def _loop(
             rollout.policy.load(msg.actors, msg.version)
         if credit.room() - pending_n < k:
             flush()  # send what credit covers, then wait for more
+            since = last_log = time.monotonic()
             while not stop and not credit.wait(k, 0.5):
-                pass
+                if time.monotonic() - last_log > 2 * WAIT_LOG_S:
+                    log.info("no credit from the learner for %.0f s: waiting (is it running?)",
+                             time.monotonic() - since)  # fmt: skip
+                    last_log = time.monotonic()
             continue
         t, done = rollout.step()
         pending.append(t)

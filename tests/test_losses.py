@@ -169,3 +169,31 @@ def test_state_dict_round_trip_restores_the_learner() -> None:
     b.load_state_dict(torch.load(buf, weights_only=True))
     t = random_transitions(64, seed=3)
     assert a.update(t) == b.update(t)
+
+
+def test_learning_rate_schedule_is_a_function_of_the_update_count() -> None:
+    from common.algorithms.maddpg import lr_scale
+
+    cfg = config.AlgoConfig(lr_final_fraction=0.1, lr_decay_updates=100)
+    assert [lr_scale(cfg, u) for u in (0, 50, 100, 1000)] == pytest.approx([1.0, 0.55, 0.1, 0.1])
+    assert lr_scale(config.AlgoConfig(), 10**6) == 1.0
+    algo = MADDPG(SPEC, config.AlgoConfig(hidden=8, actor_lr=1e-2, lr_final_fraction=0.5,
+                                          lr_decay_updates=2), seed=0)  # fmt: skip
+    for _ in range(3):
+        algo.update(random_transitions(16))
+    assert algo.actor_opts[0].param_groups[0]["lr"] == pytest.approx(0.5e-2)
+
+
+def test_deterministic_losses_without_gumbel() -> None:
+    """gumbel_in_loss = false: the actor loss sees softmax(logits), so it needs no noise."""
+    algo = MADDPG(SPEC, config.AlgoConfig(hidden=16, gumbel_in_loss=False), seed=0)
+    batch = to_batch(random_transitions(32), algo.device)
+    losses = [
+        actor_loss(0, batch, algo.actors[0], algo.critics[0], algo.seen[0],
+                   algo.loss_temperature, 1e-3, algo.generator)[0].item()
+        for _ in range(2)
+    ]  # fmt: skip
+    assert losses[0] == losses[1]
+    nxt = target_actions(algo.target_actors, batch.next_obs, algo.loss_temperature, None)
+    expected = torch.softmax(algo.target_actors[1](batch.next_obs[1]), -1)
+    assert torch.allclose(nxt[1], expected)

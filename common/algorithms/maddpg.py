@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 from common.config import AlgoConfig
-from common.networks import critic_inputs, gumbel_softmax, make_actors, make_critics
+from common.networks import critic_inputs, make_actors, make_critics, soft_action
 from common.replay import Transitions
 from common.specs import EnvSpec
 
@@ -46,13 +46,13 @@ def to_batch(t: Transitions, device: torch.device) -> Batch:
 def target_actions(
     target_actors: nn.ModuleList,
     next_obs: tuple[torch.Tensor, ...],
-    temperature: float,
+    temperature: float | None,
     generator: torch.Generator | None,
 ) -> list[torch.Tensor]:
     """a'_k = mu'_k(o'_k): the *target* actors on the *next* observations."""
     with torch.no_grad():
         return [
-            gumbel_softmax(actor(o), temperature, generator)
+            soft_action(actor(o), temperature, generator)
             for actor, o in zip(target_actors, next_obs, strict=True)
         ]
 
@@ -84,7 +84,7 @@ def actor_loss(
     actor: nn.Module,
     critic: nn.Module,
     seen: list[int],
-    temperature: float,
+    temperature: float | None,
     logit_reg: float,
     generator: torch.Generator | None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
@@ -95,7 +95,7 @@ def actor_loss(
     logit penalty (reference code: 1e-3) keeps logits from running off to saturate the softmax.
     """
     logits = actor(batch.obs[i])
-    action = gumbel_softmax(logits, temperature, generator)
+    action = soft_action(logits, temperature, generator)
     acts = [action if k == i else batch.act[k] for k in seen]
     frozen = {name: p.detach() for name, p in critic.named_parameters()}
     q = torch.func.functional_call(critic, frozen, ([batch.obs[k] for k in seen], acts))
@@ -109,6 +109,14 @@ def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
     with torch.no_grad():
         for t, o in zip(target.parameters(), online.parameters(), strict=True):
             t.lerp_(o, tau)
+
+
+def lr_scale(cfg: AlgoConfig, updates: int) -> float:
+    """Linear decay from 1 to lr_final_fraction over lr_decay_updates, a function of the step."""
+    if cfg.lr_decay_updates <= 0:
+        return 1.0
+    progress = min(updates / cfg.lr_decay_updates, 1.0)
+    return 1.0 + (cfg.lr_final_fraction - 1.0) * progress
 
 
 def _step(opt: torch.optim.Optimizer, loss: torch.Tensor, params: Any, clip: float) -> float:
@@ -139,12 +147,21 @@ class MADDPG:
         self.critic_opts = [
             torch.optim.Adam(c.parameters(), lr=cfg.critic_lr) for c in self.critics
         ]
+        self.updates = 0
+        # The paper's code samples a' and a_i with Gumbel noise; without it the losses use the
+        # same deterministic softmax(logits) that evaluation acts with.
+        self.loss_temperature = cfg.temperature if cfg.gumbel_in_loss else None
 
     def update(self, sample: Transitions) -> dict[str, float]:
         cfg = self.cfg
+        scale = lr_scale(cfg, self.updates)
+        for opts, lr in ((self.actor_opts, cfg.actor_lr), (self.critic_opts, cfg.critic_lr)):
+            for opt in opts:
+                for param_group in opt.param_groups:
+                    param_group["lr"] = lr * scale
         batch = to_batch(sample, self.device)
         next_actions = target_actions(
-            self.target_actors, batch.next_obs, cfg.temperature, self.generator
+            self.target_actors, batch.next_obs, self.loss_temperature, self.generator
         )
         metrics: dict[str, float] = {}
         for i in range(self.spec.n_agents):
@@ -167,7 +184,7 @@ class MADDPG:
                 self.actors[i],
                 self.critics[i],
                 self.seen[i],
-                cfg.temperature,
+                self.loss_temperature,
                 cfg.logit_reg,
                 self.generator,
             )
@@ -180,6 +197,8 @@ class MADDPG:
             (self.critics, self.target_critics),
         ):
             soft_update(target, group, cfg.tau)
+        self.updates += 1
+        metrics["lr_scale"] = scale
         return metrics
 
     def actor_arrays(self) -> list[dict[str, np.ndarray]]:
@@ -198,6 +217,7 @@ class MADDPG:
             "actor_opts": [o.state_dict() for o in self.actor_opts],
             "critic_opts": [o.state_dict() for o in self.critic_opts],
             "generator": self.generator.get_state(),
+            "updates": self.updates,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -210,3 +230,4 @@ class MADDPG:
         for o, s in zip(self.critic_opts, state["critic_opts"], strict=True):
             o.load_state_dict(s)
         self.generator.set_state(state["generator"])
+        self.updates = int(state["updates"])

@@ -1,0 +1,145 @@
+"""Learning check through the real processes: `marl up` for a wall budget, then the final
+actors evaluated without noise on fixed seeds.
+
+    python benchmarks/learning.py --config configs/simple_speaker_listener.toml --minutes 30
+
+Prints progress while it trains, writes the learning curve (CSV and PNG) and a JSON summary
+under --out, and ends with one line:
+    RESULT return=<x> reach=<y> distance=<z> steps=<n> wall_s=<t>
+Returns are summed over agents, 25-step episodes, 100 episodes on seeds eval.seed + i.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from common import config as config_mod  # noqa: E402
+from common.evaluation import evaluate  # noqa: E402
+from common.learner import policy_from_checkpoint  # noqa: E402
+
+# Summed-return levels (REFERENCE.md; simple_v3 measured here on the evaluation seeds).
+LEVELS: dict[str, dict[str, float]] = {
+    "simple_speaker_listener": {"random": -74.2, "no communication": -29.6, "oracle": -11.8},
+    "simple_spread": {"random": -77.0, "oracle": -17.6},
+    "simple_v": {"random": -36.5, "oracle": -6.2},
+}
+
+
+def levels_for(env: str) -> dict[str, float]:
+    return next((v for k, v in LEVELS.items() if env.startswith(k)), {})
+
+
+def read_jsonl(path: Path) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def plot(curve: list[dict[str, Any]], env: str, title: str, path: Path) -> bool:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib not installed: no PNG (pip install -e '.[dev]')")
+        return False
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    ax.plot([c["wall_s"] / 60 for c in curve], [c["return"] for c in curve], marker=".",
+            label="evaluation (no noise, 100 seeds)")  # fmt: skip
+    for i, (name, y) in enumerate(levels_for(env).items()):
+        ax.axhline(y, linestyle="--", color=f"C{i + 1}", label=f"{name} {y}")
+    ax.set_xlabel("wall time (minutes)")
+    ax.set_ylabel("episode return, summed over agents")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--config", required=True)
+    ap.add_argument("--minutes", type=float, required=True, help="training wall budget")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--eval-every", type=float, default=15.0, help="seconds between evaluations")
+    ap.add_argument("--out", help="results folder (default benchmarks/out/<config>-s<seed>)")
+    ap.add_argument("--set", action="append", default=[], help="config override (repeatable)")
+    a = ap.parse_args()
+
+    name = Path(a.config).stem
+    out = Path(a.out or ROOT / "benchmarks" / "out" / f"{name}-s{a.seed}")
+    run_dir = out / "run"
+    if run_dir.exists():
+        print(f"{run_dir} exists: pass another --out", file=sys.stderr)
+        return 2
+    overrides = [f"seed={a.seed}", f"learner.max_seconds={a.minutes * 60}",
+                 f"eval.every_s={a.eval_every}", "learner.max_env_steps=0", *a.set]  # fmt: skip
+    cfg = config_mod.load(a.config, overrides)
+    cmd = [sys.executable, "-m", "services.cli", "up", "--config", a.config, "--workers",
+           str(a.workers), "--eval", "--run", f"bench-{name}-s{a.seed}", "--run-dir", str(run_dir),
+           "--every", "15"]  # fmt: skip
+    for o in overrides:
+        cmd += ["--set", o]
+    print("$", " ".join(cmd), flush=True)
+    started = time.time()
+    code = subprocess.call(cmd, cwd=ROOT)
+    if code != 0:
+        print(f"marl up exited with {code}", file=sys.stderr)
+        return code
+
+    metrics = read_jsonl(run_dir / "metrics.jsonl")
+    last = metrics[-1]
+    evals = read_jsonl(run_dir / "eval.jsonl")
+    curve = [{"wall_s": round(e["time"] - started, 1), "version": e["version"],
+              "updates": e["updates"], "return": e["return"], "reach": e.get("reach"),
+              "distance": e.get("distance")} for e in evals]  # fmt: skip
+
+    _, spec, policy = policy_from_checkpoint(run_dir / "checkpoint.pt")
+    final = evaluate(policy, cfg.env, spec, cfg.eval.episodes, cfg.eval.seed)
+    curve.append({"wall_s": round(last["elapsed_s"], 1), "version": policy.version,
+                  "updates": last["updates"], "return": final["return"],
+                  "reach": final.get("reach"), "distance": final.get("distance")})  # fmt: skip
+
+    with (out / "curve.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(curve[0]))
+        writer.writeheader()
+        writer.writerows(curve)
+    title = f"{cfg.env.name}, seed {a.seed}, {a.workers} workers, {a.minutes:g} min"
+    plot(curve, cfg.env.name, title, out / "curve.png")
+    best = max(curve, key=lambda c: c["return"])
+    to_20 = next((c["wall_s"] for c in curve if c["return"] >= -20), None)
+    summary = {
+        "command": " ".join(sys.argv), "env": cfg.env.name, "seed": a.seed,
+        "workers": a.workers, "final": final, "best_return": best["return"],
+        "best_at_s": best["wall_s"], "time_to_minus_20_s": to_20,
+        "steps": last["transitions"], "updates": last["updates"],
+        "samples_per_insert": last["samples_per_insert"], "wall_s": last["elapsed_s"],
+        "gaps": last["gaps"], "rejected": last["rejected"],
+    }  # fmt: skip
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    print(f"final: return {final['return']:.2f}  best {best['return']:.2f} at {best['wall_s']:.0f}s"
+          f"  time to -20: {to_20}s  updates {last['updates']}  spi {last['samples_per_insert']}"
+          f"  gaps {last['gaps']}  results in {out}")  # fmt: skip
+    print(f"RESULT return={final['return']:.3f} reach={final.get('reach', float('nan')):.3f} "
+          f"distance={final.get('distance', float('nan')):.4f} steps={last['transitions']} "
+          f"wall_s={last['elapsed_s']:.0f}")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
