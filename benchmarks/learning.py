@@ -54,16 +54,29 @@ def plot(curve: list[dict[str, Any]], env: str, title: str, path: Path) -> bool:
     except ImportError:
         print("matplotlib not installed: no PNG (pip install -e '.[dev]')")
         return False
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    ax.plot([c["wall_s"] / 60 for c in curve], [c["return"] for c in curve], marker=".",
+    minutes = [c["wall_s"] / 60 for c in curve]
+    has_reach = all(c.get("reach") is not None for c in curve)
+    rows = 2 if has_reach else 1
+    fig, axes = plt.subplots(
+        rows, 1, figsize=(8, 2.2 + 2.2 * rows), sharex=True, squeeze=False,
+        gridspec_kw={"height_ratios": [3, 1][:rows]},
+    )  # fmt: skip
+    ax = axes[0][0]
+    ax.plot(minutes, [c["return"] for c in curve], marker=".",
             label="evaluation (no noise, 100 seeds)")  # fmt: skip
     for i, (name, y) in enumerate(levels_for(env).items()):
         ax.axhline(y, linestyle="--", color=f"C{i + 1}", label=f"{name} {y}")
-    ax.set_xlabel("wall time (minutes)")
     ax.set_ylabel("episode return, summed over agents")
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
+    if has_reach:
+        ax2 = axes[1][0]
+        ax2.plot(minutes, [100 * c["reach"] for c in curve], marker=".", color="C4")
+        ax2.set_ylabel("reach (%)")
+        ax2.set_ylim(0, 100)
+        ax2.grid(alpha=0.3)
+    axes[-1][0].set_xlabel("wall time (minutes)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
