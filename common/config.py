@@ -33,7 +33,8 @@ class EnvConfig:
 @dataclass(frozen=True)
 class AlgoConfig:
     name: str = "maddpg"
-    """maddpg (centralized critics) or ddpg (each critic sees only its own obs and action)."""
+    """maddpg (centralised critics), ddpg (each critic sees only its own obs and action) or
+    matd3 (MADDPG with twin critics, clipped double-Q targets and actors updated every 2nd step)."""
     hidden: int = 128
     """Units in each of the two hidden layers of actors and critics."""
     actor_lr: float = 1e-3
@@ -148,7 +149,7 @@ _NON_NEGATIVE = {
     "metrics_every_s",
     "seed",
 }
-_CHOICES = {"algo.name": ("maddpg", "ddpg")}
+_CHOICES = {"algo.name": ("maddpg", "ddpg", "matd3")}
 
 
 def _check_value(name: str, value: Any, hint: Any) -> Any:

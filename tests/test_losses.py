@@ -12,6 +12,7 @@ from common.algorithms.maddpg import (
     MADDPG,
     actor_loss,
     critic_loss,
+    critic_target,
     soft_update,
     target_actions,
     to_batch,
@@ -49,6 +50,11 @@ def make(name: str = "maddpg") -> MADDPG:
     return MADDPG(SPEC, config.AlgoConfig(name=name, hidden=16), seed=0)
 
 
+def Q(algo: MADDPG, agent: int, twin: int = 0, target: bool = False) -> torch.nn.Module:
+    """Agent's critic (twin 1 exists for MATD3 only)."""
+    return (algo.target_critics if target else algo.critics)[twin][agent]
+
+
 def zero_grads(algo: MADDPG) -> None:
     for m in (algo.actors, algo.critics, algo.target_actors, algo.target_critics):
         m.zero_grad(set_to_none=True)
@@ -62,7 +68,7 @@ def test_actor_loss_puts_no_gradient_into_critics() -> None:
     algo = make()
     batch = to_batch(random_transitions(32), algo.device)
     zero_grads(algo)
-    loss, _ = actor_loss(1, batch, algo.actors[1], algo.critics[1], algo.seen[1], 1.0, 1e-3, None)
+    loss, _ = actor_loss(1, batch, algo.actors[1], Q(algo, 1), algo.seen[1], 1.0, 1e-3, None)
     loss.backward()
     assert all(g is None for g in grads(algo.critics))
     assert all(g is not None and g.abs().sum() > 0 for g in grads(algo.actors[1]))
@@ -74,13 +80,12 @@ def test_critic_loss_puts_no_gradient_into_actors_or_targets() -> None:
     batch = to_batch(random_transitions(32), algo.device)
     zero_grads(algo)
     nxt = target_actions(algo.target_actors, batch.next_obs, 1.0, None)
-    loss, m = critic_loss(
-        0, batch, algo.critics[0], algo.target_critics[0], nxt, algo.seen[0], 0.95
-    )
+    y = critic_target(0, batch, [Q(algo, 0, target=True)], nxt, algo.seen[0], 0.95)
+    loss, m = critic_loss(0, batch, Q(algo, 0), y, algo.seen[0])
     loss.backward()
-    for module in (algo.actors, algo.target_actors, algo.target_critics, algo.critics[1]):
+    for module in (algo.actors, algo.target_actors, algo.target_critics, Q(algo, 1)):
         assert all(g is None for g in grads(module))
-    assert all(g is not None for g in grads(algo.critics[0]))
+    assert all(g is not None for g in grads(Q(algo, 0)))
     assert np.isfinite(m["critic_loss"])
 
 
@@ -91,9 +96,10 @@ def test_critic_target_is_the_bellman_backup() -> None:
     batch = to_batch(t, algo.device)
     torch.manual_seed(1)
     nxt = target_actions(algo.target_actors, batch.next_obs, 1.0, None)
-    _, m = critic_loss(0, batch, algo.critics[0], algo.target_critics[0], nxt, algo.seen[0], 0.9)
+    y = critic_target(0, batch, [Q(algo, 0, target=True)], nxt, algo.seen[0], 0.9)
+    _, m = critic_loss(0, batch, Q(algo, 0), y, algo.seen[0])
     with torch.no_grad():
-        q_next = algo.target_critics[0](list(batch.next_obs), nxt)
+        q_next = Q(algo, 0, target=True)(list(batch.next_obs), nxt)
     y = batch.rew[0] + 0.9 * (1 - batch.term[0]) * q_next
     assert m["target"] == pytest.approx(y.mean().item(), rel=1e-5)
     assert bool((t.trunc & ~t.term[0]).any())  # the batch holds truncated, unterminated rows
@@ -132,9 +138,8 @@ def test_update_changes_every_network_and_reports_finite_metrics() -> None:
 def test_ddpg_critics_see_only_their_own_agent() -> None:
     algo = make("ddpg")
     assert algo.seen == [[0], [1]]
-    first = algo.critics[0].net[0]
-    assert first.in_features == 3 + 3  # speaker obs + speaker action
-    assert make().critics[0].net[0].in_features == 3 + 3 + 11 + 5
+    assert Q(algo, 0).net[0].in_features == 3 + 3  # speaker obs + speaker action
+    assert Q(make(), 0).net[0].in_features == 3 + 3 + 11 + 5
 
 
 def test_gumbel_softmax_is_a_soft_sample_with_gradients() -> None:
@@ -189,7 +194,7 @@ def test_deterministic_losses_without_gumbel() -> None:
     algo = MADDPG(SPEC, config.AlgoConfig(hidden=16, gumbel_in_loss=False), seed=0)
     batch = to_batch(random_transitions(32), algo.device)
     losses = [
-        actor_loss(0, batch, algo.actors[0], algo.critics[0], algo.seen[0],
+        actor_loss(0, batch, algo.actors[0], Q(algo, 0), algo.seen[0],
                    algo.loss_temperature, 1e-3, algo.generator)[0].item()
         for _ in range(2)
     ]  # fmt: skip
@@ -197,3 +202,24 @@ def test_deterministic_losses_without_gumbel() -> None:
     nxt = target_actions(algo.target_actors, batch.next_obs, algo.loss_temperature, None)
     expected = torch.softmax(algo.target_actors[1](batch.next_obs[1]), -1)
     assert torch.allclose(nxt[1], expected)
+
+
+def test_matd3_twin_critics_clipped_target_and_delayed_actors() -> None:
+    algo = make("matd3")
+    assert len(algo.critics) == 2 and algo.policy_delay == 2
+    batch = to_batch(random_transitions(64), algo.device)
+    nxt = target_actions(algo.target_actors, batch.next_obs, 1.0, None)
+    twins = [Q(algo, 1, j, target=True) for j in range(2)]
+    y = critic_target(1, batch, twins, nxt, algo.seen[1], 0.9)
+    with torch.no_grad():
+        qs = [t(list(batch.next_obs), nxt) for t in twins]
+    expected = batch.rew[1] + 0.9 * (1 - batch.term[1]) * torch.minimum(*qs)
+    assert torch.allclose(y, expected)
+    actor_before = copy.deepcopy(algo.actors.state_dict())
+    m1 = algo.update(random_transitions(64))  # update 0: critics and actors
+    actor_mid = copy.deepcopy(algo.actors.state_dict())
+    m2 = algo.update(random_transitions(64, seed=1))  # update 1: critics only
+    assert any(not torch.equal(actor_before[k], actor_mid[k]) for k in actor_mid)
+    assert all(torch.equal(actor_mid[k], v) for k, v in algo.actors.state_dict().items())
+    assert "speaker/actor_loss" in m1 and "speaker/actor_loss" not in m2
+    assert {"speaker/critic_loss", "speaker/critic_loss2"} <= set(m2)

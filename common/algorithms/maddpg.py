@@ -8,6 +8,8 @@ samples over the actor's logits, as in the paper's code, which MPE accepts as ac
 from __future__ import annotations
 
 import copy
+import typing
+from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -57,22 +59,30 @@ def target_actions(
         ]
 
 
-def critic_loss(
+def critic_target(
     i: int,
     batch: Batch,
-    critic: nn.Module,
-    target_critic: nn.Module,
+    target_critics: Sequence[nn.Module],
     next_actions: list[torch.Tensor],
     seen: list[int],
     gamma: float,
-) -> tuple[torch.Tensor, dict[str, float]]:
-    """(Q_i(x, a) - y)^2 with y = r_i + gamma (1 - terminated_i) Q'_i(x', a').
+) -> torch.Tensor:
+    """y = r_i + gamma (1 - terminated_i) Q'_i(x', a').
 
-    Truncation is not termination: a time-limit cut still bootstraps.
+    With two target critics (MATD3) Q' is the smaller of the two: clipped double Q against
+    overestimation (Fujimoto et al., 2018). Truncation is not termination: a time-limit cut
+    still bootstraps.
     """
     with torch.no_grad():
-        q_next = target_critic([batch.next_obs[k] for k in seen], [next_actions[k] for k in seen])
-        y = batch.rew[i] + gamma * (1.0 - batch.term[i]) * q_next
+        x, a = [batch.next_obs[k] for k in seen], [next_actions[k] for k in seen]
+        q_next = torch.stack([tc(x, a) for tc in target_critics]).min(dim=0).values
+        return batch.rew[i] + gamma * (1.0 - batch.term[i]) * q_next
+
+
+def critic_loss(
+    i: int, batch: Batch, critic: nn.Module, y: torch.Tensor, seen: list[int]
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """(Q_i(x, a) - y)^2 on the actions that were taken."""
     q = critic([batch.obs[k] for k in seen], [batch.act[k] for k in seen])
     loss = torch.mean((q - y) ** 2)
     return loss, {"critic_loss": loss.item(), "q": q.mean().item(), "target": y.mean().item()}
@@ -119,6 +129,11 @@ def lr_scale(cfg: AlgoConfig, updates: int) -> float:
     return 1.0 + (cfg.lr_final_fraction - 1.0) * progress
 
 
+def _groups(critics: nn.ModuleList) -> list[nn.ModuleList]:
+    """The per-agent critic lists held in a ModuleList (one per twin)."""
+    return [typing.cast(nn.ModuleList, group) for group in critics]
+
+
 def _step(opt: torch.optim.Optimizer, loss: torch.Tensor, params: Any, clip: float) -> float:
     opt.zero_grad(set_to_none=True)
     loss.backward()
@@ -137,16 +152,23 @@ class MADDPG:
         torch.manual_seed(seed)
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(seed + 1)
-        centralized = cfg.name == "maddpg"
+        centralized = cfg.name in ("maddpg", "matd3")
         self.seen = [critic_inputs(spec, i, centralized) for i in range(spec.n_agents)]
         self.actors = make_actors(spec, cfg.hidden).to(self.device)
-        self.critics = make_critics(spec, cfg.hidden, centralized).to(self.device)
+        # critics[j][i]: agent i's j-th critic; MATD3 keeps two per agent, the others one.
+        n_critics = 2 if cfg.name == "matd3" else 1
+        self.critics = nn.ModuleList(
+            make_critics(spec, cfg.hidden, centralized).to(self.device) for _ in range(n_critics)
+        )
         self.target_actors = copy.deepcopy(self.actors).requires_grad_(False)
         self.target_critics = copy.deepcopy(self.critics).requires_grad_(False)
         self.actor_opts = [torch.optim.Adam(a.parameters(), lr=cfg.actor_lr) for a in self.actors]
         self.critic_opts = [
-            torch.optim.Adam(c.parameters(), lr=cfg.critic_lr) for c in self.critics
+            [torch.optim.Adam(c.parameters(), lr=cfg.critic_lr) for c in group]
+            for group in _groups(self.critics)
         ]
+        # TD3 updates the actors (and their targets) less often than the critics.
+        self.policy_delay = 2 if cfg.name == "matd3" else 1
         self.updates = 0
         # The paper's code samples a' and a_i with Gumbel noise; without it the losses use the
         # same deterministic softmax(logits) that evaluation acts with.
@@ -155,48 +177,39 @@ class MADDPG:
     def update(self, sample: Transitions) -> dict[str, float]:
         cfg = self.cfg
         scale = lr_scale(cfg, self.updates)
-        for opts, lr in ((self.actor_opts, cfg.actor_lr), (self.critic_opts, cfg.critic_lr)):
-            for opt in opts:
-                for param_group in opt.param_groups:
-                    param_group["lr"] = lr * scale
+        for opt, lr in [(o, cfg.actor_lr) for o in self.actor_opts] + [
+            (o, cfg.critic_lr) for group in self.critic_opts for o in group
+        ]:
+            for param_group in opt.param_groups:
+                param_group["lr"] = lr * scale
         batch = to_batch(sample, self.device)
         next_actions = target_actions(
             self.target_actors, batch.next_obs, self.loss_temperature, self.generator
         )
+        update_actors = self.updates % self.policy_delay == 0
         metrics: dict[str, float] = {}
         for i in range(self.spec.n_agents):
             name = self.spec.agents[i].name
-            loss, m = critic_loss(
-                i,
-                batch,
-                self.critics[i],
-                self.target_critics[i],
-                next_actions,
-                self.seen[i],
-                cfg.gamma,
-            )
-            m["critic_grad"] = _step(
-                self.critic_opts[i], loss, self.critics[i].parameters(), cfg.grad_clip
-            )
-            loss, m2 = actor_loss(
-                i,
-                batch,
-                self.actors[i],
-                self.critics[i],
-                self.seen[i],
-                self.loss_temperature,
-                cfg.logit_reg,
-                self.generator,
-            )
-            m2["actor_grad"] = _step(
-                self.actor_opts[i], loss, self.actors[i].parameters(), cfg.grad_clip
-            )
-            metrics.update({f"{name}/{k}": v for k, v in {**m, **m2}.items()})
-        for group, target in (
-            (self.actors, self.target_actors),
-            (self.critics, self.target_critics),
-        ):
-            soft_update(target, group, cfg.tau)
+            targets = [group[i] for group in _groups(self.target_critics)]
+            y = critic_target(i, batch, targets, next_actions, self.seen[i], cfg.gamma)
+            pairs = zip(_groups(self.critics), self.critic_opts, strict=True)
+            for j, (group, opts) in enumerate(pairs):
+                loss, m = critic_loss(i, batch, group[i], y, self.seen[i])
+                m["critic_grad"] = _step(opts[i], loss, group[i].parameters(), cfg.grad_clip)
+                suffix = f"{j + 1}" if j else ""
+                metrics.update({f"{name}/{k}{suffix}": v for k, v in m.items()})
+            if update_actors:
+                loss, m = actor_loss(
+                    i, batch, self.actors[i], _groups(self.critics)[0][i], self.seen[i],
+                    self.loss_temperature, cfg.logit_reg, self.generator,
+                )  # fmt: skip
+                m["actor_grad"] = _step(
+                    self.actor_opts[i], loss, self.actors[i].parameters(), cfg.grad_clip
+                )
+                metrics.update({f"{name}/{k}": v for k, v in m.items()})
+        soft_update(self.target_critics, self.critics, cfg.tau)
+        if update_actors:
+            soft_update(self.target_actors, self.actors, cfg.tau)
         self.updates += 1
         metrics["lr_scale"] = scale
         return metrics
@@ -215,7 +228,7 @@ class MADDPG:
             "target_actors": self.target_actors.state_dict(),
             "target_critics": self.target_critics.state_dict(),
             "actor_opts": [o.state_dict() for o in self.actor_opts],
-            "critic_opts": [o.state_dict() for o in self.critic_opts],
+            "critic_opts": [[o.state_dict() for o in group] for group in self.critic_opts],
             "generator": self.generator.get_state(),
             "updates": self.updates,
         }
@@ -227,7 +240,8 @@ class MADDPG:
         self.target_critics.load_state_dict(state["target_critics"])
         for o, s in zip(self.actor_opts, state["actor_opts"], strict=True):
             o.load_state_dict(s)
-        for o, s in zip(self.critic_opts, state["critic_opts"], strict=True):
-            o.load_state_dict(s)
+        for group, states in zip(self.critic_opts, state["critic_opts"], strict=True):
+            for o, s in zip(group, states, strict=True):
+                o.load_state_dict(s)
         self.generator.set_state(state["generator"])
         self.updates = int(state["updates"])
