@@ -145,8 +145,9 @@ def main() -> int:
         "gaps": last["gaps"], "rejected": last["rejected"],
     }  # fmt: skip
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    reached = "never" if to_20 is None else f"{to_20:.0f}s"
     print(f"final: return {final['return']:.2f}  best {best['return']:.2f} at {best['wall_s']:.0f}s"
-          f"  time to -20: {to_20}s  updates {last['updates']}  spi {last['samples_per_insert']}"
+          f"  time to -20: {reached}  updates {last['updates']}  spi {last['samples_per_insert']}"
           f"  gaps {last['gaps']}  results in {out}")  # fmt: skip
     print(f"RESULT return={final['return']:.3f} reach={final.get('reach', float('nan')):.3f} "
           f"distance={final.get('distance', float('nan')):.4f} steps={last['transitions']} "

@@ -183,7 +183,8 @@ def learn(
     spec = env_spec(cfg.env)
     core = LearnerCore(cfg, spec)
     policy = Policy(spec, cfg.algo.hidden, cfg.algo.temperature, cfg.seed + 3)
-    policy.load(*reversed(core.next_weights()))
+    version, arrays = core.next_weights()
+    policy.load(arrays, version)
     k = envs or cfg.worker.envs
     rollout = Rollout(VectorEnv(cfg.env, spec, env_seeds(cfg.seed, "local", k)), policy)
     out = Trained(core, policy)

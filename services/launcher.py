@@ -86,7 +86,6 @@ class Launcher:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.workers: list[Child] = []
         self.next_worker = 0
-        self.wanted = 0
         self.others: dict[str, Child] = {}
 
     def common(self) -> list[str]:
@@ -107,7 +106,6 @@ class Launcher:
             )
 
     def scale(self, n: int) -> None:
-        self.wanted = n
         self.workers = [w for w in self.workers if w.alive()]
         while len(self.workers) < n:
             name = f"w{self.next_worker}"
@@ -124,17 +122,19 @@ class Launcher:
             log.info("stopped worker %s", w.name)
 
     def shutdown(self) -> dict[str, int]:
+        """Learner first (it checkpoints and tells workers to stop), then the rest, router last."""
         codes: dict[str, int] = {}
         learner = self.others.get("learner")
         if learner:
             learner.signal(signal.SIGINT)
             codes["learner"] = learner.wait(120)
-        for child in [*self.workers, *(c for n, c in self.others.items() if n != "router")]:
-            child.signal(signal.SIGTERM)
-        for child in [
+        rest = [
             *self.workers,
             *(c for n, c in self.others.items() if n not in ("router", "learner")),
-        ]:
+        ]
+        for child in rest:
+            child.signal(signal.SIGTERM)
+        for child in rest:
             codes[child.name] = child.wait(20)
         router = self.others.get("router")
         if router:

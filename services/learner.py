@@ -72,7 +72,8 @@ class Learner:
         self.weights_bytes = b""
         self.loss_sums: dict[str, float] = {}
         self.loss_count = 0
-        self.rates = {"t": time.monotonic(), "inserted": 0, "updates": 0}
+        self.rates = {"t": time.monotonic(), "inserted": 0, "updates": 0}  # window start
+        self.last_rates = (0.0, 0.0)  # (updates/s, transitions/s) of the last full window
         self.done_reason = ""
 
     # --- bus wiring -------------------------------------------------------------------------
@@ -186,9 +187,13 @@ class Learner:
         return self.elapsed_before + time.monotonic() - self.started
 
     def status(self) -> dict[str, Any]:
-        now = time.monotonic()
-        dt = max(now - self.rates["t"], 1e-9)
         core = self.core
+        dt = time.monotonic() - self.rates["t"]
+        if dt < 1.0:  # a window just began: report the last full one
+            updates_per_s, transitions_per_s = self.last_rates
+        else:
+            updates_per_s = round((core.updates - self.rates["updates"]) / dt, 2)
+            transitions_per_s = round((core.inserted - self.rates["inserted"]) / dt, 1)
         with self.lock:
             workers = {name: w.public() for name, w in self.workers.items()}
             returns = list(self.returns)
@@ -202,8 +207,8 @@ class Learner:
             "samples_per_insert": round(core.achieved_ratio(), 3),
             "target_samples_per_insert": self.cfg.learner.samples_per_insert,
             "learning_starts": self.cfg.learner.learning_starts,
-            "updates_per_s": round((core.updates - self.rates["updates"]) / dt, 2),
-            "transitions_per_s": round((core.inserted - self.rates["inserted"]) / dt, 1),
+            "updates_per_s": updates_per_s,
+            "transitions_per_s": transitions_per_s,
             "episodes": self.episodes,
             "return_recent": round(float(np.mean(returns)), 3) if returns else None,
             "workers": workers,
@@ -231,6 +236,7 @@ class Learner:
         metrics_file.flush()
         self.metrics_pub.put(wire.encode_json(record))
         self.loss_sums, self.loss_count = {}, 0
+        self.last_rates = (st["updates_per_s"], st["transitions_per_s"])
         self.rates = {
             "t": time.monotonic(),
             "inserted": self.core.inserted,
