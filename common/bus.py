@@ -153,9 +153,12 @@ def open_client(link: Link) -> zenoh.Session:
         except Exception as e:
             last_error = e
         if time.monotonic() + delay > deadline:
+            hint = "is `marl router` running there?"
+            if link.zenoh_config:  # a refused login looks the same as no router
+                hint += f" Are the credentials in {link.zenoh_config} right?"
             raise BusError(
                 f"cannot reach a Zenoh router at {', '.join(link.connect)} within "
-                f"{link.wait_s:.0f} s ({last_error}); is `marl router` running there?"
+                f"{link.wait_s:.0f} s ({last_error}); {hint}"
             )
         time.sleep(delay)
         delay = min(delay * 2, 2.0)
