@@ -238,15 +238,3 @@ def watch_alive(session: zenoh.Session, key: str, on_change: Callable[[str, bool
 
 def alive_now(session: zenoh.Session, key: str, timeout_s: float = 2.0) -> list[str]:
     return [str(r.ok.key_expr) for r in session.liveliness().get(key, timeout=timeout_s) if r.ok]
-
-
-def admin_sessions(session: zenoh.Session, timeout_s: float = 2.0) -> list[dict[str, Any]]:
-    """What the router's admin space says about its sessions (empty if admin space is off)."""
-    out = []
-    for reply in session.get("@/**", timeout=timeout_s):
-        if reply.ok is not None:
-            try:
-                out.append({"key": str(reply.ok.key_expr), **json.loads(payload(reply.ok))})
-            except (ValueError, TypeError):
-                continue
-    return out

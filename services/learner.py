@@ -44,7 +44,6 @@ class WorkerInfo:
     env_steps: int = 0
     lag: float = 0.0  # weight versions behind, last batch
     version: int = -1  # newest weight version stamped on its transitions
-    last_seen: float = 0.0
 
     def public(self) -> dict[str, Any]:
         """What the status query shows of a worker."""
@@ -99,7 +98,6 @@ class Learner:
                 # A join, or a return after the lease expired: a new credit epoch either way.
                 info = info or WorkerInfo()
                 info.alive, info.epoch, info.credited, info.limit = True, info.epoch + 1, 0, 0
-                info.last_seen = time.monotonic()
                 self.workers[worker] = info
                 log.info("worker %s joined (%d alive)", worker, self.n_alive())
             elif not alive and info is not None and info.alive:
@@ -141,7 +139,6 @@ class Learner:
             info.env_steps = msg.env_steps + n
             info.lag = float(now_version - msg.transitions.version.mean())
             info.version = int(msg.transitions.version.max())
-            info.last_seen = time.monotonic()
             self.returns.extend(ret for ret, _ in msg.episodes)
             self.episodes += len(msg.episodes)
         self.core.add(msg.transitions)

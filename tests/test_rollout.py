@@ -66,6 +66,7 @@ def test_exploration_is_applied_and_eval_is_deterministic() -> None:
     assert all(np.allclose(a.sum(axis=1), 1.0) for a in noisy + clean)
     rollout = Rollout(VectorEnv(SL.env, spec, [1, 2]), policy)
     t, _ = rollout.step()
+    rollout.venv.close()
     assert (t.version == 4).all() and len(t) == 2
     r1 = evaluate(policy, SL.env, spec, 5, seed=3)
     r2 = evaluate(policy, SL.env, spec, 5, seed=3)
