@@ -44,7 +44,7 @@ def main() -> int:
         if core.inserted < next_eval[0]:
             return
         next_eval[0] += a.eval_every
-        policy = Policy(core.spec, cfg.algo.hidden, cfg.algo.temperature, 0)
+        policy = Policy(core.spec, cfg.algo, 0)
         policy.load(core.algo.actor_arrays(), core.version)
         r = evaluate(policy, cfg.env, core.spec, cfg.eval.episodes, cfg.eval.seed)
         point = {"steps": core.inserted, "updates": core.updates,

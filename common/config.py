@@ -51,11 +51,17 @@ class AlgoConfig:
     """Max gradient norm for actor and critic steps (0 disables)."""
     logit_reg: float = 1e-3
     """Weight of mean(logits^2) in the actor loss (the reference code's regulariser)."""
+    box_head: str = "sigmoid"
+    """How actors fill a Box(0, 1) action: "sigmoid", each component on its own (the whole box,
+    so an MPE agent can push along x and y at once), or "softmax", a point of the simplex (the
+    paper's code; it halves the diagonal force and caps speaker-listener near -17.4). Discrete
+    actions are always categorical."""
     temperature: float = 1.0
-    """Gumbel-softmax temperature for sampled (soft) actions."""
+    """Temperature of sampled (soft) actions: Gumbel-softmax, or for the sigmoid head its
+    two-class analogue, the relaxed Bernoulli sigmoid((logits + logistic noise) / T)."""
     gumbel_in_loss: bool = True
-    """Gumbel samples in the actor loss and critic target (the paper's code); False: the
-    deterministic softmax(logits) evaluation acts with, Gumbel noise only for exploration."""
+    """Sampled actions in the actor loss and critic target (the paper's code); False: the
+    deterministic actions evaluation acts with, the noise only for exploration."""
     lr_final_fraction: float = 1.0
     """Learning rates decay linearly to this fraction of their start value ..."""
     lr_decay_updates: int = 0
@@ -149,7 +155,7 @@ _NON_NEGATIVE = {
     "metrics_every_s",
     "seed",
 }
-_CHOICES = {"algo.name": ("maddpg", "ddpg", "matd3")}
+_CHOICES = {"algo.name": ("maddpg", "ddpg", "matd3"), "algo.box_head": ("sigmoid", "softmax")}
 
 
 def _check_value(name: str, value: Any, hint: Any) -> Any:

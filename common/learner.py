@@ -149,7 +149,7 @@ def policy_from_checkpoint(path: Path) -> tuple[RunConfig, EnvSpec, Policy]:
     spec = env_spec(cfg.env)
     if spec.to_dict() != state["spec"]:
         raise ConfigError(f"{path}: the env's spec changed since this checkpoint was written")
-    policy = Policy(spec, cfg.algo.hidden, cfg.algo.temperature, cfg.seed)
+    policy = Policy(spec, cfg.algo, cfg.seed)
     actors = state["algo"]["actors"]
     arrays: list[dict[str, np.ndarray]] = [{} for _ in spec.agents]
     for key, value in actors.items():
@@ -182,7 +182,7 @@ def learn(
     torch.set_num_threads(1)
     spec = env_spec(cfg.env)
     core = LearnerCore(cfg, spec)
-    policy = Policy(spec, cfg.algo.hidden, cfg.algo.temperature, cfg.seed + 3)
+    policy = Policy(spec, cfg.algo, cfg.seed + 3)
     version, arrays = core.next_weights()
     policy.load(arrays, version)
     k = envs or cfg.worker.envs

@@ -20,14 +20,31 @@ def mlp(inputs: int, outputs: int, hidden: int) -> nn.Sequential:
 
 
 class Actor(nn.Module):
-    """mu_i(o_i): observation -> action logits."""
+    """mu_i(o_i): observation -> action logits, and the head that turns logits into actions:
+    "softmax" (a point of the simplex; categorical for discrete agents) or "sigmoid" (each
+    component in (0, 1) on its own)."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, head: str = "softmax"):
         super().__init__()
+        if head not in ("softmax", "sigmoid"):
+            raise ValueError(f"unknown action head {head!r}")
+        self.head = head
         self.net = mlp(obs_dim, act_dim, hidden)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.net(obs)
+
+    def action(
+        self,
+        logits: torch.Tensor,
+        temperature: float | None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """A soft, reparameterised sample at `temperature`, or with None the deterministic
+        action: softmax(logits) or sigmoid(logits)."""
+        if self.head == "sigmoid":
+            return relaxed_bernoulli(logits, temperature, generator)
+        return soft_action(logits, temperature, generator)
 
 
 class Critic(nn.Module):
@@ -46,8 +63,19 @@ def critic_inputs(spec: EnvSpec, agent: int, centralized: bool) -> list[int]:
     return list(range(spec.n_agents)) if centralized else [agent]
 
 
-def make_actors(spec: EnvSpec, hidden: int) -> nn.ModuleList:
-    return nn.ModuleList(Actor(a.obs_dim, a.act_dim, hidden) for a in spec.agents)
+def as_actors(modules: nn.ModuleList) -> list[Actor]:
+    """The actors of a ModuleList, typed as such."""
+    out = [m for m in modules if isinstance(m, Actor)]
+    assert len(out) == len(modules), "not a list of actors"
+    return out
+
+
+def make_actors(spec: EnvSpec, hidden: int, box_head: str = "softmax") -> nn.ModuleList:
+    """One actor per agent; Box agents get `box_head`, discrete ones are categorical."""
+    return nn.ModuleList(
+        Actor(a.obs_dim, a.act_dim, hidden, "softmax" if a.discrete else box_head)
+        for a in spec.agents
+    )
 
 
 def make_critics(spec: EnvSpec, hidden: int, centralized: bool) -> nn.ModuleList:
@@ -79,3 +107,16 @@ def soft_action(
     if temperature is None:
         return torch.softmax(logits, dim=-1)
     return gumbel_softmax(logits, temperature, generator)
+
+
+def relaxed_bernoulli(
+    logits: torch.Tensor, temperature: float | None, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """sigmoid((logits + logistic noise) / T), the binary Concrete sample (Maddison et al.,
+    2017): Gumbel-softmax of two classes per component. With temperature None: sigmoid(logits).
+    """
+    if temperature is None:
+        return torch.sigmoid(logits)
+    u = torch.rand(logits.shape, generator=generator, device=logits.device, dtype=logits.dtype)
+    u = u.clamp(1e-7, 1.0 - 1e-7)
+    return torch.sigmoid((logits + torch.log(u) - torch.log1p(-u)) / temperature)

@@ -10,8 +10,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from common.config import EnvConfig
-from common.networks import make_actors, soft_action
+from common.config import AlgoConfig, EnvConfig
+from common.networks import as_actors, make_actors
 from common.replay import Transitions
 from common.specs import EnvSpec, make_env
 
@@ -19,10 +19,10 @@ from common.specs import EnvSpec, make_env
 class Policy:
     """The decentralised actors mu_i(o_i) as used for acting, with weight swaps by version."""
 
-    def __init__(self, spec: EnvSpec, hidden: int, temperature: float, seed: int):
+    def __init__(self, spec: EnvSpec, algo: AlgoConfig, seed: int):
         self.spec = spec
-        self.temperature = temperature
-        self.actors = make_actors(spec, hidden).requires_grad_(False)
+        self.temperature = algo.temperature
+        self.actors = make_actors(spec, algo.hidden, algo.box_head).requires_grad_(False)
         self.generator = torch.Generator()
         self.generator.manual_seed(seed)
         self.version = -1  # no weights yet
@@ -36,12 +36,13 @@ class Policy:
         self.version = version
 
     def act(self, obs: list[np.ndarray], explore: bool) -> list[np.ndarray]:
-        """Soft actions [K, act_dim_i]: Gumbel-softmax samples, or softmax(logits) without noise."""
+        """Soft actions [K, act_dim_i]: samples at the temperature, or without noise the
+        deterministic softmax(logits) or sigmoid(logits)."""
         out = []
         with torch.no_grad():
-            for actor, o in zip(self.actors, obs, strict=True):
+            for actor, o in zip(as_actors(self.actors), obs, strict=True):
                 temperature = self.temperature if explore else None
-                a = soft_action(actor(torch.from_numpy(o)), temperature, self.generator)
+                a = actor.action(actor(torch.from_numpy(o)), temperature, self.generator)
                 out.append(a.numpy())
         return out
 

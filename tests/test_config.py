@@ -39,6 +39,7 @@ def test_int_accepted_for_float_but_not_the_reverse() -> None:
         ({"algo": {"gamma": 1.5}}, r"gamma must be in \[0, 1\]"),
         ({"algo": {"hidden": 0}}, r"hidden must be > 0"),
         ({"algo": {"name": "ppo"}}, r"algo\.name must be one of maddpg, ddpg, matd3, got 'ppo'"),
+        ({"algo": {"box_head": "tanh"}}, r"algo\.box_head must be one of sigmoid, softmax"),
         ({"learner": {"insert_slack": -1}}, r"insert_slack must be >= 0"),
         ({"worker": {"envs": True}}, r"worker\.envs must be int, got True"),
     ],

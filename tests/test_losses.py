@@ -17,9 +17,9 @@ from common.algorithms.maddpg import (
     target_actions,
     to_batch,
 )
-from common.networks import gumbel_softmax
+from common.networks import Actor, as_actors, gumbel_softmax, make_actors, relaxed_bernoulli
 from common.replay import Transitions
-from common.specs import AgentSpec, EnvSpec
+from common.specs import AgentSpec, EnvSpec, env_spec
 
 SPEC = EnvSpec(
     "test",
@@ -156,6 +156,38 @@ def test_gumbel_softmax_is_a_soft_sample_with_gradients() -> None:
     assert leaf.grad is not None and leaf.grad.abs().sum() > 0
 
 
+def test_relaxed_bernoulli_is_a_soft_sample_with_gradients() -> None:
+    """The sigmoid head: each component on its own in (0, 1), and P(x > 1/2) = sigmoid(logit)
+    exactly, since x > 1/2 iff logit + logistic noise > 0."""
+    leaf = torch.tensor([2.0, 0.0, -1.0], requires_grad=True)
+    logits = leaf.repeat(20000, 1)
+    g = torch.Generator().manual_seed(0)
+    y = relaxed_bernoulli(logits, 0.7, g)
+    assert (y >= 0).all() and (y <= 1).all() and ((y > 0.01) & (y < 0.99)).float().mean() > 0.5
+    assert (y.sum(dim=1) - 1).abs().max() > 0.5  # not confined to the simplex
+    assert torch.allclose((y > 0.5).float().mean(0), torch.sigmoid(leaf.detach()), atol=0.015)
+    y[:, 0].sum().backward()
+    assert leaf.grad is not None and leaf.grad.abs().sum() > 0
+    assert torch.equal(relaxed_bernoulli(logits, None), torch.sigmoid(logits))
+
+
+def test_action_heads_follow_the_action_space() -> None:
+    """Box agents get the configured head, discrete ones stay categorical; only the sigmoid
+    head reaches a Box corner such as full force along +x and +y at once."""
+    spec = env_spec(config.EnvConfig(name="simple_speaker_listener_v4"))
+    assert [a.head for a in as_actors(make_actors(spec, 8, "sigmoid"))] == ["sigmoid"] * 2
+    discrete = env_spec(config.EnvConfig(name="simple_speaker_listener_v4",
+                                         options={"continuous_actions": False}))  # fmt: skip
+    assert [a.head for a in as_actors(make_actors(discrete, 8, "sigmoid"))] == ["softmax"] * 2
+    corner = torch.tensor([[-9.0, -9.0, 9.0, -9.0, 9.0]])
+    sig = Actor(11, 5, 8, "sigmoid").action(corner, None)
+    soft = Actor(11, 5, 8, "softmax").action(corner, None)
+    assert sig[0, 2] > 0.99 and sig[0, 4] > 0.99
+    assert soft[0, 2] + soft[0, 4] <= 1.0 + 1e-6
+    with pytest.raises(ValueError, match="unknown action head"):
+        Actor(11, 5, 8, "tanh")
+
+
 def test_low_temperature_sharpens() -> None:
     logits = torch.zeros(1000, 4)
     g = torch.Generator().manual_seed(0)
@@ -190,7 +222,8 @@ def test_learning_rate_schedule_is_a_function_of_the_update_count() -> None:
 
 
 def test_deterministic_losses_without_gumbel() -> None:
-    """gumbel_in_loss = false: the actor loss sees softmax(logits), so it needs no noise."""
+    """gumbel_in_loss = false: the actor loss sees the deterministic action (here the sigmoid
+    head's sigmoid(logits)), so it needs no noise."""
     algo = MADDPG(SPEC, config.AlgoConfig(hidden=16, gumbel_in_loss=False), seed=0)
     batch = to_batch(random_transitions(32), algo.device)
     losses = [
@@ -200,7 +233,7 @@ def test_deterministic_losses_without_gumbel() -> None:
     ]  # fmt: skip
     assert losses[0] == losses[1]
     nxt = target_actions(algo.target_actors, batch.next_obs, algo.loss_temperature, None)
-    expected = torch.softmax(algo.target_actors[1](batch.next_obs[1]), -1)
+    expected = torch.sigmoid(algo.target_actors[1](batch.next_obs[1]))
     assert torch.allclose(nxt[1], expected)
 
 

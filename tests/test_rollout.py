@@ -56,14 +56,14 @@ def test_env_seeds_are_reproducible_and_distinct() -> None:
 
 def test_exploration_is_applied_and_eval_is_deterministic() -> None:
     spec = env_spec(SL.env)
-    policy = Policy(spec, 16, 1.0, seed=0)
+    policy = Policy(spec, config.AlgoConfig(hidden=16), seed=0)
     policy.version = 4
     obs = [np.zeros((3, a.obs_dim), np.float32) for a in spec.agents]
     noisy = policy.act(obs, explore=True)
     assert not np.allclose(noisy[0][0], noisy[0][1])  # same obs, different samples
     clean = policy.act(obs, explore=False)
     assert np.allclose(clean[0][0], clean[0][1])
-    assert all(np.allclose(a.sum(axis=1), 1.0) for a in noisy + clean)
+    assert all(((a >= 0) & (a <= 1)).all() for a in noisy + clean)  # inside the Box(0, 1)
     rollout = Rollout(VectorEnv(SL.env, spec, [1, 2]), policy)
     t, _ = rollout.step()
     rollout.venv.close()
@@ -79,7 +79,7 @@ def test_discrete_agents_store_one_hot_of_the_executed_action() -> None:
     assert spec.agents[0].discrete and spec.agents[0].act_dim == 5
     soft = [np.array([[0.1, 0.6, 0.1, 0.1, 0.1]], np.float32)]
     assert env_actions(spec, soft)[0].tolist() == [[0, 1, 0, 0, 0]]
-    policy = Policy(spec, 16, 1.0, 0)
+    policy = Policy(spec, config.AlgoConfig(hidden=16), 0)
     t, _ = Rollout(VectorEnv(cfg.env, spec, [0]), policy).step()
     assert t.act[0].sum() == 1.0 and set(np.unique(t.act[0])) <= {0.0, 1.0}
 

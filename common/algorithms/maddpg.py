@@ -17,7 +17,7 @@ import torch
 from torch import nn
 
 from common.config import AlgoConfig
-from common.networks import critic_inputs, make_actors, make_critics, soft_action
+from common.networks import Actor, as_actors, critic_inputs, make_actors, make_critics
 from common.replay import Transitions
 from common.specs import EnvSpec
 
@@ -54,8 +54,8 @@ def target_actions(
     """a'_k = mu'_k(o'_k): the *target* actors on the *next* observations."""
     with torch.no_grad():
         return [
-            soft_action(actor(o), temperature, generator)
-            for actor, o in zip(target_actors, next_obs, strict=True)
+            actor.action(actor(o), temperature, generator)
+            for actor, o in zip(as_actors(target_actors), next_obs, strict=True)
         ]
 
 
@@ -91,7 +91,7 @@ def critic_loss(
 def actor_loss(
     i: int,
     batch: Batch,
-    actor: nn.Module,
+    actor: Actor,
     critic: nn.Module,
     seen: list[int],
     temperature: float | None,
@@ -105,7 +105,7 @@ def actor_loss(
     logit penalty (reference code: 1e-3) keeps logits from running off to saturate the softmax.
     """
     logits = actor(batch.obs[i])
-    action = soft_action(logits, temperature, generator)
+    action = actor.action(logits, temperature, generator)
     acts = [action if k == i else batch.act[k] for k in seen]
     frozen = {name: p.detach() for name, p in critic.named_parameters()}
     q = torch.func.functional_call(critic, frozen, ([batch.obs[k] for k in seen], acts))
@@ -154,7 +154,7 @@ class MADDPG:
         self.generator.manual_seed(seed + 1)
         centralized = cfg.name in ("maddpg", "matd3")
         self.seen = [critic_inputs(spec, i, centralized) for i in range(spec.n_agents)]
-        self.actors = make_actors(spec, cfg.hidden).to(self.device)
+        self.actors = make_actors(spec, cfg.hidden, cfg.box_head).to(self.device)
         # critics[j][i]: agent i's j-th critic; MATD3 keeps two per agent, the others one.
         n_critics = 2 if cfg.name == "matd3" else 1
         self.critics = nn.ModuleList(
@@ -200,7 +200,7 @@ class MADDPG:
                 metrics.update({f"{name}/{k}{suffix}": v for k, v in m.items()})
             if update_actors:
                 loss, m = actor_loss(
-                    i, batch, self.actors[i], _groups(self.critics)[0][i], self.seen[i],
+                    i, batch, as_actors(self.actors)[i], _groups(self.critics)[0][i], self.seen[i],
                     self.loss_temperature, cfg.logit_reg, self.generator,
                 )  # fmt: skip
                 m["actor_grad"] = _step(
