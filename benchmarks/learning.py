@@ -45,7 +45,9 @@ def read_jsonl(path: Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def plot(curve: list[dict[str, Any]], env: str, title: str, path: Path) -> bool:
+def plot(curves: dict[str, list[dict[str, Any]]], env: str, title: str, path: Path) -> bool:
+    """Return (and, where the task has one, reach) against wall time: one line per curve,
+    the task's reference levels as dashed lines."""
     try:
         import matplotlib
 
@@ -54,28 +56,29 @@ def plot(curve: list[dict[str, Any]], env: str, title: str, path: Path) -> bool:
     except ImportError:
         print("matplotlib not installed: no PNG (pip install -e '.[dev]')")
         return False
-    minutes = [c["wall_s"] / 60 for c in curve]
-    has_reach = all(c.get("reach") is not None for c in curve)
+    has_reach = all(c.get("reach") is not None for curve in curves.values() for c in curve)
     rows = 2 if has_reach else 1
     fig, axes = plt.subplots(
         rows, 1, figsize=(8, 2.2 + 2.2 * rows), sharex=True, squeeze=False,
         gridspec_kw={"height_ratios": [3, 1][:rows]},
     )  # fmt: skip
     ax = axes[0][0]
-    ax.plot(minutes, [c["return"] for c in curve], marker=".",
-            label="evaluation (no noise, 100 seeds)")  # fmt: skip
-    for i, (name, y) in enumerate(levels_for(env).items()):
-        ax.axhline(y, linestyle="--", color=f"C{i + 1}", label=f"{name} {y}")
+    for i, (label, curve) in enumerate(curves.items()):
+        minutes = [c["wall_s"] / 60 for c in curve]
+        ax.plot(minutes, [c["return"] for c in curve], marker=".", color=f"C{i}", label=label)
+        if has_reach:
+            reach = [100 * c["reach"] for c in curve]
+            axes[1][0].plot(minutes, reach, marker=".", color=f"C{i}")
+    for j, (name, y) in enumerate(levels_for(env).items()):
+        ax.axhline(y, linestyle="--", color=f"C{len(curves) + j}", label=f"{name} {y}")
     ax.set_ylabel("episode return, summed over agents")
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
     if has_reach:
-        ax2 = axes[1][0]
-        ax2.plot(minutes, [100 * c["reach"] for c in curve], marker=".", color="C4")
-        ax2.set_ylabel("reach (%)")
-        ax2.set_ylim(0, 100)
-        ax2.grid(alpha=0.3)
+        axes[1][0].set_ylabel("reach (%)")
+        axes[1][0].set_ylim(0, 100)
+        axes[1][0].grid(alpha=0.3)
     axes[-1][0].set_xlabel("wall time (minutes)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -133,7 +136,7 @@ def main() -> int:
         writer.writeheader()
         writer.writerows(curve)
     title = f"{cfg.env.name}, seed {a.seed}, {a.workers} workers, {a.minutes:g} min"
-    plot(curve, cfg.env.name, title, out / "curve.png")
+    plot({"evaluation (no noise, 100 seeds)": curve}, cfg.env.name, title, out / "curve.png")
     best = max(curve, key=lambda c: c["return"])
     to_20 = next((c["wall_s"] for c in curve if c["return"] >= -20), None)
     summary = {

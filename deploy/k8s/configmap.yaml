@@ -18,9 +18,11 @@ metadata:
 data:
   simple_speaker_listener.toml: |
     # MADDPG on speaker-listener: the speaker sees the goal colour, the listener must be told.
-    # Paper defaults (Lowe et al. 2017) except where measured better: lr 1e-3 instead of 1e-2
-    # (1e-2 peaks early, then decays), 128 hidden units, ~20 samples per inserted transition
-    # (the paper's 1024-batch update every 100 steps is ~10).
+    # Paper defaults (Lowe et al. 2017) except where measured better (docs/results.md): sigmoid
+    # action head (the paper's softmax caps the return near -16.7), lr 1e-3 instead of 1e-2
+    # (1e-2 peaks early, then decays) decaying to 1e-4 over 15k updates, 256 hidden units and
+    # 40 samples per inserted transition (the paper's 1024-batch update every 100 steps is ~10):
+    # the listener stops on its goal instead of short of it.
     seed = 0
 
     [env]
@@ -29,7 +31,7 @@ data:
 
     [algo]
     name = "maddpg"
-    hidden = 128
+    hidden = 256
     actor_lr = 1e-3
     critic_lr = 1e-3
     gamma = 0.95
@@ -38,12 +40,15 @@ data:
     grad_clip = 0.5
     logit_reg = 1e-3
     temperature = 1.0
+    box_head = "sigmoid"
+    lr_final_fraction = 0.1
+    lr_decay_updates = 15000
 
     [replay]
     capacity = 1000000
 
     [learner]
-    samples_per_insert = 20.0
+    samples_per_insert = 40.0
     learning_starts = 25600
     insert_slack = 20000
     publish_every = 10
