@@ -2,7 +2,8 @@
 
 The only module that imports zenoh. Data and weights travel reliable with BLOCK congestion
 control (the default, DROP, loses data silently); metrics are best-effort by nature but sent
-the same way since they are small.
+the same way since they are small. Same-host shared memory is off: that path can drop a
+message silently too (see deploy/zenoh/router.json5).
 """
 
 from __future__ import annotations
@@ -104,6 +105,7 @@ def router_config(listen: list[str], config_file: str | None = None) -> zenoh.Co
         _insert(
             cfg, "transport/link/tx/queue/congestion_control/block/wait_before_close", BLOCK_WAIT_US
         )
+        _insert(cfg, "transport/shared_memory/enabled", False)
     return cfg
 
 
@@ -115,6 +117,7 @@ def client_config(connect: list[str], config_file: str | None = None) -> zenoh.C
     _insert(
         cfg, "transport/link/tx/queue/congestion_control/block/wait_before_close", BLOCK_WAIT_US
     )
+    _insert(cfg, "transport/shared_memory/enabled", False)  # see deploy/zenoh/router.json5
     return cfg
 
 

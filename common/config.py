@@ -94,6 +94,9 @@ class LearnerConfig:
     """Seconds between metrics records and publications."""
     save_replay: bool = False
     """Also store the replay buffer in checkpoints (large)."""
+    threads: int = 1
+    """Torch threads for the learner's updates (workers act on one thread each). More pays
+    when the machine has cores the workers leave idle."""
 
 
 @dataclass(frozen=True)
@@ -138,6 +141,7 @@ _POSITIVE = {
     "samples_per_insert",
     "publish_every",
     "envs",
+    "threads",
     "batch_transitions",
     "episodes",
     "every_s",

@@ -302,7 +302,7 @@ def run(
     run_dir: Path,
     resume: bool,
 ) -> int:
-    torch.set_num_threads(1)
+    torch.set_num_threads(cfg.learner.threads)
     stop = StopFlag().install()
     run_dir.mkdir(parents=True, exist_ok=True)
     ckpt = run_dir / "checkpoint.pt"

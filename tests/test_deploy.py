@@ -24,6 +24,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from common import bus
+
 ROOT = Path(__file__).resolve().parents[1]
 ZENOH_DIR = ROOT / "deploy" / "zenoh"
 K8S_DIR = ROOT / "deploy" / "k8s"
@@ -177,6 +179,12 @@ def test_the_expected_configs_are_shipped() -> None:
 def test_every_json5_file_loads(path: Path) -> None:
     config = zenoh.Config.from_file(path)
     assert get(config, "scouting/multicast/enabled") is False
+    assert get(config, "transport/shared_memory/enabled") is False  # it can drop silently
+
+
+def test_built_in_configs_turn_shared_memory_off() -> None:
+    for config in (bus.router_config(["tcp/127.0.0.1:0"]), bus.client_config(["tcp/127.0.0.1:1"])):
+        assert get(config, "transport/shared_memory/enabled") is False
 
 
 @pytest.mark.parametrize("name", ROUTER_FILES)

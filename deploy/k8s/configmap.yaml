@@ -91,6 +91,11 @@ data:
       },
 
       transport: {
+        // Same-host shared memory off: zenoh drops a message on that path silently when a process
+        // is descheduled ~100 ms at the wrong moment or cannot map a segment (eclipse-zenoh/zenoh
+        // issues 2628, 2788); here a lost transition batch would show up as a gap. TCP loopback
+        // carries the ~10 messages/s of ~50 KB a run needs many times over.
+        shared_memory: { enabled: false },
         link: {
           tx: {
             queue: {
