@@ -54,7 +54,8 @@ class AlgoConfig:
     box_head: str = "sigmoid"
     """How actors fill a Box(0, 1) action: "sigmoid", each component on its own (the whole box,
     so an MPE agent can push along x and y at once), or "softmax", a point of the simplex (the
-    paper's code; it halves the diagonal force and caps speaker-listener near -17.4). Discrete
+    paper's code; it halves the diagonal force and caps speaker-listener near -16.7, as
+    benchmarks/ceiling.py measures). Discrete
     actions are always categorical."""
     temperature: float = 1.0
     """Temperature of sampled (soft) actions: Gumbel-softmax, or for the sigmoid head its

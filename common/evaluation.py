@@ -49,7 +49,8 @@ def task_measure(env_name: str) -> Measure | None:
 def evaluate(
     policy: Policy, cfg: EnvConfig, spec: EnvSpec, episodes: int, seed: int
 ) -> dict[str, Any]:
-    """Mean summed return over `episodes` episodes, episode i on seed + i, actions softmax(logits).
+    """Mean summed return over `episodes` episodes, episode i on seed + i, deterministic actions
+    (the head's softmax or sigmoid of the logits, no noise).
 
     All episodes run in lockstep, one env each, so the result depends only on the weights.
     """

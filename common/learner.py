@@ -117,6 +117,13 @@ class LearnerCore:
         state = load_checkpoint(path)
         if state["spec"] != self.spec.to_dict():
             raise ConfigError(f"{path}: checkpoint is for env spec {state['spec']}, not this run's")
+        saved = state["config"]["algo"]
+        for key in ARCHITECTURE:  # weights of another shape or meaning must not load
+            if saved.get(key) != getattr(self.cfg.algo, key):
+                raise ConfigError(
+                    f"{path}: trained with algo.{key} = {saved.get(key)!r}, this run has "
+                    f"{getattr(self.cfg.algo, key)!r}: pass --set algo.{key}={saved.get(key)}"
+                )
         self.algo.load_state_dict(state["algo"])
         c = state["counters"]
         self.inserted, self.version = c["inserted"], c["version"]
@@ -130,6 +137,9 @@ class LearnerCore:
         return dict(state["extra"])
 
 
+ARCHITECTURE = ("name", "hidden", "box_head")  # algo keys that fix what the weights mean
+
+
 def load_checkpoint(path: Path) -> dict[str, Any]:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
@@ -139,6 +149,8 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: not a readable checkpoint ({type(e).__name__})") from None
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise ConfigError(f"{path}: not a checkpoint of this program (format {CHECKPOINT_FORMAT})")
+    # Checkpoints from before algo.box_head existed were all trained with the softmax head.
+    state["config"].setdefault("algo", {}).setdefault("box_head", "softmax")
     return state
 
 

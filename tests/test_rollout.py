@@ -1,11 +1,16 @@
 """Acting and the in-process loop: real mpe2 envs, exact episode boundaries, determinism."""
 
+from pathlib import Path
+
 import numpy as np
+import pytest
 import torch
 
 from common import config
+from common.config import ConfigError
 from common.evaluation import evaluate
-from common.learner import LearnerCore, learn
+from common.learner import LearnerCore, learn, policy_from_checkpoint
+from common.networks import as_actors
 from common.rollout import Policy, Rollout, VectorEnv, env_actions, env_seeds
 from common.specs import env_spec, make_env
 
@@ -108,3 +113,19 @@ def test_in_process_training_is_deterministic() -> None:
     assert [e.ret for e in a.episodes] == [e.ret for e in b.episodes]
     c = learn(config.from_dict({**config.to_dict(cfg), "seed": 1}), 600, envs=2)
     assert [e.ret for e in c.episodes] != [e.ret for e in a.episodes]
+
+
+def test_checkpoints_keep_their_action_head(tmp_path: Path) -> None:
+    """A checkpoint does not load into actors of another head or width, and one written before
+    algo.box_head existed (all softmax then) acts with the softmax head."""
+    cfg = config.from_dict({"env": {"name": "simple_v3"}, "algo": {"hidden": 8}})
+    path = tmp_path / "checkpoint.pt"
+    LearnerCore(cfg, env_spec(cfg.env)).save(path)
+    other = config.from_dict({**config.to_dict(cfg), "algo": {"hidden": 8, "box_head": "softmax"}})
+    with pytest.raises(ConfigError, match=r"algo\.box_head = 'sigmoid'.*--set algo\.box_head"):
+        LearnerCore(other, env_spec(other.env)).load(path)
+    state = torch.load(path, weights_only=True)
+    del state["config"]["algo"]["box_head"]
+    torch.save(state, path)
+    _, _, policy = policy_from_checkpoint(path)
+    assert [a.head for a in as_actors(policy.actors)] == ["softmax"]

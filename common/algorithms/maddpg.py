@@ -171,7 +171,7 @@ class MADDPG:
         self.policy_delay = 2 if cfg.name == "matd3" else 1
         self.updates = 0
         # The paper's code samples a' and a_i with Gumbel noise; without it the losses use the
-        # same deterministic softmax(logits) that evaluation acts with.
+        # same deterministic actions that evaluation acts with.
         self.loss_temperature = cfg.temperature if cfg.gumbel_in_loss else None
 
     def update(self, sample: Transitions) -> dict[str, float]:
