@@ -97,7 +97,8 @@ class LearnerConfig:
     """Also store the replay buffer in checkpoints (large)."""
     threads: int = 1
     """Torch threads for the learner's updates (workers act on one thread each). More pays
-    when the machine has cores the workers leave idle."""
+    only with cores the workers leave idle: on 2 cores shared with 2 workers, 2 threads cut
+    the spread learner from 36 to 25 updates/s."""
 
 
 @dataclass(frozen=True)
