@@ -23,6 +23,7 @@ class Policy:
         self.spec = spec
         self.temperature = algo.temperature
         self.actors = make_actors(spec, algo.hidden, algo.box_head).requires_grad_(False)
+        self.heads = as_actors(self.actors)  # the same modules, typed; weights load in place
         self.generator = torch.Generator()
         self.generator.manual_seed(seed)
         self.version = -1  # no weights yet
@@ -40,7 +41,7 @@ class Policy:
         deterministic softmax(logits) or sigmoid(logits)."""
         out = []
         with torch.no_grad():
-            for actor, o in zip(as_actors(self.actors), obs, strict=True):
+            for actor, o in zip(self.heads, obs, strict=True):
                 temperature = self.temperature if explore else None
                 a = actor.action(actor(torch.from_numpy(o)), temperature, self.generator)
                 out.append(a.numpy())

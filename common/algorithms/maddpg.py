@@ -155,6 +155,7 @@ class MADDPG:
         centralized = cfg.name in ("maddpg", "matd3")
         self.seen = [critic_inputs(spec, i, centralized) for i in range(spec.n_agents)]
         self.actors = make_actors(spec, cfg.hidden, cfg.box_head).to(self.device)
+        self.actor_list = as_actors(self.actors)  # typed once, not on every update
         # critics[j][i]: agent i's j-th critic; MATD3 keeps two per agent, the others one.
         n_critics = 2 if cfg.name == "matd3" else 1
         self.critics = nn.ModuleList(
@@ -200,7 +201,7 @@ class MADDPG:
                 metrics.update({f"{name}/{k}{suffix}": v for k, v in m.items()})
             if update_actors:
                 loss, m = actor_loss(
-                    i, batch, as_actors(self.actors)[i], _groups(self.critics)[0][i], self.seen[i],
+                    i, batch, self.actor_list[i], _groups(self.critics)[0][i], self.seen[i],
                     self.loss_temperature, cfg.logit_reg, self.generator,
                 )  # fmt: skip
                 m["actor_grad"] = _step(
