@@ -63,6 +63,13 @@ class AlgoConfig:
     gumbel_in_loss: bool = True
     """Sampled actions in the actor loss and critic target (the paper's code); False: the
     deterministic actions evaluation acts with, the noise only for exploration."""
+    share_params: bool = False
+    """Agents of one team (agent_0, agent_1, ...: the same name up to _<n> and the same spaces)
+    share one actor and one centralised critic, trained on all members' transitions; each
+    member's critic input puts its own observation and action first."""
+    others_actions: str = "replay"
+    """The other agents' actions in an actor's loss: "replay", those in the sampled batch (the
+    paper), or "current", what their current actors do in the sampled states."""
     lr_final_fraction: float = 1.0
     """Learning rates decay linearly to this fraction of their start value ..."""
     lr_decay_updates: int = 0
@@ -161,7 +168,11 @@ _NON_NEGATIVE = {
     "metrics_every_s",
     "seed",
 }
-_CHOICES = {"algo.name": ("maddpg", "ddpg", "matd3"), "algo.box_head": ("sigmoid", "softmax")}
+_CHOICES = {
+    "algo.name": ("maddpg", "ddpg", "matd3"),
+    "algo.box_head": ("sigmoid", "softmax"),
+    "algo.others_actions": ("replay", "current"),
+}
 
 
 def _check_value(name: str, value: Any, hint: Any) -> Any:

@@ -137,7 +137,8 @@ class LearnerCore:
         return dict(state["extra"])
 
 
-ARCHITECTURE = ("name", "hidden", "box_head")  # algo keys that fix what the weights mean
+# The algo keys that fix what the weights mean.
+ARCHITECTURE = ("name", "hidden", "box_head", "share_params")
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
@@ -150,7 +151,9 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise ConfigError(f"{path}: not a checkpoint of this program (format {CHECKPOINT_FORMAT})")
     # Checkpoints from before algo.box_head existed were all trained with the softmax head.
-    state["config"].setdefault("algo", {}).setdefault("box_head", "softmax")
+    algo = state["config"].setdefault("algo", {})
+    algo.setdefault("box_head", "softmax")
+    algo.setdefault("share_params", False)  # nor shared networks before algo.share_params
     return state
 
 

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import re
+from collections.abc import Callable
+
 import torch
 from torch import nn
 
@@ -58,9 +61,36 @@ class Critic(nn.Module):
         return self.net(torch.cat([*obs, *acts], dim=-1)).squeeze(-1)
 
 
-def critic_inputs(spec: EnvSpec, agent: int, centralized: bool) -> list[int]:
-    """Which agents' observations and actions critic `agent` sees."""
-    return list(range(spec.n_agents)) if centralized else [agent]
+def agent_groups(spec: EnvSpec, share: bool) -> list[list[int]]:
+    """Agents that share one actor and one critic, in spec order.
+
+    With `share`, agents of one team share: the same name up to a trailing _<n> (agent_0,
+    agent_1; adversary_0, adversary_1) and the same spaces. Without it each agent is alone.
+    """
+    if not share:
+        return [[i] for i in range(spec.n_agents)]
+    groups: dict[tuple[str, int, int, bool], list[int]] = {}
+    for i, a in enumerate(spec.agents):
+        team = re.sub(r"_\d+$", "", a.name)
+        groups.setdefault((team, a.obs_dim, a.act_dim, a.discrete), []).append(i)
+    return list(groups.values())
+
+
+def critic_inputs(
+    spec: EnvSpec, agent: int, centralized: bool, group: list[int] | None = None
+) -> list[int]:
+    """Which agents' observations and actions critic `agent` sees, in input order.
+
+    A critic shared by a group sees its own agent first, then the rest of the group, then
+    everyone else: each position means the same kind of agent for every member, so one
+    network serves all of them. An unshared critic sees every agent in spec order.
+    """
+    if not centralized:
+        return [agent]
+    if group is None or len(group) == 1:
+        return list(range(spec.n_agents))
+    rest = [k for k in range(spec.n_agents) if k not in group]
+    return [agent, *(k for k in group if k != agent), *rest]
 
 
 def as_actors(modules: nn.ModuleList) -> list[Actor]:
@@ -70,21 +100,40 @@ def as_actors(modules: nn.ModuleList) -> list[Actor]:
     return out
 
 
-def make_actors(spec: EnvSpec, hidden: int, box_head: str = "softmax") -> nn.ModuleList:
-    """One actor per agent; Box agents get `box_head`, discrete ones are categorical."""
-    return nn.ModuleList(
-        Actor(a.obs_dim, a.act_dim, hidden, "softmax" if a.discrete else box_head)
-        for a in spec.agents
-    )
+def _shared(groups: list[list[int]], build: Callable[[int], nn.Module]) -> nn.ModuleList:
+    """One module per group, built for its first agent and listed once per member."""
+    per_agent: dict[int, nn.Module] = {}
+    for group in groups:
+        module = build(group[0])
+        per_agent.update(dict.fromkeys(group, module))
+    return nn.ModuleList(per_agent[i] for i in sorted(per_agent))
 
 
-def make_critics(spec: EnvSpec, hidden: int, centralized: bool) -> nn.ModuleList:
-    critics = []
-    for i in range(spec.n_agents):
-        seen = critic_inputs(spec, i, centralized)
-        dim = sum(spec.agents[k].obs_dim + spec.agents[k].act_dim for k in seen)
-        critics.append(Critic(dim, hidden))
-    return nn.ModuleList(critics)
+def make_actors(
+    spec: EnvSpec, hidden: int, box_head: str = "softmax", groups: list[list[int]] | None = None
+) -> nn.ModuleList:
+    """One actor per agent (or per group, listed for each member); Box agents get `box_head`,
+    discrete ones are categorical."""
+
+    def build(i: int) -> nn.Module:
+        a = spec.agents[i]
+        return Actor(a.obs_dim, a.act_dim, hidden, "softmax" if a.discrete else box_head)
+
+    return _shared(groups or agent_groups(spec, False), build)
+
+
+def make_critics(
+    spec: EnvSpec, hidden: int, centralized: bool, groups: list[list[int]] | None = None
+) -> nn.ModuleList:
+    """One critic per agent (or per group, listed for each member)."""
+    groups = groups or agent_groups(spec, False)
+    group_of = {i: g for g in groups for i in g}
+
+    def build(i: int) -> nn.Module:
+        seen = critic_inputs(spec, i, centralized, group_of[i])
+        return Critic(sum(spec.agents[k].obs_dim + spec.agents[k].act_dim for k in seen), hidden)
+
+    return _shared(groups, build)
 
 
 def gumbel_softmax(

@@ -13,8 +13,8 @@ from common.algorithms.maddpg import (
     actor_loss,
     critic_loss,
     critic_target,
+    group_actions,
     soft_update,
-    target_actions,
     to_batch,
 )
 from common.networks import Actor, as_actors, gumbel_softmax, make_actors, relaxed_bernoulli
@@ -68,7 +68,7 @@ def test_actor_loss_puts_no_gradient_into_critics() -> None:
     algo = make()
     batch = to_batch(random_transitions(32), algo.device)
     zero_grads(algo)
-    loss, _ = actor_loss(1, batch, algo.actors[1], Q(algo, 1), algo.seen[1], 1.0, 1e-3, None)
+    loss, _ = actor_loss([1], batch, algo.actors[1], Q(algo, 1), algo.seen, 1.0, 1e-3, None)
     loss.backward()
     assert all(g is None for g in grads(algo.critics))
     assert all(g is not None and g.abs().sum() > 0 for g in grads(algo.actors[1]))
@@ -79,9 +79,9 @@ def test_critic_loss_puts_no_gradient_into_actors_or_targets() -> None:
     algo = make()
     batch = to_batch(random_transitions(32), algo.device)
     zero_grads(algo)
-    nxt = target_actions(algo.target_actors, batch.next_obs, 1.0, None)
-    y = critic_target(0, batch, [Q(algo, 0, target=True)], nxt, algo.seen[0], 0.95)
-    loss, m = critic_loss(0, batch, Q(algo, 0), y, algo.seen[0])
+    nxt = group_actions(algo.target_actor_list, algo.groups, batch.next_obs, 1.0, None)
+    y = critic_target([0], batch, [Q(algo, 0, target=True)], nxt, algo.seen, 0.95)
+    loss, m = critic_loss([0], batch, Q(algo, 0), y, algo.seen)
     loss.backward()
     for module in (algo.actors, algo.target_actors, algo.target_critics, Q(algo, 1)):
         assert all(g is None for g in grads(module))
@@ -95,9 +95,9 @@ def test_critic_target_is_the_bellman_backup() -> None:
     t = random_transitions(64)
     batch = to_batch(t, algo.device)
     torch.manual_seed(1)
-    nxt = target_actions(algo.target_actors, batch.next_obs, 1.0, None)
-    y = critic_target(0, batch, [Q(algo, 0, target=True)], nxt, algo.seen[0], 0.9)
-    _, m = critic_loss(0, batch, Q(algo, 0), y, algo.seen[0])
+    nxt = group_actions(algo.target_actor_list, algo.groups, batch.next_obs, 1.0, None)
+    y = critic_target([0], batch, [Q(algo, 0, target=True)], nxt, algo.seen, 0.9)
+    _, m = critic_loss([0], batch, Q(algo, 0), y, algo.seen)
     with torch.no_grad():
         q_next = Q(algo, 0, target=True)(list(batch.next_obs), nxt)
     y = batch.rew[0] + 0.9 * (1 - batch.term[0]) * q_next
@@ -227,12 +227,13 @@ def test_deterministic_losses_without_gumbel() -> None:
     algo = MADDPG(SPEC, config.AlgoConfig(hidden=16, gumbel_in_loss=False), seed=0)
     batch = to_batch(random_transitions(32), algo.device)
     losses = [
-        actor_loss(0, batch, algo.actors[0], Q(algo, 0), algo.seen[0],
+        actor_loss([0], batch, algo.actors[0], Q(algo, 0), algo.seen,
                    algo.loss_temperature, 1e-3, algo.generator)[0].item()
         for _ in range(2)
     ]  # fmt: skip
     assert losses[0] == losses[1]
-    nxt = target_actions(algo.target_actors, batch.next_obs, algo.loss_temperature, None)
+    t = algo.loss_temperature
+    nxt = group_actions(algo.target_actor_list, algo.groups, batch.next_obs, t, None)
     expected = torch.sigmoid(algo.target_actors[1](batch.next_obs[1]))
     assert torch.allclose(nxt[1], expected)
 
@@ -241,9 +242,9 @@ def test_matd3_twin_critics_clipped_target_and_delayed_actors() -> None:
     algo = make("matd3")
     assert len(algo.critics) == 2 and algo.policy_delay == 2
     batch = to_batch(random_transitions(64), algo.device)
-    nxt = target_actions(algo.target_actors, batch.next_obs, 1.0, None)
+    nxt = group_actions(algo.target_actor_list, algo.groups, batch.next_obs, 1.0, None)
     twins = [Q(algo, 1, j, target=True) for j in range(2)]
-    y = critic_target(1, batch, twins, nxt, algo.seen[1], 0.9)
+    y = critic_target([1], batch, twins, nxt, algo.seen, 0.9)
     with torch.no_grad():
         qs = [t(list(batch.next_obs), nxt) for t in twins]
     expected = batch.rew[1] + 0.9 * (1 - batch.term[1]) * torch.minimum(*qs)
@@ -256,3 +257,90 @@ def test_matd3_twin_critics_clipped_target_and_delayed_actors() -> None:
     assert all(torch.equal(actor_mid[k], v) for k, v in algo.actors.state_dict().items())
     assert "speaker/actor_loss" in m1 and "speaker/actor_loss" not in m2
     assert {"speaker/critic_loss", "speaker/critic_loss2"} <= set(m2)
+
+
+TEAM = EnvSpec(
+    "team",
+    25,
+    (AgentSpec("adversary_0", 6, 5, False), AgentSpec("agent_0", 8, 5, False),
+     AgentSpec("agent_1", 8, 5, False), AgentSpec("agent_2", 8, 5, False)),
+)  # fmt: skip
+
+
+def shared(name: str = "maddpg", **kw: object) -> MADDPG:
+    return MADDPG(TEAM, config.AlgoConfig(name=name, hidden=16, share_params=True, **kw), seed=0)
+
+
+def test_teams_share_one_actor_and_one_critic() -> None:
+    from common.networks import agent_groups
+
+    assert agent_groups(TEAM, False) == [[0], [1], [2], [3]]
+    assert agent_groups(TEAM, True) == [[0], [1, 2, 3]]
+    assert agent_groups(SPEC, True) == [[0], [1]]  # speaker and listener: different spaces
+    algo = shared()
+    assert algo.actors[1] is algo.actors[2] is algo.actors[3] is not algo.actors[0]
+    assert algo.critics[0][1] is algo.critics[0][3]
+    assert algo.target_actors[1] is algo.target_actors[2]
+    assert len(algo.actor_opts) == 2 and len(algo.critic_opts[0]) == 2
+    # each member's critic sees itself first, then its team mates, then the others
+    assert algo.seen == [[0, 1, 2, 3], [1, 2, 3, 0], [2, 1, 3, 0], [3, 1, 2, 0]]
+    metrics = algo.update(random_transitions(64, spec=TEAM))
+    assert {"adversary_0/critic_loss", "agent_0+agent_1+agent_2/actor_loss"} <= set(metrics)
+    arrays = algo.actor_arrays()
+    assert all(np.array_equal(arrays[1][k], arrays[3][k]) for k in arrays[1])
+
+
+def test_a_shared_critic_scores_each_member_from_its_own_seat() -> None:
+    """Swapping two team mates' data swaps their values, and the stacked loss is the mean of
+    the members' own losses: one network, each member's view."""
+    algo = shared()
+    t = random_transitions(32, spec=TEAM)
+    batch = to_batch(t, algo.device)
+    swap = [0, 2, 1, 3]
+    swapped = batch._replace(obs=tuple(batch.obs[k] for k in swap),
+                             act=tuple(batch.act[k] for k in swap))  # fmt: skip
+    critic, zero = Q(algo, 1), torch.zeros(32 * 3)
+    members = [1, 2, 3]
+    with torch.no_grad():
+        q = critic_loss(members, batch, critic, zero, algo.seen)[1]
+        each = [critic_loss([i], batch, critic, torch.zeros(32), algo.seen)[0] for i in members]
+        stacked_loss = critic_loss(members, batch, critic, zero, algo.seen)[0]
+        v = [critic(*_seat(batch, algo.seen[i])) for i in (1, 2)]
+        w = [critic(*_seat(swapped, algo.seen[i])) for i in (1, 2)]
+    assert torch.allclose(v[0], w[1]) and torch.allclose(v[1], w[0])
+    assert not torch.allclose(v[0], v[1])
+    assert stacked_loss.item() == pytest.approx(torch.stack(each).mean().item(), rel=1e-5)
+    assert np.isfinite(q["q"])
+
+
+def _seat(batch: object, seen: list[int]) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    return [batch.obs[k] for k in seen], [batch.act[k] for k in seen]  # type: ignore[attr-defined]
+
+
+def test_shared_networks_survive_a_checkpoint() -> None:
+    a, b = shared("matd3"), shared("matd3")
+    a.update(random_transitions(64, spec=TEAM))
+    buf = io.BytesIO()
+    torch.save(a.state_dict(), buf)
+    buf.seek(0)
+    b.load_state_dict(torch.load(buf, weights_only=True))
+    assert b.actors[1] is b.actors[2]
+    t = random_transitions(64, seed=3, spec=TEAM)
+    assert a.update(t) == b.update(t)
+
+
+def test_current_others_replace_the_batch_actions_in_the_actor_loss() -> None:
+    """others_actions = current: the actor loss no longer depends on what the others did in
+    the batch, only on their current actors."""
+    algo = MADDPG(SPEC, config.AlgoConfig(hidden=16, gumbel_in_loss=False,
+                                          others_actions="current"), seed=0)  # fmt: skip
+    batch = to_batch(random_transitions(32), algo.device)
+    other = batch._replace(act=(torch.rand_like(batch.act[0]), batch.act[1]))
+    losses = []
+    for b in (batch, other):
+        current = group_actions(algo.actor_list, algo.groups, b.obs, None, None)
+        losses.append(actor_loss([1], b, algo.actors[1], Q(algo, 1), algo.seen, None, 1e-3, None,
+                                 current)[0].item())  # fmt: skip
+    replay = actor_loss([1], other, algo.actors[1], Q(algo, 1), algo.seen, None, 1e-3, None)
+    assert losses[0] == losses[1] != replay[0].item()
+    assert np.isfinite(algo.update(random_transitions(64))["listener/actor_loss"])

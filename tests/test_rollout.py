@@ -124,6 +124,9 @@ def test_checkpoints_keep_their_action_head(tmp_path: Path) -> None:
     other = config.from_dict({**config.to_dict(cfg), "algo": {"hidden": 8, "box_head": "softmax"}})
     with pytest.raises(ConfigError, match=r"algo\.box_head = 'sigmoid'.*--set algo\.box_head"):
         LearnerCore(other, env_spec(other.env)).load(path)
+    shared = config.from_dict({**config.to_dict(cfg), "algo": {"hidden": 8, "share_params": True}})
+    with pytest.raises(ConfigError, match=r"algo\.share_params = False.*share_params=False"):
+        LearnerCore(shared, env_spec(shared.env)).load(path)
     state = torch.load(path, weights_only=True)
     del state["config"]["algo"]["box_head"]
     torch.save(state, path)

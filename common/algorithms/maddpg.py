@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import copy
 import typing
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -17,7 +17,14 @@ import torch
 from torch import nn
 
 from common.config import AlgoConfig
-from common.networks import Actor, as_actors, critic_inputs, make_actors, make_critics
+from common.networks import (
+    Actor,
+    agent_groups,
+    as_actors,
+    critic_inputs,
+    make_actors,
+    make_critics,
+)
 from common.replay import Transitions
 from common.specs import EnvSpec
 
@@ -45,70 +52,99 @@ def to_batch(t: Transitions, device: torch.device) -> Batch:
     )
 
 
-def target_actions(
-    target_actors: nn.ModuleList,
-    next_obs: tuple[torch.Tensor, ...],
+def stacked(per_agent: Sequence[torch.Tensor], members: Sequence[int]) -> torch.Tensor:
+    """The members' tensors on one batch axis: a group's networks run once for all of them."""
+    return torch.cat([per_agent[i] for i in members])
+
+
+def _view(
+    members: Sequence[int], seen: Sequence[Sequence[int]], pick: Callable[[int, int], torch.Tensor]
+) -> list[torch.Tensor]:
+    """A critic's inputs for every member, stacked: position j holds pick(member, agent seen at
+    j by that member)."""
+    return [torch.cat([pick(i, seen[i][j]) for i in members]) for j in range(len(seen[members[0]]))]
+
+
+def group_actions(
+    actors: Sequence[Actor],
+    groups: Sequence[Sequence[int]],
+    obs: tuple[torch.Tensor, ...],
     temperature: float | None,
     generator: torch.Generator | None,
 ) -> list[torch.Tensor]:
-    """a'_k = mu'_k(o'_k): the *target* actors on the *next* observations."""
+    """mu_k(o_k) for every agent k without gradient, one pass per group; actors[k] is k's."""
+    out: list[torch.Tensor] = [obs[0]] * len(obs)
     with torch.no_grad():
-        return [
-            actor.action(actor(o), temperature, generator)
-            for actor, o in zip(as_actors(target_actors), next_obs, strict=True)
-        ]
+        for members in groups:
+            actor = actors[members[0]]
+            actions = actor.action(actor(stacked(obs, members)), temperature, generator)
+            for i, a in zip(members, actions.split(len(obs[0])), strict=True):
+                out[i] = a
+    return out
 
 
 def critic_target(
-    i: int,
+    members: Sequence[int],
     batch: Batch,
     target_critics: Sequence[nn.Module],
     next_actions: list[torch.Tensor],
-    seen: list[int],
+    seen: Sequence[Sequence[int]],
     gamma: float,
 ) -> torch.Tensor:
-    """y = r_i + gamma (1 - terminated_i) Q'_i(x', a').
+    """y_i = r_i + gamma (1 - terminated_i) Q'_i(x', a') for each member i, stacked.
 
-    With two target critics (MATD3) Q' is the smaller of the two: clipped double Q against
-    overestimation (Fujimoto et al., 2018). Truncation is not termination: a time-limit cut
-    still bootstraps.
+    a' are the target actors' actions on the next observations. With two target critics
+    (MATD3) Q' is the smaller of the two: clipped double Q against overestimation (Fujimoto
+    et al., 2018). Truncation is not termination: a time-limit cut still bootstraps.
     """
     with torch.no_grad():
-        x, a = [batch.next_obs[k] for k in seen], [next_actions[k] for k in seen]
+        x = _view(members, seen, lambda _i, k: batch.next_obs[k])
+        a = _view(members, seen, lambda _i, k: next_actions[k])
         q_next = torch.stack([tc(x, a) for tc in target_critics]).min(dim=0).values
-        return batch.rew[i] + gamma * (1.0 - batch.term[i]) * q_next
+        rew, term = stacked(batch.rew, members), stacked(batch.term, members)
+        return rew + gamma * (1.0 - term) * q_next
 
 
 def critic_loss(
-    i: int, batch: Batch, critic: nn.Module, y: torch.Tensor, seen: list[int]
+    members: Sequence[int],
+    batch: Batch,
+    critic: nn.Module,
+    y: torch.Tensor,
+    seen: Sequence[Sequence[int]],
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """(Q_i(x, a) - y)^2 on the actions that were taken."""
-    q = critic([batch.obs[k] for k in seen], [batch.act[k] for k in seen])
+    """(Q_i(x, a) - y_i)^2 on the actions that were taken, averaged over the members."""
+    x = _view(members, seen, lambda _i, k: batch.obs[k])
+    q = critic(x, _view(members, seen, lambda _i, k: batch.act[k]))
     loss = torch.mean((q - y) ** 2)
     return loss, {"critic_loss": loss.item(), "q": q.mean().item(), "target": y.mean().item()}
 
 
 def actor_loss(
-    i: int,
+    members: Sequence[int],
     batch: Batch,
     actor: Actor,
     critic: nn.Module,
-    seen: list[int],
+    seen: Sequence[Sequence[int]],
     temperature: float | None,
     logit_reg: float,
     generator: torch.Generator | None,
+    others: Sequence[torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """-Q_i(x, a_1..mu_i(o_i)..a_N) + logit_reg * mean(logits^2).
+    """-Q_i(x, a_1..mu_i(o_i)..a_N) + logit_reg * mean(logits^2), averaged over the members.
 
-    a_i is re-sampled from the current actor; the others' actions come from the batch. The
-    critic's parameters enter detached so this loss sends no gradient into the critic. The
-    logit penalty (reference code: 1e-3) keeps logits from running off to saturate the softmax.
+    a_i is re-sampled from the current actor; the others' actions are `others` (default: the
+    batch's, as in the paper). The critic's parameters enter detached so this loss sends no
+    gradient into the critic. The logit penalty (reference code: 1e-3) keeps logits from
+    running off to saturate the head.
     """
-    logits = actor(batch.obs[i])
-    action = actor.action(logits, temperature, generator)
-    acts = [action if k == i else batch.act[k] for k in seen]
+    logits = actor(stacked(batch.obs, members))
+    actions = actor.action(logits, temperature, generator).split(len(batch.obs[0]))
+    own = dict(zip(members, actions, strict=True))
+    acts = others if others is not None else batch.act
     frozen = {name: p.detach() for name, p in critic.named_parameters()}
-    q = torch.func.functional_call(critic, frozen, ([batch.obs[k] for k in seen], acts))
+    x = _view(members, seen, lambda _i, k: batch.obs[k])
+    a = _view(members, seen, lambda i, k: own[i] if k == i else acts[k])
+    q = torch.func.functional_call(critic, frozen, (x, a))
     reg = torch.mean(logits**2)
     loss = -q.mean() + logit_reg * reg
     return loss, {"actor_loss": loss.item(), "logits_sq": reg.item()}
@@ -153,21 +189,31 @@ class MADDPG:
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(seed + 1)
         centralized = cfg.name in ("maddpg", "matd3")
-        self.seen = [critic_inputs(spec, i, centralized) for i in range(spec.n_agents)]
-        self.actors = make_actors(spec, cfg.hidden, cfg.box_head).to(self.device)
+        # Agents of one group share an actor and a critic (algo.share_params); else one each.
+        self.groups = agent_groups(spec, cfg.share_params)
+        group_of = {i: g for g in self.groups for i in g}
+        self.seen = [critic_inputs(spec, i, centralized, group_of[i]) for i in range(spec.n_agents)]
+        self.actors = make_actors(spec, cfg.hidden, cfg.box_head, self.groups).to(self.device)
         self.actor_list = as_actors(self.actors)  # typed once, not on every update
         # critics[j][i]: agent i's j-th critic; MATD3 keeps two per agent, the others one.
         n_critics = 2 if cfg.name == "matd3" else 1
         self.critics = nn.ModuleList(
-            make_critics(spec, cfg.hidden, centralized).to(self.device) for _ in range(n_critics)
+            make_critics(spec, cfg.hidden, centralized, self.groups).to(self.device)
+            for _ in range(n_critics)
         )
+        # deepcopy keeps the sharing: a group's members share one target network too.
         self.target_actors = copy.deepcopy(self.actors).requires_grad_(False)
+        self.target_actor_list = as_actors(self.target_actors)
         self.target_critics = copy.deepcopy(self.critics).requires_grad_(False)
-        self.actor_opts = [torch.optim.Adam(a.parameters(), lr=cfg.actor_lr) for a in self.actors]
+        # One optimiser per group's network, so a shared network steps once per update.
+        self.actor_opts = [
+            torch.optim.Adam(self.actors[g[0]].parameters(), lr=cfg.actor_lr) for g in self.groups
+        ]
         self.critic_opts = [
-            [torch.optim.Adam(c.parameters(), lr=cfg.critic_lr) for c in group]
+            [torch.optim.Adam(group[g[0]].parameters(), lr=cfg.critic_lr) for g in self.groups]
             for group in _groups(self.critics)
         ]
+        self.labels = ["+".join(spec.agents[i].name for i in g) for g in self.groups]
         # TD3 updates the actors (and their targets) less often than the critics.
         self.policy_delay = 2 if cfg.name == "matd3" else 1
         self.updates = 0
@@ -184,30 +230,31 @@ class MADDPG:
             for param_group in opt.param_groups:
                 param_group["lr"] = lr * scale
         batch = to_batch(sample, self.device)
-        next_actions = target_actions(
-            self.target_actors, batch.next_obs, self.loss_temperature, self.generator
-        )
+        t, gen = self.loss_temperature, self.generator
+        next_actions = group_actions(self.target_actor_list, self.groups, batch.next_obs, t, gen)
         update_actors = self.updates % self.policy_delay == 0
+        others = None  # the batch's actions, as in the paper
+        if update_actors and cfg.others_actions == "current":
+            others = group_actions(self.actor_list, self.groups, batch.obs, t, gen)
         metrics: dict[str, float] = {}
-        for i in range(self.spec.n_agents):
-            name = self.spec.agents[i].name
-            targets = [group[i] for group in _groups(self.target_critics)]
-            y = critic_target(i, batch, targets, next_actions, self.seen[i], cfg.gamma)
+        for g, members in enumerate(self.groups):
+            lead, label = members[0], self.labels[g]
+            targets = [group[lead] for group in _groups(self.target_critics)]
+            y = critic_target(members, batch, targets, next_actions, self.seen, cfg.gamma)
             pairs = zip(_groups(self.critics), self.critic_opts, strict=True)
             for j, (group, opts) in enumerate(pairs):
-                loss, m = critic_loss(i, batch, group[i], y, self.seen[i])
-                m["critic_grad"] = _step(opts[i], loss, group[i].parameters(), cfg.grad_clip)
+                loss, m = critic_loss(members, batch, group[lead], y, self.seen)
+                m["critic_grad"] = _step(opts[g], loss, group[lead].parameters(), cfg.grad_clip)
                 suffix = f"{j + 1}" if j else ""
-                metrics.update({f"{name}/{k}{suffix}": v for k, v in m.items()})
+                metrics.update({f"{label}/{k}{suffix}": v for k, v in m.items()})
             if update_actors:
+                actor = self.actor_list[lead]
                 loss, m = actor_loss(
-                    i, batch, self.actor_list[i], _groups(self.critics)[0][i], self.seen[i],
-                    self.loss_temperature, cfg.logit_reg, self.generator,
+                    members, batch, actor, _groups(self.critics)[0][lead], self.seen, t,
+                    cfg.logit_reg, gen, others,
                 )  # fmt: skip
-                m["actor_grad"] = _step(
-                    self.actor_opts[i], loss, self.actors[i].parameters(), cfg.grad_clip
-                )
-                metrics.update({f"{name}/{k}": v for k, v in m.items()})
+                m["actor_grad"] = _step(self.actor_opts[g], loss, actor.parameters(), cfg.grad_clip)
+                metrics.update({f"{label}/{k}": v for k, v in m.items()})
         soft_update(self.target_critics, self.critics, cfg.tau)
         if update_actors:
             soft_update(self.target_actors, self.actors, cfg.tau)
