@@ -63,6 +63,9 @@ class AlgoConfig:
     gumbel_in_loss: bool = True
     """Sampled actions in the actor loss and critic target (the paper's code); False: the
     deterministic actions evaluation acts with, the noise only for exploration."""
+    n_step: int = 1
+    """Transitions span n env steps (fewer where the episode ends first): the discounted sum of
+    n rewards, bootstrapped with gamma^n. Workers fold them; 1 is the paper's 1-step target."""
     share_params: bool = False
     """Agents of one team (agent_0, agent_1, ...: the same name up to _<n> and the same spaces)
     share one actor and one centralised critic, trained on all members' transitions; each
@@ -140,6 +143,7 @@ class RunConfig:
 
 _POSITIVE = {
     "max_cycles",
+    "n_step",
     "hidden",
     "actor_lr",
     "critic_lr",

@@ -201,7 +201,8 @@ def learn(
     version, arrays = core.next_weights()
     policy.load(arrays, version)
     k = envs or cfg.worker.envs
-    rollout = Rollout(VectorEnv(cfg.env, spec, env_seeds(cfg.seed, "local", k)), policy)
+    venv = VectorEnv(cfg.env, spec, env_seeds(cfg.seed, "local", k))
+    rollout = Rollout(venv, policy, cfg.algo.n_step, cfg.algo.gamma)
     out = Trained(core, policy)
     start = time.perf_counter()
     try:

@@ -24,6 +24,7 @@ class Transitions(NamedTuple):
     term: tuple[np.ndarray, ...]  # [n] bool: terminated (no bootstrap)
     trunc: np.ndarray  # [n] bool: the episode was cut by the time limit (bootstrap through it)
     version: np.ndarray  # [n] int64: weight version of the policy that chose the action
+    steps: np.ndarray  # [n] uint8: env steps the transition spans (n-step returns; 1 plain)
 
     def __len__(self) -> int:
         return int(self.trunc.shape[0])
@@ -46,6 +47,7 @@ def concat(parts: list[Transitions]) -> Transitions:
         term=per_agent("term"),
         trunc=cat(tuple(p.trunc for p in parts)),
         version=cat(tuple(p.version for p in parts)),
+        steps=cat(tuple(p.steps for p in parts)),
     )
 
 
@@ -59,6 +61,7 @@ def select(t: Transitions, idx: np.ndarray | slice) -> Transitions:
         term=tuple(a[idx] for a in t.term),
         trunc=t.trunc[idx],
         version=t.version[idx],
+        steps=t.steps[idx],
     )
 
 
@@ -73,6 +76,7 @@ class JointReplay:
         self.term = [np.zeros(capacity, np.bool_) for _ in spec.agents]
         self.trunc = np.zeros(capacity, np.bool_)
         self.version = np.zeros(capacity, np.int64)
+        self.steps = np.ones(capacity, np.uint8)
         self.pos = 0  # next slot to write
         self.size = 0
         self.added = 0  # transitions ever added
@@ -95,6 +99,7 @@ class JointReplay:
             self.term[i][idx] = t.term[i]
         self.trunc[idx] = t.trunc
         self.version[idx] = t.version
+        self.steps[idx] = t.steps
         self.pos = int((self.pos + n) % self.capacity)
         self.size = min(self.size + n, self.capacity)
         self.added += n
@@ -115,6 +120,7 @@ class JointReplay:
             term=tuple(self.term[i][idx] for i in k),
             trunc=self.trunc[idx],
             version=self.version[idx],
+            steps=self.steps[idx],
         )
 
     def sample(self, n: int, rng: np.random.Generator) -> Transitions:
@@ -125,6 +131,7 @@ class JointReplay:
         arrays: dict[str, np.ndarray] = {
             "trunc": self.trunc[: self.size],
             "version": self.version[: self.size],
+            "steps": self.steps[: self.size],
             "meta": np.array([self.pos, self.size, self.added, self.capacity], np.int64),
         }
         for i in range(self.spec.n_agents):
@@ -144,4 +151,6 @@ class JointReplay:
                     getattr(self, name)[i][:size] = data[f"{name}_{i}"]
             self.trunc[:size] = data["trunc"]
             self.version[:size] = data["version"]
+            # replays saved before n-step returns hold 1-step transitions only
+            self.steps[:size] = data.get("steps", 1)
         self.pos, self.size, self.added = pos, size, added

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import zlib
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -12,7 +13,7 @@ import torch
 
 from common.config import AlgoConfig, EnvConfig
 from common.networks import as_actors, make_actors
-from common.replay import Transitions
+from common.replay import Transitions, concat, select
 from common.specs import EnvSpec, make_env
 
 
@@ -141,6 +142,7 @@ class VectorEnv:
             term=tuple(term_a[:, i] for i in range(spec.n_agents)),
             trunc=trunc_a,
             version=np.zeros(self.n, np.int64),
+            steps=np.ones(self.n, np.uint8),
         )
         new_obs = list(next_obs)
         for j in (int(x) for x in np.flatnonzero(done)):
@@ -157,12 +159,61 @@ class VectorEnv:
             env.close()
 
 
+class NStep:
+    """Folds the 1-step transitions of K lockstep envs into n-step ones.
+
+    The transition of step t becomes (o_t, a_t, sum_k gamma^k r_{t+k}, o_{t+m}, the end's
+    termination, steps = m) with m = n, or fewer where the episode ends first; it comes out m
+    steps later, exactly once.
+    """
+
+    def __init__(self, n: int, gamma: float):
+        self.n, self.gamma = n, gamma
+        self.window: deque[Transitions] = deque(maxlen=n)  # the last n steps, oldest first
+        self.age = np.zeros(0, np.int64)  # per env: steps of its current episode, capped at n
+
+    def push(self, t: Transitions) -> Transitions:
+        if self.n == 1:
+            return t
+        if len(self.age) != len(t):
+            self.age = np.zeros(len(t), np.int64)
+        self.window.append(t)
+        self.age = np.minimum(self.age + 1, self.n)
+        done = np.all(t.term, axis=0) | t.trunc
+        parts = []
+        for m in range(1, len(self.window) + 1):  # the transitions that began m steps back
+            idx = np.flatnonzero((m <= self.age) & ((m == self.n) | done))
+            if not idx.size:
+                continue
+            first = self.window[-m]
+            rew = [np.zeros(idx.size, np.float32) for _ in t.rew]
+            for k in range(m):
+                for i, r in enumerate(self.window[-m + k].rew):
+                    rew[i] += np.float32(self.gamma**k) * r[idx]
+            parts.append(
+                Transitions(
+                    obs=tuple(o[idx] for o in first.obs),
+                    act=tuple(a[idx] for a in first.act),
+                    rew=tuple(rew),
+                    next_obs=tuple(o[idx] for o in t.next_obs),
+                    term=tuple(x[idx] for x in t.term),
+                    trunc=t.trunc[idx],
+                    version=first.version[idx],
+                    steps=np.full(idx.size, m, np.uint8),
+                )
+            )
+        self.age[done] = 0
+        return concat(parts) if parts else select(t, slice(0, 0))
+
+
 class Rollout:
     """A policy acting in a VectorEnv with exploration; yields stamped transitions."""
 
-    def __init__(self, venv: VectorEnv, policy: Policy):
+    def __init__(self, venv: VectorEnv, policy: Policy, n_step: int = 1, gamma: float = 1.0):
         self.venv = venv
         self.policy = policy
+        self.fold = NStep(n_step, gamma)
+        self.most = venv.n * n_step  # the most transitions one step can yield
         self.steps = 0  # joint transitions produced
         venv.reset()
 
@@ -171,5 +222,6 @@ class Rollout:
         actions = env_actions(self.policy.spec, soft)
         t, episodes = self.venv.step(actions)
         t.version[:] = self.policy.version
+        t = self.fold.push(t)
         self.steps += len(t)
         return t, episodes

@@ -136,6 +136,7 @@ def encode_transitions(m: TransitionMsg) -> bytes:
             "n": len(t),
             "trunc": np.ascontiguousarray(t.trunc, "u1").tobytes(),
             "version": np.ascontiguousarray(t.version, "<i8").tobytes(),
+            "steps": np.ascontiguousarray(t.steps, "u1").tobytes(),
             "agents": agents,
             "episodes": [[float(r), int(n)] for r, n in m.episodes],
         }
@@ -174,6 +175,11 @@ def decode_transitions(data: bytes, spec: EnvSpec) -> TransitionMsg:
     if trunc.max(initial=0) > 1:
         raise WireError("bad_value", "trunc is not boolean")
     version = _array(obj.get("version"), "version", "<i8", (n,), False)
+    steps = np.ones(n, np.uint8)  # absent: 1-step transitions, as before n-step returns
+    if obj.get("steps") is not None:
+        steps = _array(obj["steps"], "steps", "u1", (n,), False)
+        if steps.min(initial=1) < 1:
+            raise WireError("bad_value", "steps must be >= 1")
     episodes = []
     for e in _get(obj, "episodes", list):
         ok = isinstance(e, list) and len(e) == 2 and isinstance(e[0], float | int)
@@ -188,6 +194,7 @@ def decode_transitions(data: bytes, spec: EnvSpec) -> TransitionMsg:
         term=tuple(fields["term"]),
         trunc=trunc.astype(np.bool_),
         version=version.astype(np.int64),
+        steps=steps.astype(np.uint8),
     )
     return TransitionMsg(
         worker, incarnation, _uint(obj, "seq"), _uint(obj, "env_steps"), t, episodes

@@ -141,7 +141,7 @@ def run(
             return 130 if stop.signal is not None else 1
         log.info("got weights version %d", policy.version)
         venv = VectorEnv(cfg.env, spec, env_seeds(cfg.seed, worker, envs))
-        rollout = Rollout(venv, policy)
+        rollout = Rollout(venv, policy, cfg.algo.n_step, cfg.algo.gamma)
         try:
             _loop(cfg, worker, me, rollout, weights, credit, pub, metrics_pub, stop)
         finally:
@@ -194,7 +194,7 @@ def _loop(
     metrics_pub: Any,
     stop: StopFlag,
 ) -> None:
-    k = rollout.venv.n
+    k = rollout.most  # one step yields at most this many transitions
     batch_n = cfg.worker.batch_transitions
     pending: list[Transitions] = []
     pending_n = 0

@@ -43,6 +43,7 @@ def random_transitions(n: int, seed: int = 0, spec: EnvSpec = SPEC) -> Transitio
         term=tuple(rng.random(n) < 0.2 for _ in spec.agents),
         trunc=rng.random(n) < 0.1,
         version=np.zeros(n, np.int64),
+        steps=rng.integers(1, 4, n).astype(np.uint8),
     )
 
 
@@ -90,7 +91,8 @@ def test_critic_loss_puts_no_gradient_into_actors_or_targets() -> None:
 
 
 def test_critic_target_is_the_bellman_backup() -> None:
-    """y = r + gamma (1 - terminated) Q'(x', a'): truncation alone still bootstraps."""
+    """y = r + gamma^m (1 - terminated) Q'(x', a') for a transition of m steps: truncation alone
+    still bootstraps."""
     algo = make()
     t = random_transitions(64)
     batch = to_batch(t, algo.device)
@@ -100,7 +102,7 @@ def test_critic_target_is_the_bellman_backup() -> None:
     _, m = critic_loss([0], batch, Q(algo, 0), y, algo.seen)
     with torch.no_grad():
         q_next = Q(algo, 0, target=True)(list(batch.next_obs), nxt)
-    y = batch.rew[0] + 0.9 * (1 - batch.term[0]) * q_next
+    y = batch.rew[0] + 0.9**batch.steps * (1 - batch.term[0]) * q_next
     assert m["target"] == pytest.approx(y.mean().item(), rel=1e-5)
     assert bool((t.trunc & ~t.term[0]).any())  # the batch holds truncated, unterminated rows
 
@@ -247,7 +249,7 @@ def test_matd3_twin_critics_clipped_target_and_delayed_actors() -> None:
     y = critic_target([1], batch, twins, nxt, algo.seen, 0.9)
     with torch.no_grad():
         qs = [t(list(batch.next_obs), nxt) for t in twins]
-    expected = batch.rew[1] + 0.9 * (1 - batch.term[1]) * torch.minimum(*qs)
+    expected = batch.rew[1] + 0.9**batch.steps * (1 - batch.term[1]) * torch.minimum(*qs)
     assert torch.allclose(y, expected)
     actor_before = copy.deepcopy(algo.actors.state_dict())
     m1 = algo.update(random_transitions(64))  # update 0: critics and actors

@@ -76,5 +76,6 @@ def test_save_and_load(tmp_path) -> None:
     for name in ("obs", "act", "rew", "next_obs", "term"):
         for i in range(2):
             assert np.array_equal(getattr(a, name)[i], getattr(b, name)[i])
+    assert np.array_equal(a.steps, b.steps) and a.steps.max() > 1  # n-step horizons kept
     with pytest.raises(ValueError, match="capacity"):
         JointReplay(SPEC, capacity=9).load(tmp_path / "r.npz")

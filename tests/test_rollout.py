@@ -11,6 +11,7 @@ from common.config import ConfigError
 from common.evaluation import evaluate
 from common.learner import LearnerCore, learn, policy_from_checkpoint
 from common.networks import as_actors
+from common.replay import Transitions, concat
 from common.rollout import Policy, Rollout, VectorEnv, env_actions, env_seeds
 from common.specs import env_spec, make_env
 
@@ -132,3 +133,42 @@ def test_checkpoints_keep_their_action_head(tmp_path: Path) -> None:
     torch.save(state, path)
     _, _, policy = policy_from_checkpoint(path)
     assert [a.head for a in as_actors(policy.actors)] == ["softmax"]
+
+
+def _stream(policy: Policy, n_step: int, gamma: float, steps: int) -> list[Transitions]:
+    spec = policy.spec
+    rollout = Rollout(VectorEnv(SPREAD.env, spec, [5, 6]), policy, n_step, gamma)
+    try:
+        return [rollout.step()[0] for _ in range(steps)]
+    finally:
+        rollout.venv.close()
+
+
+SPREAD = config.from_dict({"env": {"name": "simple_spread_v3", "max_cycles": 5}})
+
+
+def test_n_step_transitions_fold_the_one_step_stream() -> None:
+    """n = 3 on real envs: every step's transition comes out once, with the discounted sum of
+    the next 3 rewards (fewer at the episode's end), the observation 3 steps on, and steps."""
+    spec = env_spec(SPREAD.env)
+    policies = [Policy(spec, config.AlgoConfig(hidden=8), 0) for _ in range(2)]
+    policies[1].actors.load_state_dict(policies[0].actors.state_dict())  # the same actions
+    one = concat(_stream(policies[0], 1, 0.9, 10))
+    three = concat(_stream(policies[1], 3, 0.9, 10))
+    assert len(three) == len(one) == 20  # 2 envs x 2 episodes of 5 steps, all flushed
+    row = {one.obs[0][j].tobytes(): j for j in range(len(one))}
+    seen = set()
+    for j in range(len(three)):
+        s = row[three.obs[0][j].tobytes()]  # the 1-step transition this one starts at
+        seen.add(s)
+        env, t = s % 2, s // 2
+        m = min(3, 5 - t % 5)  # episodes of 5 steps
+        assert three.steps[j] == m
+        ends = [(t + k) * 2 + env for k in range(m)]
+        for i in range(spec.n_agents):
+            want = sum(0.9**k * one.rew[i][e] for k, e in enumerate(ends))
+            assert three.rew[i][j] == pytest.approx(want, rel=1e-5)
+            assert np.array_equal(three.next_obs[i][j], one.next_obs[i][ends[-1]])
+            assert np.array_equal(three.act[i][j], one.act[i][s])
+        assert three.trunc[j] == one.trunc[ends[-1]]
+    assert len(seen) == 20

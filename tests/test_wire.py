@@ -28,6 +28,7 @@ def transition_msgs(draw: st.DrawFn) -> wire.TransitionMsg:
         term=tuple(rng.random(n) < 0.5 for _ in SPEC.agents),
         trunc=rng.random(n) < 0.5,
         version=rng.integers(0, 10**6, n),
+        steps=rng.integers(1, 4, n).astype(np.uint8),
     )
     episodes = draw(st.lists(st.tuples(floats.map(float), st.integers(1, 1000)), max_size=5))
     worker = draw(st.from_regex(r"[A-Za-z0-9_.\-]{1,64}", fullmatch=True))
@@ -69,6 +70,7 @@ def _valid_obj(n: int = 4) -> dict:
             term=tuple(np.zeros(n, bool) for _ in SPEC.agents),
             trunc=np.zeros(n, bool),
             version=np.zeros(n, np.int64),
+            steps=np.ones(n, np.uint8),
         ),
     )  # fmt: skip
     return msgpack.unpackb(wire.encode_transitions(m))
@@ -93,6 +95,7 @@ MUTATIONS = {
     "bad_worker": lambda o: o.update(worker="../etc"),
     "bad_episodes": lambda o: o.update(episodes=[["x", 1]]),
     "n_mismatch": lambda o: o.update(n=5),
+    "zero_steps": lambda o: o.update(steps=b"\x00" * 4),
 }
 
 
@@ -103,8 +106,17 @@ def test_malformed_fields_are_refused_with_a_reason(name: str) -> None:
     with pytest.raises(WireError) as e:
         wire.decode_transitions(msgpack.packb(obj), SPEC)
     expected = {"wrong_agents": "bad_shape", "bool_field": "bad_value", "bad_worker": "bad_value",
-                "bad_episodes": "bad_value", "n_mismatch": "bad_shape"}  # fmt: skip
+                "bad_episodes": "bad_value", "n_mismatch": "bad_shape",
+                "zero_steps": "bad_value"}  # fmt: skip
     assert e.value.reason == expected.get(name, name)
+
+
+def test_transitions_without_steps_are_one_step() -> None:
+    """A worker from before n-step returns sends no steps: its transitions span one step."""
+    obj = _valid_obj()
+    del obj["steps"]
+    out = wire.decode_transitions(msgpack.packb(obj), SPEC)
+    assert out.transitions.steps.tolist() == [1, 1, 1, 1]
 
 
 def test_oversized_and_non_map_messages() -> None:

@@ -37,6 +37,7 @@ class Batch(NamedTuple):
     rew: tuple[torch.Tensor, ...]
     next_obs: tuple[torch.Tensor, ...]
     term: tuple[torch.Tensor, ...]  # float 0/1
+    steps: torch.Tensor  # float: env steps each transition spans (n-step returns)
 
 
 def to_batch(t: Transitions, device: torch.device) -> Batch:
@@ -49,6 +50,7 @@ def to_batch(t: Transitions, device: torch.device) -> Batch:
         rew=tt(t.rew),
         next_obs=tt(t.next_obs),
         term=tuple(torch.as_tensor(a, device=device, dtype=torch.float32) for a in t.term),
+        steps=torch.as_tensor(t.steps, device=device, dtype=torch.float32),
     )
 
 
@@ -91,18 +93,20 @@ def critic_target(
     seen: Sequence[Sequence[int]],
     gamma: float,
 ) -> torch.Tensor:
-    """y_i = r_i + gamma (1 - terminated_i) Q'_i(x', a') for each member i, stacked.
+    """y_i = r_i + gamma^m (1 - terminated_i) Q'_i(x', a') for each member i, stacked.
 
-    a' are the target actors' actions on the next observations. With two target critics
-    (MATD3) Q' is the smaller of the two: clipped double Q against overestimation (Fujimoto
-    et al., 2018). Truncation is not termination: a time-limit cut still bootstraps.
+    a' are the target actors' actions on the next observations. A transition spanning m
+    steps (n-step returns) carries the discounted sum of its m rewards in r_i. With two target
+    critics (MATD3) Q' is the smaller of the two: clipped double Q against overestimation
+    (Fujimoto et al., 2018). Truncation is not termination: a time-limit cut still bootstraps.
     """
     with torch.no_grad():
         x = _view(members, seen, lambda _i, k: batch.next_obs[k])
         a = _view(members, seen, lambda _i, k: next_actions[k])
         q_next = torch.stack([tc(x, a) for tc in target_critics]).min(dim=0).values
         rew, term = stacked(batch.rew, members), stacked(batch.term, members)
-        return rew + gamma * (1.0 - term) * q_next
+        discount = (gamma**batch.steps).repeat(len(members))
+        return rew + discount * (1.0 - term) * q_next
 
 
 def critic_loss(
