@@ -63,6 +63,11 @@ class AlgoConfig:
     gumbel_in_loss: bool = True
     """Sampled actions in the actor loss and critic target (the paper's code); False: the
     deterministic actions evaluation acts with, the noise only for exploration."""
+    layer_norm: bool = False
+    """Layer normalisation of the hidden layers of actors and critics."""
+    obs_norm: bool = False
+    """Actors and critics see each observation standardised by the running mean and std of the
+    observations the learner has trained on (sent to workers with the weights)."""
     n_step: int = 1
     """Transitions span n env steps (fewer where the episode ends first): the discounted sum of
     n rewards, bootstrapped with gamma^n. Workers fold them; 1 is the paper's 1-step target."""

@@ -138,7 +138,7 @@ class LearnerCore:
 
 
 # The algo keys that fix what the weights mean.
-ARCHITECTURE = ("name", "hidden", "box_head", "share_params")
+ARCHITECTURE = ("name", "hidden", "box_head", "share_params", "layer_norm", "obs_norm")
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
@@ -153,7 +153,8 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     # Checkpoints from before algo.box_head existed were all trained with the softmax head.
     algo = state["config"].setdefault("algo", {})
     algo.setdefault("box_head", "softmax")
-    algo.setdefault("share_params", False)  # nor shared networks before algo.share_params
+    for key in ("share_params", "layer_norm", "obs_norm"):  # all off before the keys existed
+        algo.setdefault(key, False)
     return state
 
 

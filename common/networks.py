@@ -5,37 +5,105 @@ from __future__ import annotations
 import re
 from collections.abc import Callable
 
+import numpy as np
 import torch
 from torch import nn
 
 from common.specs import EnvSpec
 
 
-def mlp(inputs: int, outputs: int, hidden: int) -> nn.Sequential:
-    """Two hidden ReLU layers, as in the MADDPG reference code."""
-    return nn.Sequential(
-        nn.Linear(inputs, hidden),
-        nn.ReLU(),
-        nn.Linear(hidden, hidden),
-        nn.ReLU(),
-        nn.Linear(hidden, outputs),
-    )
+def mlp(inputs: int, outputs: int, hidden: int, layer_norm: bool = False) -> nn.Sequential:
+    """Two hidden ReLU layers, as in the MADDPG reference code; with `layer_norm`, each hidden
+    layer's pre-activations are layer-normalised (Ba et al., 2016)."""
+
+    def block(n_in: int) -> list[nn.Module]:
+        return [nn.Linear(n_in, hidden), *([nn.LayerNorm(hidden)] if layer_norm else []), nn.ReLU()]
+
+    return nn.Sequential(*block(inputs), *block(hidden), nn.Linear(hidden, outputs))
 
 
-class Actor(nn.Module):
+class Normalised(nn.Module):
+    """With `normalised`, a network that first maps its input x to (x - in_mean) / in_std:
+    buffers the learner sets from the observations it trains on, which travel to workers and
+    into checkpoints with the weights."""
+
+    in_mean: torch.Tensor
+    in_std: torch.Tensor
+
+    def __init__(self, inputs: int, normalised: bool):
+        super().__init__()
+        self.normalised = normalised
+        if normalised:
+            self.register_buffer("in_mean", torch.zeros(inputs))
+            self.register_buffer("in_std", torch.ones(inputs))
+
+    def normalise(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.in_mean) / self.in_std if self.normalised else x
+
+    def set_stats(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        with torch.no_grad():
+            self.in_mean.copy_(mean)
+            self.in_std.copy_(std)
+
+
+class RunningMoments:
+    """Mean and standard deviation of everything seen so far (Chan et al.'s parallel update),
+    for observation normalisation. The std has a floor, so a constant input maps to 0."""
+
+    def __init__(self, dim: int, floor: float = 1e-2):
+        self.count = 0
+        self.mean = np.zeros(dim)
+        self.m2 = np.zeros(dim)
+        self.floor = floor
+
+    def update(self, x: np.ndarray) -> None:
+        n = len(x)
+        if not n:
+            return
+        mean, var = x.mean(axis=0), x.var(axis=0)
+        total = self.count + n
+        delta = mean - self.mean
+        self.mean = self.mean + delta * n / total
+        self.m2 = self.m2 + var * n + delta**2 * self.count * n / total
+        self.count = total
+
+    @property
+    def std(self) -> np.ndarray:
+        var = self.m2 / self.count if self.count else np.ones_like(self.m2)
+        return np.maximum(np.sqrt(var), self.floor)
+
+    def state(self) -> dict[str, torch.Tensor]:
+        return {"count": torch.tensor(self.count), "mean": torch.from_numpy(self.mean),
+                "m2": torch.from_numpy(self.m2)}  # fmt: skip
+
+    def load(self, state: dict[str, torch.Tensor]) -> None:
+        self.count = int(state["count"])
+        self.mean, self.m2 = state["mean"].numpy().copy(), state["m2"].numpy().copy()
+
+
+class Actor(Normalised):
     """mu_i(o_i): observation -> action logits, and the head that turns logits into actions:
     "softmax" (a point of the simplex; categorical for discrete agents) or "sigmoid" (each
     component in (0, 1) on its own)."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int, head: str = "softmax"):
-        super().__init__()
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        hidden: int,
+        head: str = "softmax",
+        *,
+        layer_norm: bool = False,
+        obs_norm: bool = False,
+    ):
+        super().__init__(obs_dim, obs_norm)
         if head not in ("softmax", "sigmoid"):
             raise ValueError(f"unknown action head {head!r}")
         self.head = head
-        self.net = mlp(obs_dim, act_dim, hidden)
+        self.net = mlp(obs_dim, act_dim, hidden, layer_norm)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(obs)
+        return self.net(self.normalise(obs))
 
     def action(
         self,
@@ -50,15 +118,17 @@ class Actor(nn.Module):
         return soft_action(logits, temperature, generator)
 
 
-class Critic(nn.Module):
+class Critic(Normalised):
     """Q_i(x, a): concatenated observations and actions -> scalar value."""
 
-    def __init__(self, input_dim: int, hidden: int):
-        super().__init__()
-        self.net = mlp(input_dim, 1, hidden)
+    def __init__(
+        self, input_dim: int, hidden: int, *, layer_norm: bool = False, obs_norm: bool = False
+    ):
+        super().__init__(input_dim, obs_norm)
+        self.net = mlp(input_dim, 1, hidden, layer_norm)
 
     def forward(self, obs: list[torch.Tensor], acts: list[torch.Tensor]) -> torch.Tensor:
-        return self.net(torch.cat([*obs, *acts], dim=-1)).squeeze(-1)
+        return self.net(self.normalise(torch.cat([*obs, *acts], dim=-1))).squeeze(-1)
 
 
 def agent_groups(spec: EnvSpec, share: bool) -> list[list[int]]:
@@ -110,28 +180,39 @@ def _shared(groups: list[list[int]], build: Callable[[int], nn.Module]) -> nn.Mo
 
 
 def make_actors(
-    spec: EnvSpec, hidden: int, box_head: str = "softmax", groups: list[list[int]] | None = None
+    spec: EnvSpec,
+    hidden: int,
+    box_head: str = "softmax",
+    groups: list[list[int]] | None = None,
+    **arch: bool,
 ) -> nn.ModuleList:
     """One actor per agent (or per group, listed for each member); Box agents get `box_head`,
-    discrete ones are categorical."""
+    discrete ones are categorical. `arch`: Actor's layer_norm and obs_norm."""
 
     def build(i: int) -> nn.Module:
         a = spec.agents[i]
-        return Actor(a.obs_dim, a.act_dim, hidden, "softmax" if a.discrete else box_head)
+        head = "softmax" if a.discrete else box_head
+        return Actor(a.obs_dim, a.act_dim, hidden, head, **arch)
 
     return _shared(groups or agent_groups(spec, False), build)
 
 
 def make_critics(
-    spec: EnvSpec, hidden: int, centralized: bool, groups: list[list[int]] | None = None
+    spec: EnvSpec,
+    hidden: int,
+    centralized: bool,
+    groups: list[list[int]] | None = None,
+    **arch: bool,
 ) -> nn.ModuleList:
-    """One critic per agent (or per group, listed for each member)."""
+    """One critic per agent (or per group, listed for each member). `arch`: Critic's
+    layer_norm and obs_norm."""
     groups = groups or agent_groups(spec, False)
     group_of = {i: g for g in groups for i in g}
 
     def build(i: int) -> nn.Module:
         seen = critic_inputs(spec, i, centralized, group_of[i])
-        return Critic(sum(spec.agents[k].obs_dim + spec.agents[k].act_dim for k in seen), hidden)
+        dim = sum(spec.agents[k].obs_dim + spec.agents[k].act_dim for k in seen)
+        return Critic(dim, hidden, **arch)
 
     return _shared(groups, build)
 

@@ -23,7 +23,9 @@ class Policy:
     def __init__(self, spec: EnvSpec, algo: AlgoConfig, seed: int):
         self.spec = spec
         self.temperature = algo.temperature
-        self.actors = make_actors(spec, algo.hidden, algo.box_head).requires_grad_(False)
+        arch = {"layer_norm": algo.layer_norm, "obs_norm": algo.obs_norm}
+        actors = make_actors(spec, algo.hidden, algo.box_head, None, **arch)
+        self.actors = actors.requires_grad_(False)
         self.heads = as_actors(self.actors)  # the same modules, typed; weights load in place
         self.generator = torch.Generator()
         self.generator.manual_seed(seed)

@@ -346,3 +346,45 @@ def test_current_others_replace_the_batch_actions_in_the_actor_loss() -> None:
     replay = actor_loss([1], other, algo.actors[1], Q(algo, 1), algo.seen, None, 1e-3, None)
     assert losses[0] == losses[1] != replay[0].item()
     assert np.isfinite(algo.update(random_transitions(64))["listener/actor_loss"])
+
+
+def test_running_moments_match_the_whole_data() -> None:
+    from common.networks import RunningMoments
+
+    x = np.random.default_rng(0).normal(3.0, 2.0, size=(1000, 4))
+    x[:, 3] = 7.0  # a constant input: std at the floor, so it maps to 0
+    m = RunningMoments(4)
+    for part in np.array_split(x, 7):
+        m.update(part)
+    assert np.allclose(m.mean, x.mean(axis=0)) and np.allclose(m.std[:3], x.std(axis=0)[:3])
+    assert m.std[3] == pytest.approx(1e-2)
+
+
+def test_obs_norm_standardises_actor_and_critic_inputs_and_travels_with_the_weights() -> None:
+    from common.rollout import Policy
+
+    cfg = config.AlgoConfig(hidden=16, obs_norm=True, layer_norm=True, gumbel_in_loss=False)
+    algo = MADDPG(SPEC, cfg, seed=0)
+    t = random_transitions(64)
+    for i in range(2):
+        t.obs[i][:] = t.obs[i] * 5.0 + 2.0
+    algo.update(t)
+    mean = [t.obs[i].mean(axis=0) for i in range(2)]
+    assert np.allclose(algo.actor_list[1].in_mean.numpy(), mean[1], atol=1e-5)
+    assert np.allclose(algo.target_actor_list[1].in_std.numpy(), t.obs[1].std(axis=0), atol=1e-4)
+    critic_mean = Q(algo, 0, target=True).in_mean.numpy()  # type: ignore[union-attr]
+    assert np.allclose(critic_mean, np.concatenate([*mean, np.zeros(3 + 5)]), atol=1e-5)
+    assert any(isinstance(m, torch.nn.LayerNorm) for m in algo.actors.modules())
+    policy = Policy(SPEC, cfg, 0)  # a worker: the statistics arrive with the weights
+    policy.load(algo.actor_arrays(), 1)
+    obs = [t.obs[i][:5] for i in range(2)]
+    with torch.no_grad():
+        want = torch.sigmoid(algo.actors[1](torch.from_numpy(obs[1]))).numpy()
+    assert np.allclose(policy.act(obs, explore=False)[1], want, atol=1e-6)
+    other, buf = MADDPG(SPEC, cfg, seed=5), io.BytesIO()
+    torch.save(algo.state_dict(), buf)  # as a checkpoint goes (in memory, Adam shares state)
+    buf.seek(0)
+    other.load_state_dict(torch.load(buf, weights_only=True))
+    assert other.obs_stats[0].count == 64
+    t2 = random_transitions(64, seed=4)
+    assert other.update(t2) == algo.update(t2)

@@ -19,6 +19,8 @@ from torch import nn
 from common.config import AlgoConfig
 from common.networks import (
     Actor,
+    Normalised,
+    RunningMoments,
     agent_groups,
     as_actors,
     critic_inputs,
@@ -197,12 +199,14 @@ class MADDPG:
         self.groups = agent_groups(spec, cfg.share_params)
         group_of = {i: g for g in self.groups for i in g}
         self.seen = [critic_inputs(spec, i, centralized, group_of[i]) for i in range(spec.n_agents)]
-        self.actors = make_actors(spec, cfg.hidden, cfg.box_head, self.groups).to(self.device)
+        arch = {"layer_norm": cfg.layer_norm, "obs_norm": cfg.obs_norm}
+        self.actors = make_actors(spec, cfg.hidden, cfg.box_head, self.groups, **arch)
+        self.actors.to(self.device)
         self.actor_list = as_actors(self.actors)  # typed once, not on every update
         # critics[j][i]: agent i's j-th critic; MATD3 keeps two per agent, the others one.
         n_critics = 2 if cfg.name == "matd3" else 1
         self.critics = nn.ModuleList(
-            make_critics(spec, cfg.hidden, centralized, self.groups).to(self.device)
+            make_critics(spec, cfg.hidden, centralized, self.groups, **arch).to(self.device)
             for _ in range(n_critics)
         )
         # deepcopy keeps the sharing: a group's members share one target network too.
@@ -218,6 +222,10 @@ class MADDPG:
             for group in _groups(self.critics)
         ]
         self.labels = ["+".join(spec.agents[i].name for i in g) for g in self.groups]
+        # obs_norm: one running mean and std per group, pooled over its members.
+        self.obs_stats = [
+            RunningMoments(spec.agents[g[0]].obs_dim) for g in self.groups if cfg.obs_norm
+        ]
         # TD3 updates the actors (and their targets) less often than the critics.
         self.policy_delay = 2 if cfg.name == "matd3" else 1
         self.updates = 0
@@ -233,6 +241,8 @@ class MADDPG:
         ]:
             for param_group in opt.param_groups:
                 param_group["lr"] = lr * scale
+        if self.obs_stats:
+            self._normalise(sample.obs)
         batch = to_batch(sample, self.device)
         t, gen = self.loss_temperature, self.generator
         next_actions = group_actions(self.target_actor_list, self.groups, batch.next_obs, t, gen)
@@ -266,6 +276,28 @@ class MADDPG:
         metrics["lr_scale"] = scale
         return metrics
 
+    def _normalise(self, obs: tuple[np.ndarray, ...]) -> None:
+        """Fold the sampled observations into the running statistics and set every network's
+        input normalisation from them (critics: the observations they see; actions as is)."""
+        for stats, members in zip(self.obs_stats, self.groups, strict=True):
+            stats.update(np.concatenate([obs[i] for i in members]))
+        per_agent = {i: s for s, g in zip(self.obs_stats, self.groups, strict=True) for i in g}
+
+        def tensor(parts: list[np.ndarray]) -> torch.Tensor:
+            return torch.as_tensor(np.concatenate(parts), dtype=torch.float32)
+
+        for members in self.groups:
+            lead = members[0]
+            mean, std = tensor([per_agent[lead].mean]), tensor([per_agent[lead].std])
+            for actors in (self.actor_list, self.target_actor_list):
+                actors[lead].set_stats(mean, std)
+            seen = self.seen[lead]
+            acts = [np.zeros(self.spec.agents[k].act_dim) for k in seen]
+            mean = tensor([per_agent[k].mean for k in seen] + acts)
+            std = tensor([per_agent[k].std for k in seen] + [a + 1 for a in acts])
+            for critics in (*_groups(self.critics), *_groups(self.target_critics)):
+                typing.cast(Normalised, critics[lead]).set_stats(mean, std)
+
     def actor_arrays(self) -> list[dict[str, np.ndarray]]:
         """Actor parameters as float32 arrays, in spec order: what workers need."""
         return [
@@ -283,6 +315,7 @@ class MADDPG:
             "critic_opts": [[o.state_dict() for o in group] for group in self.critic_opts],
             "generator": self.generator.get_state(),
             "updates": self.updates,
+            "obs_stats": [s.state() for s in self.obs_stats],
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -297,3 +330,5 @@ class MADDPG:
                 o.load_state_dict(s)
         self.generator.set_state(state["generator"])
         self.updates = int(state["updates"])
+        for stats, saved in zip(self.obs_stats, state.get("obs_stats", []), strict=True):
+            stats.load(saved)
