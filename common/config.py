@@ -77,7 +77,9 @@ class AlgoConfig:
     member's critic input puts its own observation and action first."""
     others_actions: str = "replay"
     """The other agents' actions in an actor's loss: "replay", those in the sampled batch (the
-    paper), or "current", what their current actors do in the sampled states."""
+    paper); "current", what their current actors do in the sampled states; "joint", the same
+    with the gradient flowing through them too (a centralised policy gradient: each actor
+    learns from every critic it moves, e.g. a team's shared actor from all its seats)."""
     lr_final_fraction: float = 1.0
     """Learning rates decay linearly to this fraction of their start value ..."""
     lr_decay_updates: int = 0
@@ -180,7 +182,7 @@ _NON_NEGATIVE = {
 _CHOICES = {
     "algo.name": ("maddpg", "ddpg", "matd3"),
     "algo.box_head": ("sigmoid", "softmax"),
-    "algo.others_actions": ("replay", "current"),
+    "algo.others_actions": ("replay", "current", "joint"),
 }
 
 

@@ -388,3 +388,20 @@ def test_obs_norm_standardises_actor_and_critic_inputs_and_travels_with_the_weig
     assert other.obs_stats[0].count == 64
     t2 = random_transitions(64, seed=4)
     assert other.update(t2) == algo.update(t2)
+
+
+def test_joint_others_carry_the_gradient_to_every_actor() -> None:
+    """others_actions = joint: the listener's loss moves the speaker's actor too (a centralised
+    policy gradient); with current others it does not."""
+    for mode, speaker_moved in (("current", False), ("joint", True)):
+        algo = MADDPG(SPEC, config.AlgoConfig(hidden=16, others_actions=mode), seed=0)
+        batch = to_batch(random_transitions(32), algo.device)
+        zero_grads(algo)
+        others = group_actions(algo.actor_list, algo.groups, batch.obs, 1.0, None, mode == "joint")
+        loss, _ = actor_loss([1], batch, algo.actors[1], Q(algo, 1), algo.seen, 1.0, 1e-3, None,
+                             others)  # fmt: skip
+        loss.backward()
+        assert all(g is not None for g in grads(algo.actors[1]))
+        assert all((g is not None) == speaker_moved for g in grads(algo.actors[0]))
+        assert all(g is None for g in grads(algo.critics))
+        assert np.isfinite(algo.update(random_transitions(64))["listener/actor_loss"])

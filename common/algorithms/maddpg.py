@@ -75,10 +75,12 @@ def group_actions(
     obs: tuple[torch.Tensor, ...],
     temperature: float | None,
     generator: torch.Generator | None,
+    grad: bool = False,
 ) -> list[torch.Tensor]:
-    """mu_k(o_k) for every agent k without gradient, one pass per group; actors[k] is k's."""
+    """mu_k(o_k) for every agent k, one pass per group; actors[k] is k's. Without gradient
+    unless `grad`."""
     out: list[torch.Tensor] = [obs[0]] * len(obs)
-    with torch.no_grad():
+    with torch.set_grad_enabled(grad):
         for members in groups:
             actor = actors[members[0]]
             actions = actor.action(actor(stacked(obs, members)), temperature, generator)
@@ -262,6 +264,8 @@ class MADDPG:
                 suffix = f"{j + 1}" if j else ""
                 metrics.update({f"{label}/{k}{suffix}": v for k, v in m.items()})
             if update_actors:
+                if cfg.others_actions == "joint":  # a fresh graph for each group's loss
+                    others = group_actions(self.actor_list, self.groups, batch.obs, t, gen, True)
                 actor = self.actor_list[lead]
                 loss, m = actor_loss(
                     members, batch, actor, _groups(self.critics)[0][lead], self.seen, t,
