@@ -27,11 +27,14 @@ def main() -> int:
     ap.add_argument("runs", nargs="+", type=Path, help="folders with summary.json and curve.csv")
     ap.add_argument("--png", type=Path, required=True)
     ap.add_argument("--title", default="")
+    ap.add_argument("--target", nargs=2, type=float, metavar=("RETURN", "REACH"),
+                    help="add a column: the first evaluation with at least both")  # fmt: skip
     a = ap.parse_args()
     curves, envs = {}, set()
-    print("| seed | final return | reach | distance | best eval | final - best | time to -20 "
-          "| steps | updates | wall | command |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    extra = " time to target |" if a.target else ""
+    print("| seed | final return | reach | distance | best eval | final - best | time to -20 |"
+          f"{extra} steps | updates | wall | command |")  # fmt: skip
+    print("|---" * (12 if a.target else 11) + "|")
     for run in a.runs:
         s = json.loads((run / "summary.json").read_text())
         with (run / "curve.csv").open() as f:
@@ -41,6 +44,10 @@ def main() -> int:
         envs.add(s["env"])
         final = s["final"]
         to_20 = "never" if s["time_to_minus_20_s"] is None else f"{s['time_to_minus_20_s']:.0f} s"
+        if a.target:
+            hit = [c["wall_s"] for c in curve
+                   if c["return"] >= a.target[0] and (c["reach"] or 0) >= a.target[1]]  # fmt: skip
+            to_20 += f" | {hit[0]:.0f} s" if hit else " | never"
         print(f"| {s['seed']} | {final['return']:.2f} | {100 * final.get('reach', 0):.0f}% "
               f"| {final.get('distance', float('nan')):.3f} | {s['best_return']:.2f} "
               f"| {final['return'] - s['best_return']:.2f} | {to_20} | {s['steps']:,} "

@@ -26,6 +26,7 @@ name = "simple_speaker_listener_v4"
 [algo]
 hidden = 32
 batch_size = 64
+n_step = 2  # the workers fold 2-step transitions: exercised through the wire and the learner
 [replay]
 capacity = 50000
 [learner]

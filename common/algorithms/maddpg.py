@@ -1,8 +1,12 @@
-"""MADDPG (Lowe et al., 2017, Algorithm 1) and independent DDPG as its local-critic variant.
+"""MADDPG (Lowe et al., 2017, Algorithm 1), with independent DDPG as its local-critic variant
+and MATD3 as its twin-critic one.
 
 Decentralised actors mu_i(o_i); one critic per agent, Q_i(x, a_1..a_N) seeing every agent's
-observation and action (maddpg) or only its own (ddpg). Actions are soft Gumbel-softmax
-samples over the actor's logits, as in the paper's code, which MPE accepts as action vectors.
+observation and action (maddpg) or only its own (ddpg). Actions are soft, reparameterised
+samples over the actor's logits (Gumbel-softmax, or relaxed Bernoulli for the sigmoid head),
+which MPE accepts as action vectors. Options beyond the paper, each off by default: a team
+sharing one actor and one critic (each network runs once on the members' stacked batch), the
+others' current or joint actions in the actor loss, and n-step targets.
 """
 
 from __future__ import annotations
