@@ -213,6 +213,8 @@ def _check_value(name: str, value: Any, hint: Any) -> Any:
         raise ConfigError(f"{name} must be >= 0, got {value!r}")
     if key in ("tau", "gamma") and not 0 <= value <= 1:
         raise ConfigError(f"{name} must be in [0, 1], got {value!r}")
+    if key == "n_step" and value > 255:  # transitions carry their span in one byte
+        raise ConfigError(f"{name} must be at most 255, got {value!r}")
     choices = _CHOICES.get(name)
     if choices and value not in choices:
         raise ConfigError(f"{name} must be one of {', '.join(choices)}, got {value!r}")

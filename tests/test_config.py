@@ -42,6 +42,7 @@ def test_int_accepted_for_float_but_not_the_reverse() -> None:
         ({"algo": {"box_head": "tanh"}}, r"algo\.box_head must be one of sigmoid, softmax"),
         ({"algo": {"others_actions": "x"}}, r"algo\.others_actions must be one of replay, curr"),
         ({"algo": {"share_params": 1}}, r"algo\.share_params must be bool, got 1"),
+        ({"algo": {"n_step": 300}}, r"algo\.n_step must be at most 255"),
         ({"learner": {"insert_slack": -1}}, r"insert_slack must be >= 0"),
         ({"worker": {"envs": True}}, r"worker\.envs must be int, got True"),
     ],
