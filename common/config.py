@@ -33,8 +33,10 @@ class EnvConfig:
 @dataclass(frozen=True)
 class AlgoConfig:
     name: str = "maddpg"
-    """maddpg (centralised critics), ddpg (each critic sees only its own obs and action) or
-    matd3 (MADDPG with twin critics, clipped double-Q targets and actors updated every 2nd step)."""
+    """The kind that trains every agent when the run has no roster (a roster team's `kind` wins):
+    maddpg (centralised critics), ddpg (each critic sees only its own obs and action), matd3
+    (MADDPG with twin critics, clipped double-Q targets and actors updated every 2nd step), dqn
+    (independent double DQN, categorical actions) or sac (soft actor-critic)."""
     hidden: int = 128
     """Units in each of the two hidden layers of actors and critics."""
     actor_lr: float = 1e-3
@@ -80,6 +82,43 @@ class AlgoConfig:
     paper); "current", what their current actors do in the sampled states; "joint", the same
     with the gradient flowing through them too (a centralised policy gradient: each actor
     learns from every critic it moves, e.g. a team's shared actor from all its seats)."""
+    exploration: str = ""
+    """How acting explores on workers: "relaxed", the sampled soft actions of the losses (the
+    paper's; maddpg, ddpg and matd3's default); "ou", Ornstein-Uhlenbeck noise added to the
+    deterministic action; "gaussian", independent normal noise; "epsilon", a uniformly random
+    action with probability epsilon (dqn's default, dqn's only choice); "" the kind's default
+    (sac explores by sampling its stochastic policy and takes nothing else)."""
+    noise_sigma: float = 0.2
+    """Scale of OU and Gaussian noise, on actions in [0, 1] ..."""
+    noise_sigma_final: float = 0.0
+    """... decaying linearly to this ..."""
+    noise_decay_steps: int = 0
+    """... over this many env steps of the whole run (0: sigma stays noise_sigma)."""
+    ou_theta: float = 0.15
+    """OU mean reversion per step: x <- x + theta (mu - x) + sigma N(0, 1); reset each episode."""
+    ou_mu: float = 0.0
+    """OU long-run mean."""
+    epsilon_start: float = 1.0
+    """Epsilon-greedy: the chance of a random action at the start ..."""
+    epsilon_final: float = 0.05
+    """... and at the end of the schedule ..."""
+    epsilon_decay_steps: int = 50_000
+    """... reached after this many env steps of the whole run ..."""
+    epsilon_decay: str = "linear"
+    """... along a "linear" or "exponential" path."""
+    double_q: bool = True
+    """dqn: the online network picks the next action, the target network values it (van
+    Hasselt et al., 2016); False: the target network's max."""
+    critic_input: str = "all"
+    """sac: what its critics see: "all" agents' observations and actions (centralised, as
+    MADDPG's) or only its "own"."""
+    alpha_lr: float = 3e-4
+    """sac: learning rate of the entropy temperature, tuned toward the target entropy ..."""
+    init_alpha: float = 0.1
+    """... starting from this temperature ..."""
+    target_entropy: float = 0.0
+    """... whose target is this times the default (-dim for Box, 0.6 log(n) per categorical
+    component for Discrete); 0 means 1."""
     lr_final_fraction: float = 1.0
     """Learning rates decay linearly to this fraction of their start value ..."""
     lr_decay_updates: int = 0
@@ -136,6 +175,32 @@ class EvalConfig:
     """Seconds between evaluations by the evaluator process."""
 
 
+# One replay, one batch and one n-step fold (with one discount) serve every team.
+RUN_WIDE = ("n_step", "batch_size", "gamma")
+TRAINABLE_KINDS = ("maddpg", "ddpg", "matd3", "dqn", "sac")
+FIXED_KINDS = ("random", "scripted", "frozen", "human")
+KINDS = TRAINABLE_KINDS + FIXED_KINDS
+
+
+@dataclass(frozen=True)
+class TeamConfig:
+    """One roster entry: which agents, their kind, and the [algo] settings this team changes."""
+
+    agents: tuple[str, ...]
+    """Agent names or shell-style patterns (adversary_*), matched against the env's agents."""
+    kind: str
+    """One of KINDS."""
+    function: str = ""
+    """scripted: 'package.module:function', called with one observation, returning one action
+    as the env takes it (an int for Discrete, a vector for Box)."""
+    checkpoint: str = ""
+    """frozen: a checkpoint of this project whose actor this team plays ..."""
+    source: str = ""
+    """... the actor of this agent in that checkpoint (default: the agent of the same name)."""
+    algo: Mapping[str, Any] = field(default_factory=dict)
+    """The team's own [algo] keys (learning rates, exploration, sharing, ...), over [algo]."""
+
+
 @dataclass(frozen=True)
 class RunConfig:
     seed: int = 0
@@ -146,6 +211,14 @@ class RunConfig:
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     worker: WorkerConfig = field(default_factory=WorkerConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    roster: Mapping[str, TeamConfig] = field(default_factory=dict)
+    """Teams by name ([roster.<team>] tables); empty: one team "all", every agent of algo.name."""
+
+
+def team_algo(run: RunConfig, team: TeamConfig) -> AlgoConfig:
+    """A team's settings: [algo] with the team's own keys on top, and its kind as the name."""
+    name = team.kind if team.kind in TRAINABLE_KINDS else run.algo.name
+    return dataclasses.replace(run.algo, **{**team.algo, "name": name})
 
 
 _POSITIVE = {
@@ -165,6 +238,8 @@ _POSITIVE = {
     "batch_transitions",
     "episodes",
     "every_s",
+    "alpha_lr",
+    "init_alpha",
 }
 _NON_NEGATIVE = {
     "tau",
@@ -178,16 +253,25 @@ _NON_NEGATIVE = {
     "checkpoint_every_s",
     "metrics_every_s",
     "seed",
+    "noise_sigma",
+    "noise_sigma_final",
+    "noise_decay_steps",
+    "epsilon_decay_steps",
+    "target_entropy",
 }
 _CHOICES = {
-    "algo.name": ("maddpg", "ddpg", "matd3"),
+    "algo.name": TRAINABLE_KINDS,
+    "algo.exploration": ("", "relaxed", "ou", "gaussian", "epsilon"),
+    "algo.epsilon_decay": ("linear", "exponential"),
+    "algo.critic_input": ("all", "own"),
     "algo.box_head": ("sigmoid", "softmax"),
     "algo.others_actions": ("replay", "current", "joint"),
 }
 
 
-def _check_value(name: str, value: Any, hint: Any) -> Any:
-    """`name` is the dotted key (e.g. algo.actor_lr) used in messages."""
+def _check_value(name: str, value: Any, hint: Any, choices_of: str = "") -> Any:
+    """`name` is the dotted key (e.g. algo.actor_lr) used in messages; `choices_of` the key whose
+    choices apply, where it is not `name` (a roster team's algo keys)."""
     key = name.rsplit(".", 1)[-1]
     origin = typing.get_origin(hint)
     if hint is bool:
@@ -211,14 +295,53 @@ def _check_value(name: str, value: Any, hint: Any) -> Any:
         raise ConfigError(f"{name} must be > 0, got {value!r}")
     if key in _NON_NEGATIVE and value < 0:
         raise ConfigError(f"{name} must be >= 0, got {value!r}")
-    if key in ("tau", "gamma") and not 0 <= value <= 1:
+    if key in ("tau", "gamma", "ou_theta", "epsilon_start", "epsilon_final") and not (
+        0 <= value <= 1
+    ):
         raise ConfigError(f"{name} must be in [0, 1], got {value!r}")
     if key == "n_step" and value > 255:  # transitions carry their span in one byte
         raise ConfigError(f"{name} must be at most 255, got {value!r}")
-    choices = _CHOICES.get(name)
+    choices = _CHOICES.get(choices_of or name)
     if choices and value not in choices:
         raise ConfigError(f"{name} must be one of {', '.join(choices)}, got {value!r}")
     return value
+
+
+def _build_team(name: str, data: Any) -> TeamConfig:
+    where = f"roster.{name}"
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"[{where}] must be a table, got {data!r}")
+    data = dict(data)
+    agents = data.pop("agents", None)
+    if isinstance(agents, str):
+        agents = [agents]
+    if not agents or not all(isinstance(a, str) and a for a in agents):
+        raise ConfigError(f"{where}.agents must be a name, a pattern or a list of them")
+    kind = data.pop("kind", None)
+    if kind not in KINDS:
+        raise ConfigError(f"{where}.kind must be one of {', '.join(KINDS)}, got {kind!r}")
+    own: dict[str, Any] = {}
+    for key in ("function", "checkpoint", "source"):
+        if key in data:
+            own[key] = _check_value(f"{where}.{key}", data.pop(key), str)
+    if kind == "scripted" and not own.get("function"):
+        raise ConfigError(f"{where}: a scripted team needs function = 'package.module:function'")
+    if kind == "frozen" and not own.get("checkpoint"):
+        raise ConfigError(f"{where}: a frozen team needs checkpoint = 'PATH'")
+    if kind != "frozen" and ("checkpoint" in own or "source" in own):
+        raise ConfigError(f"{where}: checkpoint and source are for frozen teams only")
+    if kind != "scripted" and "function" in own:
+        raise ConfigError(f"{where}: function is for scripted teams only")
+    hints = typing.get_type_hints(AlgoConfig)
+    algo: dict[str, Any] = {}
+    for key, value in data.items():
+        if key in RUN_WIDE:
+            raise ConfigError(f"{where}.{key}: {key} holds for the whole run; set it in [algo]")
+        if key not in hints or key == "name":
+            known = sorted({"agents", "kind", "function", "checkpoint", "source", *hints} - {"name"})
+            raise ConfigError(f"unknown key '{where}.{key}' (known: {', '.join(known)})")
+        algo[key] = _check_value(f"{where}.{key}", value, hints[key], f"algo.{key}")
+    return TeamConfig(tuple(agents), kind, algo=types.MappingProxyType(algo), **own)
 
 
 def _build(cls: type, data: Mapping[str, Any], section: str) -> Any:
@@ -231,7 +354,13 @@ def _build(cls: type, data: Mapping[str, Any], section: str) -> Any:
             where = f" in [{section}]" if section else ""
             raise ConfigError(f"unknown key {name!r} (known{where}: {', '.join(sorted(fields))})")
         hint = hints[key]
-        if dataclasses.is_dataclass(hint):
+        if cls is RunConfig and key == "roster":
+            if not isinstance(value, Mapping):
+                raise ConfigError(f"[roster] must hold [roster.<team>] tables, got {value!r}")
+            kwargs[key] = types.MappingProxyType(
+                {team: _build_team(team, entry) for team, entry in value.items()}
+            )
+        elif dataclasses.is_dataclass(hint):
             if not isinstance(value, Mapping):
                 raise ConfigError(f"[{name}] must be a table, got {value!r}")
             kwargs[key] = _build(hint, value, name)  # type: ignore[arg-type]
@@ -301,8 +430,18 @@ def to_dict(cfg: Any) -> dict[str, Any]:
         v = getattr(cfg, f.name)
         if dataclasses.is_dataclass(v):
             out[f.name] = to_dict(v)
+        elif f.name == "roster":
+            out[f.name] = {name: _team_dict(team) for name, team in v.items()}
         elif isinstance(v, Mapping):
             out[f.name] = dict(v)
         else:
             out[f.name] = v
     return out
+
+
+def _team_dict(team: TeamConfig) -> dict[str, Any]:
+    out: dict[str, Any] = {"agents": list(team.agents), "kind": team.kind}
+    for key in ("function", "checkpoint", "source"):
+        if getattr(team, key):
+            out[key] = getattr(team, key)
+    return {**out, **team.algo}

@@ -16,28 +16,38 @@ from typing import Any
 import numpy as np
 import torch
 
+from common import checkpoint
 from common import config as config_mod
-from common.algorithms.maddpg import MADDPG
+from common.algorithms.base import Params, TeamLearner, to_batch
+from common.algorithms.kinds import learner_for
 from common.config import ConfigError, RunConfig
 from common.replay import JointReplay, Transitions
-from common.rollout import Episode, Policy, Rollout, VectorEnv, env_seeds
+from common.roster import Team, digest, resolve
+from common.rollout import Episode, JointPolicy, Rollout, VectorEnv, env_seeds, team_seed
 from common.specs import EnvSpec, env_spec
-
-CHECKPOINT_FORMAT = 1
 
 
 class LearnerCore:
-    """Replay, networks and counters. Holds samples-per-insert to `learner.samples_per_insert`:
-    `ready()` says whether an update may run now, `insert_limit()` how many transitions may have
-    been inserted in total so far (what workers are granted as credit)."""
+    """Replay, every team's learner and the counters. Holds samples-per-insert to
+    `learner.samples_per_insert`: `ready()` says whether an update may run now, `insert_limit()`
+    how many transitions may have been inserted in total so far (what workers are granted as
+    credit). One update samples one joint batch and hands it to every trainable team (the same
+    indices for every agent, as in the paper)."""
 
     def __init__(self, cfg: RunConfig, spec: EnvSpec, device: str = "cpu"):
         self.cfg = cfg
         self.spec = spec
-        self.algo = MADDPG(spec, cfg.algo, cfg.seed, device)
+        self.device = torch.device(device)
+        self.teams: list[Team] = resolve(cfg, spec)
+        self.digest = digest(spec, self.teams)
+        self.learners: list[TeamLearner] = [
+            learner_for(spec, team, team_seed(cfg.seed, j), self.device)
+            for j, team in enumerate(self.teams)
+        ]
         self.replay = JointReplay(spec, cfg.replay.capacity)
         self.rng = np.random.default_rng(cfg.seed + 2)
         self.inserted = 0
+        self.updates = 0
         self.version = 0  # of the actor weights last handed out
         # Where the replay now held began filling: the ratio counts from here. Zero, unless a
         # checkpoint was resumed without its replay, which then refills from scratch.
@@ -45,12 +55,12 @@ class LearnerCore:
         self.base_sampled = 0
 
     @property
-    def updates(self) -> int:
-        return self.algo.updates
-
-    @property
     def sampled(self) -> int:
         return self.updates * self.cfg.algo.batch_size
+
+    @property
+    def trainable(self) -> list[TeamLearner]:
+        return [learner for learner in self.learners if learner.trainable]
 
     def add(self, t: Transitions) -> None:
         self.replay.add(t)
@@ -63,12 +73,14 @@ class LearnerCore:
     def ready(self) -> bool:
         lc = self.cfg.learner
         inserted, sampled = self._since_base()
-        if inserted < max(lc.learning_starts, 1):
+        if not self.trainable or inserted < max(lc.learning_starts, 1):
             return False
         return sampled <= lc.samples_per_insert * (inserted - lc.learning_starts)
 
     def insert_limit(self) -> int:
         lc = self.cfg.learner
+        if not self.trainable:  # nothing to train: data is only counted, workers run free
+            return self.inserted + lc.insert_slack
         _, sampled = self._since_base()
         allowed = lc.learning_starts + math.floor(sampled / lc.samples_per_insert)
         return self.base_inserted + allowed + lc.insert_slack
@@ -80,23 +92,53 @@ class LearnerCore:
         return sampled / after if after > 0 else 0.0
 
     def update(self) -> dict[str, float]:
+        """One update of every trainable team on one sampled joint batch. Each critic's a'
+        comes from the next actions of every team, asked before any team changes."""
         sample = self.replay.sample(self.cfg.algo.batch_size, self.rng)
-        return self.algo.update(sample)
+        for learner in self.learners:
+            learner.prepare(sample)
+        batch = to_batch(sample, self.device)
+        next_actions = list(batch.act)
+        for learner in self.learners:
+            for i, a in zip(learner.members, learner.next_actions(batch), strict=True):
+                next_actions[i] = a
+        asked: list[torch.Tensor] = []
 
-    def next_weights(self) -> tuple[int, list[dict[str, np.ndarray]]]:
-        """A new version of the actor weights to hand out."""
+        def current() -> list[torch.Tensor]:
+            if not asked:
+                asked.extend(batch.act)
+                for learner in self.learners:
+                    for i, a in zip(learner.members, learner.current_actions(batch), strict=True):
+                        asked[i] = a
+            return asked
+
+        metrics: dict[str, float] = {}
+        for learner in self.trainable:
+            for k, v in learner.update(batch, next_actions, current).items():
+                # agent-labelled keys (speaker_0/critic_loss) are unique; the rest get the team
+                metrics[k if "/" in k else f"{learner.team.name}/{k}"] = v
+        self.updates += 1
+        return metrics
+
+    def policy_arrays(self) -> dict[str, Params]:
+        return {learner.team.name: learner.policy_arrays() for learner in self.trainable}
+
+    def next_weights(self) -> tuple[int, dict[str, Params]]:
+        """A new version of every trainable team's acting parameters to hand out."""
         self.version += 1
-        return self.version, self.algo.actor_arrays()
+        return self.version, self.policy_arrays()
 
-    # Checkpoints hold only tensors, numbers, strings and containers: torch.load with
-    # weights_only=True reads them back, so a checkpoint cannot run code.
     def save(self, path: Path, extra: dict[str, Any] | None = None) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         state = {
-            "format": CHECKPOINT_FORMAT,
+            "format": checkpoint.FORMAT,
             "config": config_mod.to_dict(self.cfg),
             "spec": self.spec.to_dict(),
-            "algo": self.algo.state_dict(),
+            "teams": {lr.team.name: lr.state_dict() for lr in self.learners},
+            "policies": {
+                team: [{k: torch.from_numpy(v) for k, v in member.items()} for member in params]
+                for team, params in self.policy_arrays().items()
+            },
             "counters": {
                 "inserted": self.inserted,
                 "updates": self.updates,
@@ -114,19 +156,13 @@ class LearnerCore:
             self.replay.save(path.with_suffix(".replay.npz"))
 
     def load(self, path: Path) -> dict[str, Any]:
-        state = load_checkpoint(path)
-        if state["spec"] != self.spec.to_dict():
-            raise ConfigError(f"{path}: checkpoint is for env spec {state['spec']}, not this run's")
-        saved = state["config"]["algo"]
-        for key in ARCHITECTURE:  # weights of another shape or meaning must not load
-            if saved.get(key) != getattr(self.cfg.algo, key):
-                raise ConfigError(
-                    f"{path}: trained with algo.{key} = {saved.get(key)!r}, this run has "
-                    f"{getattr(self.cfg.algo, key)!r}: pass --set algo.{key}={saved.get(key)}"
-                )
-        self.algo.load_state_dict(state["algo"])
+        state = checkpoint.load(path)
+        checkpoint.check_fits(path, state, self.spec, self.teams)
+        for learner in self.learners:
+            learner.load_state_dict(state["teams"][learner.team.name])
         c = state["counters"]
         self.inserted, self.version = c["inserted"], c["version"]
+        self.updates = c["updates"]
         self.rng.bit_generator.state = state["rng"]
         replay = path.with_suffix(".replay.npz")
         if replay.exists():
@@ -137,40 +173,14 @@ class LearnerCore:
         return dict(state["extra"])
 
 
-# The algo keys that fix what the weights mean.
-ARCHITECTURE = ("name", "hidden", "box_head", "share_params", "layer_norm", "obs_norm")
-
-
-def load_checkpoint(path: Path) -> dict[str, Any]:
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise ConfigError(f"checkpoint {path} not found") from None
-    except Exception as e:  # a truncated or foreign file; torch's own message is pages long
-        raise ConfigError(f"{path}: not a readable checkpoint ({type(e).__name__})") from None
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise ConfigError(f"{path}: not a checkpoint of this program (format {CHECKPOINT_FORMAT})")
-    # Checkpoints from before algo.box_head existed were all trained with the softmax head.
-    algo = state["config"].setdefault("algo", {})
-    algo.setdefault("box_head", "softmax")
-    for key in ("share_params", "layer_norm", "obs_norm"):  # all off before the keys existed
-        algo.setdefault(key, False)
-    return state
-
-
-def policy_from_checkpoint(path: Path) -> tuple[RunConfig, EnvSpec, Policy]:
-    """The final actors of a run, ready to act: what evaluation and users load."""
-    state = load_checkpoint(path)
-    cfg = config_mod.from_dict(state["config"], source=str(path))
-    spec = env_spec(cfg.env)
-    if spec.to_dict() != state["spec"]:
+def policy_from_checkpoint(path: Path) -> tuple[RunConfig, EnvSpec, JointPolicy]:
+    """The final policies of a run, ready to act: what evaluation and users load."""
+    state = checkpoint.load(path)
+    cfg, spec, teams = checkpoint.saved_run(path, state)
+    if env_spec(cfg.env).to_dict() != state["spec"]:
         raise ConfigError(f"{path}: the env's spec changed since this checkpoint was written")
-    policy = Policy(spec, cfg.algo, cfg.seed)
-    actors = state["algo"]["actors"]
-    arrays: list[dict[str, np.ndarray]] = [{} for _ in spec.agents]
-    for key, value in actors.items():
-        index, name = key.split(".", 1)
-        arrays[int(index)][name] = value.numpy()
+    policy = JointPolicy(spec, teams, cfg.seed)
+    arrays = {name: checkpoint.policy_arrays(state, name) for name in policy.trainable}
     policy.load(arrays, state["counters"]["version"])
     return cfg, spec, policy
 
@@ -178,7 +188,7 @@ def policy_from_checkpoint(path: Path) -> tuple[RunConfig, EnvSpec, Policy]:
 @dataclass
 class Trained:
     core: LearnerCore
-    policy: Policy
+    policy: JointPolicy
     episodes: list[Episode] = field(default_factory=list)
     wall_s: float = 0.0
 
@@ -198,7 +208,7 @@ def learn(
     torch.set_num_threads(1)
     spec = env_spec(cfg.env)
     core = LearnerCore(cfg, spec)
-    policy = Policy(spec, cfg.algo, cfg.seed + 3)
+    policy = JointPolicy(spec, core.teams, cfg.seed + 3)
     version, arrays = core.next_weights()
     policy.load(arrays, version)
     k = envs or cfg.worker.envs
@@ -213,6 +223,7 @@ def learn(
                 if core.updates % cfg.learner.publish_every == 0:
                     version, arrays = core.next_weights()
                     policy.load(arrays, version)
+                    policy.set_progress(core.inserted)
                 if on_update:
                     on_update(core, metrics)
             else:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
@@ -95,11 +95,14 @@ class Actor(Normalised):
         *,
         layer_norm: bool = False,
         obs_norm: bool = False,
+        segments: tuple[int, ...] = (),
     ):
         super().__init__(obs_dim, obs_norm)
         if head not in ("softmax", "sigmoid"):
             raise ValueError(f"unknown action head {head!r}")
         self.head = head
+        # A MultiDiscrete action is one categorical per component: a softmax over each segment.
+        self.segments = segments if len(segments) > 1 else ()
         self.net = mlp(obs_dim, act_dim, hidden, layer_norm)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
@@ -115,7 +118,7 @@ class Actor(Normalised):
         action: softmax(logits) or sigmoid(logits)."""
         if self.head == "sigmoid":
             return relaxed_bernoulli(logits, temperature, generator)
-        return soft_action(logits, temperature, generator)
+        return soft_action(logits, temperature, generator, self.segments)
 
 
 class Critic(Normalised):
@@ -131,16 +134,20 @@ class Critic(Normalised):
         return self.net(self.normalise(torch.cat([*obs, *acts], dim=-1))).squeeze(-1)
 
 
-def agent_groups(spec: EnvSpec, share: bool) -> list[list[int]]:
-    """Agents that share one actor and one critic, in spec order.
+def agent_groups(
+    spec: EnvSpec, share: bool, members: Sequence[int] | None = None
+) -> list[list[int]]:
+    """Agents (of `members`, default all) that share one actor and one critic, in spec order.
 
-    With `share`, agents of one team share: the same name up to a trailing _<n> (agent_0,
+    With `share`, agents of one kind share: the same name up to a trailing _<n> (agent_0,
     agent_1; adversary_0, adversary_1) and the same spaces. Without it each agent is alone.
     """
+    chosen = list(range(spec.n_agents)) if members is None else sorted(members)
     if not share:
-        return [[i] for i in range(spec.n_agents)]
+        return [[i] for i in chosen]
     groups: dict[tuple[str, int, int, bool], list[int]] = {}
-    for i, a in enumerate(spec.agents):
+    for i in chosen:
+        a = spec.agents[i]
         team = re.sub(r"_\d+$", "", a.name)
         groups.setdefault((team, a.obs_dim, a.act_dim, a.discrete), []).append(i)
     return list(groups.values())
@@ -192,7 +199,7 @@ def make_actors(
     def build(i: int) -> nn.Module:
         a = spec.agents[i]
         head = "softmax" if a.discrete else box_head
-        return Actor(a.obs_dim, a.act_dim, hidden, head, **arch)
+        return Actor(a.obs_dim, a.act_dim, hidden, head, segments=a.segments, **arch)
 
     return _shared(groups or agent_groups(spec, False), build)
 
@@ -231,9 +238,20 @@ def gumbel_softmax(
 
 
 def soft_action(
-    logits: torch.Tensor, temperature: float | None, generator: torch.Generator | None = None
+    logits: torch.Tensor,
+    temperature: float | None,
+    generator: torch.Generator | None = None,
+    segments: tuple[int, ...] = (),
 ) -> torch.Tensor:
-    """A Gumbel-softmax sample, or with temperature None the deterministic softmax(logits)."""
+    """A Gumbel-softmax sample, or with temperature None the deterministic softmax(logits);
+    with `segments`, one softmax over each segment of the last axis (MultiDiscrete)."""
+    if segments:
+        if temperature is not None:  # one noise draw for the whole vector, then per segment
+            u = torch.rand(logits.shape, generator=generator, device=logits.device,
+                           dtype=logits.dtype)  # fmt: skip
+            logits = (logits - torch.log(-torch.log(u.clamp(1e-10, 1.0 - 1e-7)))) / temperature
+        parts = torch.split(logits, list(segments), dim=-1)
+        return torch.cat([torch.softmax(p, dim=-1) for p in parts], dim=-1)
     if temperature is None:
         return torch.softmax(logits, dim=-1)
     return gumbel_softmax(logits, temperature, generator)

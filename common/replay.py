@@ -1,24 +1,29 @@
-"""Joint multi-agent replay: a ring buffer of preallocated numpy arrays.
+"""The transition schema, declared once, and the joint multi-agent replay built from it.
 
-Each agent has its own observation and action width; one index addresses the same joint
-transition in every agent's arrays, so a sample is consistent across agents.
+`Transitions` names the fields with their types; `FIELDS` says, per field, whether it exists
+once per agent or once per joint transition, its dtype and its width. Replay storage, the
+wire codec, concatenation, selection and the test builders all iterate over FIELDS, so a new
+field is one line here. Each agent has its own observation and action width; one index
+addresses the same joint transition in every agent's arrays, so a sample is consistent.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
-from common.specs import EnvSpec
+from common.specs import AgentSpec, EnvSpec
 
 
 class Transitions(NamedTuple):
     """n joint transitions; per-agent fields are tuples in spec order."""
 
     obs: tuple[np.ndarray, ...]  # [n, obs_dim_i] float32
-    act: tuple[np.ndarray, ...]  # [n, act_dim_i] float32 (one-hot for discrete agents)
+    act: tuple[np.ndarray, ...]  # [n, act_dim_i] float32, stored form (specs.py)
     rew: tuple[np.ndarray, ...]  # [n] float32
     next_obs: tuple[np.ndarray, ...]  # [n, obs_dim_i] float32: the real next obs, never a reset's
     term: tuple[np.ndarray, ...]  # [n] bool: terminated (no bootstrap)
@@ -30,59 +35,102 @@ class Transitions(NamedTuple):
         return int(self.trunc.shape[0])
 
 
-def concat(parts: list[Transitions]) -> Transitions:
-    def cat(arrays: tuple[np.ndarray, ...]) -> np.ndarray:
-        return np.concatenate(arrays, axis=0)
+@dataclass(frozen=True)
+class Field:
+    name: str
+    dtype: str
+    """numpy dtype, little-endian: how the field is stored and sent."""
+    per_agent: bool
+    width: Callable[[AgentSpec], int] | None = None
+    """Vector width per agent; None: one value per transition."""
+    finite: bool = False
+    """Checked for NaN and infinities on the wire."""
+    boolean: bool = False
+    default: int | None = None
+    """Value for a message or replay file from before the field existed (None: required)."""
 
-    agents = range(len(parts[0].obs))
+    def shape(self, n: int, agent: AgentSpec | None) -> tuple[int, ...]:
+        return (n, self.width(agent)) if self.width is not None and agent is not None else (n,)
 
-    def per_agent(field: str) -> tuple[np.ndarray, ...]:
-        return tuple(cat(tuple(getattr(p, field)[i] for p in parts)) for i in agents)
 
-    return Transitions(
-        obs=per_agent("obs"),
-        act=per_agent("act"),
-        rew=per_agent("rew"),
-        next_obs=per_agent("next_obs"),
-        term=per_agent("term"),
-        trunc=cat(tuple(p.trunc for p in parts)),
-        version=cat(tuple(p.version for p in parts)),
-        steps=cat(tuple(p.steps for p in parts)),
+FIELDS: tuple[Field, ...] = (
+    Field("obs", "<f4", True, lambda a: a.obs_dim, finite=True),
+    Field("act", "<f4", True, lambda a: a.act_dim, finite=True),
+    Field("rew", "<f4", True, finite=True),
+    Field("next_obs", "<f4", True, lambda a: a.obs_dim, finite=True),
+    Field("term", "u1", True, boolean=True),
+    Field("trunc", "u1", False, boolean=True),
+    Field("version", "<i8", False),
+    Field("steps", "u1", False, default=1),  # 1-step before n-step returns existed
+)
+assert tuple(f.name for f in FIELDS) == Transitions._fields, "FIELDS must follow Transitions"
+
+
+def _native(f: Field) -> np.dtype:
+    """The in-memory dtype: booleans as bool, the rest as on the wire."""
+    return np.dtype(np.bool_) if f.boolean else np.dtype(f.dtype).newbyteorder("=")
+
+
+def build(spec: EnvSpec, make: Callable[[Field, AgentSpec | None], np.ndarray]) -> Transitions:
+    """Transitions whose every array is make(field, agent) (agent None for per-step fields)."""
+    values: dict[str, Any] = {}
+    for f in FIELDS:
+        if f.per_agent:
+            values[f.name] = tuple(make(f, a) for a in spec.agents)
+        else:
+            values[f.name] = make(f, None)
+    return Transitions(**values)
+
+
+def empty(spec: EnvSpec, n: int) -> Transitions:
+    """n zeroed transitions (steps 1)."""
+    return build(
+        spec, lambda f, a: np.full(f.shape(n, a), f.default or 0, dtype=_native(f))
     )
+
+
+def _map(parts: list[Transitions], fn: Callable[[list[np.ndarray]], np.ndarray]) -> Transitions:
+    values: dict[str, Any] = {}
+    for f in FIELDS:
+        columns = [getattr(p, f.name) for p in parts]
+        if f.per_agent:
+            values[f.name] = tuple(fn([c[i] for c in columns]) for i in range(len(columns[0])))
+        else:
+            values[f.name] = fn(columns)
+    return Transitions(**values)
+
+
+def concat(parts: list[Transitions]) -> Transitions:
+    return _map(parts, lambda arrays: np.concatenate(arrays, axis=0))
 
 
 def select(t: Transitions, idx: np.ndarray | slice) -> Transitions:
     """The transitions at `idx` (an index array or a slice)."""
-    return Transitions(
-        obs=tuple(a[idx] for a in t.obs),
-        act=tuple(a[idx] for a in t.act),
-        rew=tuple(a[idx] for a in t.rew),
-        next_obs=tuple(a[idx] for a in t.next_obs),
-        term=tuple(a[idx] for a in t.term),
-        trunc=t.trunc[idx],
-        version=t.version[idx],
-        steps=t.steps[idx],
-    )
+    return _map([t], lambda arrays: arrays[0][idx])
 
 
 class JointReplay:
     def __init__(self, spec: EnvSpec, capacity: int):
         self.spec = spec
         self.capacity = capacity
-        self.obs = [np.zeros((capacity, a.obs_dim), np.float32) for a in spec.agents]
-        self.act = [np.zeros((capacity, a.act_dim), np.float32) for a in spec.agents]
-        self.rew = [np.zeros(capacity, np.float32) for _ in spec.agents]
-        self.next_obs = [np.zeros((capacity, a.obs_dim), np.float32) for a in spec.agents]
-        self.term = [np.zeros(capacity, np.bool_) for _ in spec.agents]
-        self.trunc = np.zeros(capacity, np.bool_)
-        self.version = np.zeros(capacity, np.int64)
-        self.steps = np.ones(capacity, np.uint8)
+        self.store = empty(spec, capacity)  # preallocated; rows [0, size) are valid
         self.pos = 0  # next slot to write
         self.size = 0
         self.added = 0  # transitions ever added
 
     def __len__(self) -> int:
         return self.size
+
+    def _arrays(self, t: Transitions) -> list[tuple[str, np.ndarray]]:
+        """(file key, array) for every array of `t`: per-agent ones as name_<agent index>."""
+        out = []
+        for f in FIELDS:
+            value = getattr(t, f.name)
+            if f.per_agent:
+                out += [(f"{f.name}_{i}", a) for i, a in enumerate(value)]
+            else:
+                out.append((f.name, value))
+        return out
 
     def add(self, t: Transitions) -> None:
         n = len(t)
@@ -91,15 +139,8 @@ class JointReplay:
             self.added += n - self.capacity
             n = self.capacity
         idx = (self.pos + np.arange(n)) % self.capacity
-        for i in range(self.spec.n_agents):
-            self.obs[i][idx] = t.obs[i]
-            self.act[i][idx] = t.act[i]
-            self.rew[i][idx] = t.rew[i]
-            self.next_obs[i][idx] = t.next_obs[i]
-            self.term[i][idx] = t.term[i]
-        self.trunc[idx] = t.trunc
-        self.version[idx] = t.version
-        self.steps[idx] = t.steps
+        for (_, dst), (_, src) in zip(self._arrays(self.store), self._arrays(t), strict=True):
+            dst[idx] = src
         self.pos = int((self.pos + n) % self.capacity)
         self.size = min(self.size + n, self.capacity)
         self.added += n
@@ -111,33 +152,18 @@ class JointReplay:
         return rng.integers(0, self.size, size=n)
 
     def gather(self, idx: np.ndarray) -> Transitions:
-        k = range(self.spec.n_agents)
-        return Transitions(
-            obs=tuple(self.obs[i][idx] for i in k),
-            act=tuple(self.act[i][idx] for i in k),
-            rew=tuple(self.rew[i][idx] for i in k),
-            next_obs=tuple(self.next_obs[i][idx] for i in k),
-            term=tuple(self.term[i][idx] for i in k),
-            trunc=self.trunc[idx],
-            version=self.version[idx],
-            steps=self.steps[idx],
-        )
+        return select(self.store, idx)
 
     def sample(self, n: int, rng: np.random.Generator) -> Transitions:
         return self.gather(self.sample_indices(n, rng))
 
     # Save/restore as a plain .npz (no pickle).
     def save(self, path: Path) -> None:
-        arrays: dict[str, np.ndarray] = {
-            "trunc": self.trunc[: self.size],
-            "version": self.version[: self.size],
-            "steps": self.steps[: self.size],
-            "meta": np.array([self.pos, self.size, self.added, self.capacity], np.int64),
-        }
-        for i in range(self.spec.n_agents):
-            for name in ("obs", "act", "rew", "next_obs", "term"):
-                arrays[f"{name}_{i}"] = getattr(self, name)[i][: self.size]
-        np.savez(path, **arrays)  # type: ignore[arg-type]
+        arrays = {key: a[: self.size] for key, a in self._arrays(self.store)}
+        arrays["meta"] = np.array([self.pos, self.size, self.added, self.capacity], np.int64)
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(tmp, **arrays)  # type: ignore[arg-type]
+        tmp.replace(path)  # like the checkpoint: never a half-written file under the real name
 
     def load(self, path: Path) -> None:
         with np.load(path, allow_pickle=False) as data:
@@ -146,11 +172,12 @@ class JointReplay:
                 raise ValueError(
                     f"replay capacity {capacity} in {path} != configured {self.capacity}"
                 )
-            for i in range(self.spec.n_agents):
-                for name in ("obs", "act", "rew", "next_obs", "term"):
-                    getattr(self, name)[i][:size] = data[f"{name}_{i}"]
-            self.trunc[:size] = data["trunc"]
-            self.version[:size] = data["version"]
-            # replays saved before n-step returns hold 1-step transitions only
-            self.steps[:size] = data.get("steps", 1)
+            defaults = {f.name: f.default for f in FIELDS}
+            for key, dst in self._arrays(self.store):
+                if key in data:
+                    dst[:size] = data[key]
+                elif defaults.get(key) is not None:  # a file from before the field existed
+                    dst[:size] = defaults[key]
+                else:
+                    raise ValueError(f"{path}: no {key!r} array: not a replay of this run")
         self.pos, self.size, self.added = pos, size, added

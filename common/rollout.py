@@ -9,59 +9,62 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import torch
 
-from common.config import AlgoConfig, EnvConfig
-from common.networks import as_actors, make_actors
+from common.algorithms.base import Params, TeamPolicy
+from common.algorithms.kinds import policy_for
+from common.config import EnvConfig
 from common.replay import Transitions, concat, select
-from common.specs import EnvSpec, make_env
+from common.roster import Team
+from common.specs import EnvSpec, flatten_obs, make_env
 
 
-class Policy:
-    """The decentralised actors mu_i(o_i) as used for acting, with weight swaps by version."""
+def team_seed(seed: int, index: int) -> int:
+    """The seed of a run's index-th team (the first team keeps the run's own)."""
+    return seed + 7919 * index
 
-    def __init__(self, spec: EnvSpec, algo: AlgoConfig, seed: int):
+
+class JointPolicy:
+    """Every team's policy, acting together for all agents; weight swaps by version."""
+
+    def __init__(self, spec: EnvSpec, teams: list[Team], seed: int):
         self.spec = spec
-        self.temperature = algo.temperature
-        arch = {"layer_norm": algo.layer_norm, "obs_norm": algo.obs_norm}
-        actors = make_actors(spec, algo.hidden, algo.box_head, None, **arch)
-        self.actors = actors.requires_grad_(False)
-        self.heads = as_actors(self.actors)  # the same modules, typed; weights load in place
-        self.generator = torch.Generator()
-        self.generator.manual_seed(seed)
+        self.teams = teams
+        self.policies: list[TeamPolicy] = [
+            policy_for(spec, team, team_seed(seed, j)) for j, team in enumerate(teams)
+        ]
         self.version = -1  # no weights yet
 
-    def shapes(self) -> list[dict[str, tuple[int, ...]]]:
-        return [{k: tuple(v.shape) for k, v in a.state_dict().items()} for a in self.actors]
+    @property
+    def trainable(self) -> dict[str, TeamPolicy]:
+        return {t.name: p for t, p in zip(self.teams, self.policies, strict=True) if p.trainable}
 
-    def load(self, arrays: list[dict[str, np.ndarray]], version: int) -> None:
-        for actor, params in zip(self.actors, arrays, strict=True):
-            actor.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in params.items()})
+    def shapes(self) -> dict[str, list[dict[str, tuple[int, ...]]]]:
+        return {name: p.shapes() for name, p in self.trainable.items()}
+
+    def load(self, params: dict[str, Params], version: int) -> None:
+        for name, policy in self.trainable.items():
+            policy.load(params[name])
         self.version = version
 
     def act(self, obs: list[np.ndarray], explore: bool) -> list[np.ndarray]:
-        """Soft actions [K, act_dim_i]: samples at the temperature, or without noise the
-        deterministic softmax(logits) or sigmoid(logits)."""
-        out = []
-        with torch.no_grad():
-            for actor, o in zip(self.heads, obs, strict=True):
-                temperature = self.temperature if explore else None
-                a = actor.action(actor(torch.from_numpy(o)), temperature, self.generator)
-                out.append(a.numpy())
+        """Stored actions [K, act_dim_i] for every agent, from its team's policy."""
+        out: list[np.ndarray] = [np.empty(0)] * self.spec.n_agents
+        for team, policy in zip(self.teams, self.policies, strict=True):
+            actions = policy.act([obs[i] for i in team.members], explore)
+            for i, a in zip(team.members, actions, strict=True):
+                out[i] = a
         return out
 
+    def episodes_ended(self, envs: np.ndarray) -> None:
+        for p in self.policies:
+            p.episodes_ended(envs)
 
-def env_actions(spec: EnvSpec, soft: list[np.ndarray]) -> list[np.ndarray]:
-    """What the env receives and replay stores. Box agents take the soft vector; discrete ones an
-    index: argmax of a Gumbel-perturbed softmax is an exact categorical sample, and the one-hot
-    of what was executed is what the critic sees."""
-    stored = []
-    for agent, a in zip(spec.agents, soft, strict=True):
-        if agent.discrete:
-            stored.append(np.eye(agent.act_dim, dtype=np.float32)[np.argmax(a, axis=-1)])
-        else:
-            stored.append(a.astype(np.float32, copy=False))
-    return stored
+    def set_progress(self, env_steps: int) -> None:
+        for p in self.policies:
+            p.set_progress(env_steps)
+
+    def exploration(self) -> dict[str, dict[str, float]]:
+        return {t.name: p.exploration() for t, p in zip(self.teams, self.policies, strict=True)}
 
 
 def env_seeds(seed: int, worker: str, n: int) -> list[int]:
@@ -78,7 +81,8 @@ class Episode:
     env: int  # index of the env in its VectorEnv
     ret: float  # summed over agents
     length: int
-    measures: dict[str, float] = field(default_factory=dict)  # task measures at the last step
+    measures: dict[str, float] = field(default_factory=dict)  # task measures at the end
+    agent_returns: tuple[float, ...] = ()  # per agent, spec order
 
 
 class VectorEnv:
@@ -91,9 +95,11 @@ class VectorEnv:
         self.measure = measure
         self.envs = [make_env(cfg) for _ in seeds]
         self.seeds = seeds
-        self.returns = np.zeros(len(seeds))
+        self.returns = np.zeros((len(seeds), spec.n_agents))
         self.lengths = np.zeros(len(seeds), np.int64)
         self.obs: list[np.ndarray] = []
+        # Per-episode accumulators of a task measure (e.g. touches over the episode).
+        self.running: list[dict[str, float]] = [{} for _ in seeds]
 
     @property
     def n(self) -> int:
@@ -106,19 +112,18 @@ class VectorEnv:
 
     def _stack(self, per_env: list[dict[str, Any]]) -> list[np.ndarray]:
         return [
-            np.stack([np.asarray(o[a.name], np.float32) for o in per_env]) for a in self.spec.agents
+            np.stack([flatten_obs(a, o[a.name]) for o in per_env]).astype(np.float32, copy=False)
+            for a in self.spec.agents
         ]
 
     def step(self, actions: list[np.ndarray]) -> tuple[Transitions, list[Episode]]:
-        """One step of every env: the transitions and the episodes that finished with it."""
+        """One step of every env with stored-form actions: the transitions and the episodes
+        that finished with it."""
         spec = self.spec
         next_obs, rew, term, trunc = [], [], [], []
         finished: list[Episode] = []
         for k, env in enumerate(self.envs):
-            act = {}
-            for i, agent in enumerate(spec.agents):
-                a = actions[i][k]
-                act[agent.name] = int(np.argmax(a)) if agent.discrete else a
+            act = {agent.name: agent.to_env(actions[i][k]) for i, agent in enumerate(spec.agents)}
             o, r, te, tr, _ = env.step(act)
             missing = [a.name for a in spec.agents if a.name not in o]
             if missing:
@@ -134,7 +139,7 @@ class VectorEnv:
         term_a = np.asarray(term, np.bool_)
         trunc_a = np.asarray(trunc, np.bool_)
         done = term_a.all(axis=1) | trunc_a
-        self.returns += rew_a.sum(axis=1)
+        self.returns += rew_a
         self.lengths += 1
         t = Transitions(
             obs=tuple(self.obs),
@@ -149,7 +154,10 @@ class VectorEnv:
         new_obs = list(next_obs)
         for j in (int(x) for x in np.flatnonzero(done)):
             measures = self.measure(self.envs[j].unwrapped) if self.measure else {}
-            finished.append(Episode(j, float(self.returns[j]), int(self.lengths[j]), measures))
+            per_agent = tuple(float(x) for x in self.returns[j])
+            finished.append(
+                Episode(j, float(sum(per_agent)), int(self.lengths[j]), measures, per_agent)
+            )
             self.returns[j] = 0.0
             self.lengths[j] = 0
             new_obs[j] = self.envs[j].reset()[0]
@@ -187,31 +195,27 @@ class NStep:
             idx = np.flatnonzero((m <= self.age) & ((m == self.n) | done))
             if not idx.size:
                 continue
-            first = self.window[-m]
+            first = select(self.window[-m], idx)
             rew = [np.zeros(idx.size, np.float32) for _ in t.rew]
             for k in range(m):
                 for i, r in enumerate(self.window[-m + k].rew):
                     rew[i] += np.float32(self.gamma**k) * r[idx]
+            last = select(t, idx)
+            ends = {"next_obs": last.next_obs, "term": last.term, "trunc": last.trunc}
+            # the rest (obs, act, version, ...) as the first step's; not _replace: Transitions'
+            # own __len__ counts rows, which NamedTuple._make would mistake for fields
             parts.append(
-                Transitions(
-                    obs=tuple(o[idx] for o in first.obs),
-                    act=tuple(a[idx] for a in first.act),
-                    rew=tuple(rew),
-                    next_obs=tuple(o[idx] for o in t.next_obs),
-                    term=tuple(x[idx] for x in t.term),
-                    trunc=t.trunc[idx],
-                    version=first.version[idx],
-                    steps=np.full(idx.size, m, np.uint8),
-                )
-            )
+                Transitions(**{**first._asdict(), **ends, "rew": tuple(rew),
+                               "steps": np.full(idx.size, m, np.uint8)})
+            )  # fmt: skip
         self.age[done] = 0
         return concat(parts) if parts else select(t, slice(0, 0))
 
 
 class Rollout:
-    """A policy acting in a VectorEnv with exploration; yields stamped transitions."""
+    """A joint policy acting in a VectorEnv with exploration; yields stamped transitions."""
 
-    def __init__(self, venv: VectorEnv, policy: Policy, n_step: int = 1, gamma: float = 1.0):
+    def __init__(self, venv: VectorEnv, policy: JointPolicy, n_step: int = 1, gamma: float = 1.0):
         self.venv = venv
         self.policy = policy
         self.fold = NStep(n_step, gamma)
@@ -220,9 +224,12 @@ class Rollout:
         venv.reset()
 
     def step(self) -> tuple[Transitions, list[Episode]]:
-        soft = self.policy.act(self.venv.obs, explore=True)
-        actions = env_actions(self.policy.spec, soft)
+        actions = self.policy.act(self.venv.obs, explore=True)
         t, episodes = self.venv.step(actions)
+        if episodes:
+            ended = np.zeros(self.venv.n, np.bool_)
+            ended[[e.env for e in episodes]] = True
+            self.policy.episodes_ended(ended)
         t.version[:] = self.policy.version
         t = self.fold.push(t)
         self.steps += len(t)

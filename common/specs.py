@@ -1,4 +1,12 @@
-"""What each agent observes and does, derived from the env once so all processes agree."""
+"""What each agent observes and does, derived from the env once so all processes agree.
+
+Observations of any Box, Discrete or MultiDiscrete space are flattened to one float vector
+(categorical parts one-hot). Actions are stored in one representation every kind shares, the
+one centralised critics see: a Box action as its position in the box, each component in [0, 1]
+(low + u * (high - low) goes to the env; MPE's boxes are [0, 1], so there it is the action
+itself); a Discrete action as a one-hot vector; a MultiDiscrete one as one one-hot per component,
+concatenated.
+"""
 
 from __future__ import annotations
 
@@ -22,8 +30,84 @@ class AgentSpec:
     name: str
     obs_dim: int
     act_dim: int
+    """Width of the stored action: the Box's dimension, or the sum of the categorical sizes."""
     discrete: bool
-    """True: the env takes an integer in [0, act_dim); False: a Box(0, 1) vector."""
+    """True: categorical actions (Discrete, or MultiDiscrete with `nvec`); False: a Box."""
+    nvec: tuple[int, ...] = ()
+    """MultiDiscrete only: the size of each component (a Discrete action is one component)."""
+    low: tuple[float, ...] = ()
+    """Box only, where the box is not [0, 1]: its bounds (the env receives low + u (high - low))."""
+    high: tuple[float, ...] = ()
+    obs_space: dict[str, Any] | None = None
+    """Only for observations that are not a flat Box: how to flatten them (see flatten_obs)."""
+
+    @property
+    def segments(self) -> tuple[int, ...]:
+        """Sizes of the categorical parts of the stored action ((act_dim,) for Discrete)."""
+        if not self.discrete:
+            return ()
+        return self.nvec or (self.act_dim,)
+
+    @property
+    def space_name(self) -> str:
+        if self.nvec:
+            return f"MultiDiscrete({list(self.nvec)})"
+        if self.discrete:
+            return f"Discrete({self.act_dim})"
+        return f"Box({self.act_dim})"
+
+    def to_env(self, stored: np.ndarray) -> Any:
+        """What the env receives for one stored action (a row)."""
+        if self.nvec:
+            return np.array([int(np.argmax(p)) for p in _split(stored, self.nvec)], np.int64)
+        if self.discrete:
+            return int(np.argmax(stored))
+        if self.low:
+            low, high = np.asarray(self.low, np.float32), np.asarray(self.high, np.float32)
+            return low + stored * (high - low)
+        return stored
+
+    def from_env(self, action: Any) -> np.ndarray:
+        """The stored form of an env action (what scripted policies and humans return)."""
+        out = np.zeros(self.act_dim, np.float32)
+        if self.discrete:
+            picks = np.atleast_1d(np.asarray(action, np.int64)).ravel()
+            if picks.size != len(self.segments):
+                raise ValueError(f"{self.name}: {action!r} is not an action of {self.space_name}")
+            start = 0
+            for n, k in zip(self.segments, picks, strict=True):
+                if not 0 <= k < n:
+                    raise ValueError(f"{self.name}: {action!r} outside {self.space_name}")
+                out[start + k] = 1.0
+                start += n
+            return out
+        a = np.asarray(action, np.float32).ravel()
+        if a.size != self.act_dim:
+            raise ValueError(f"{self.name}: action of size {a.size}, expected {self.act_dim}")
+        if self.low:
+            low, high = np.asarray(self.low, np.float32), np.asarray(self.high, np.float32)
+            a = (a - low) / (high - low)
+        return np.clip(a, 0.0, 1.0)
+
+    def to_dict(self) -> dict[str, Any]:
+        # Keys beyond the first four only where they apply: MPE specs keep their digests.
+        d: dict[str, Any] = {
+            "name": self.name,
+            "obs_dim": self.obs_dim,
+            "act_dim": self.act_dim,
+            "discrete": self.discrete,
+        }
+        if self.nvec:
+            d["nvec"] = list(self.nvec)
+        if self.low:
+            d["low"], d["high"] = list(self.low), list(self.high)
+        if self.obs_space is not None:
+            d["obs_space"] = self.obs_space
+        return d
+
+
+def _split(x: np.ndarray, sizes: tuple[int, ...]) -> list[np.ndarray]:
+    return np.split(x, np.cumsum(sizes)[:-1], axis=-1)
 
 
 @dataclass(frozen=True)
@@ -44,10 +128,7 @@ class EnvSpec:
         return {
             "env": self.env,
             "max_cycles": self.max_cycles,
-            "agents": [
-                {"name": a.name, "obs_dim": a.obs_dim, "act_dim": a.act_dim, "discrete": a.discrete}
-                for a in self.agents
-            ],
+            "agents": [a.to_dict() for a in self.agents],
         }
 
     def digest(self) -> str:
@@ -57,7 +138,7 @@ class EnvSpec:
 
 
 def make_env(cfg: EnvConfig) -> Any:
-    """A PettingZoo ParallelEnv with continuous (Box) or discrete actions."""
+    """A PettingZoo ParallelEnv (mpe2 scenarios with Box actions unless options say otherwise)."""
     name = cfg.name
     kwargs = dict(cfg.options)
     if ":" in name:
@@ -67,7 +148,13 @@ def make_env(cfg: EnvConfig) -> Any:
         except (ImportError, AttributeError) as e:
             raise ConfigError(f"env.name {name!r}: cannot load {factory_name!r} ({e})") from None
         kwargs.setdefault("max_cycles", cfg.max_cycles)
-        return factory(**kwargs)
+        try:
+            env = factory(**kwargs)
+        except TypeError as e:
+            raise ConfigError(f"env {name!r}: {e}") from None
+        if not all(hasattr(env, k) for k in ("possible_agents", "reset", "step", "action_space")):
+            raise ConfigError(f"env {name!r}: the factory did not return a PettingZoo ParallelEnv")
+        return env
     if not _MPE_NAME.match(name):
         raise ConfigError(
             f"unknown env {name!r}: use an mpe2 scenario such as simple_speaker_listener_v4, "
@@ -84,24 +171,68 @@ def make_env(cfg: EnvConfig) -> Any:
         raise ConfigError(f"env.options for {name!r}: {e}") from None
 
 
+def _obs_layout(name: str, space: Any) -> tuple[int, dict[str, Any] | None]:
+    """(flat width, how to flatten) of an observation space; None: a flat Box, as it comes."""
+    if isinstance(space, spaces.Box):
+        if len(space.shape) == 1:
+            return int(space.shape[0]), None
+        return int(np.prod(space.shape)), {"box": list(space.shape)}
+    if isinstance(space, spaces.Discrete):
+        return int(space.n), {"discrete": int(space.n), "start": int(space.start)}
+    if isinstance(space, spaces.MultiDiscrete) and len(space.nvec.shape) == 1:
+        nvec = [int(n) for n in space.nvec]
+        return sum(nvec), {"multidiscrete": nvec}
+    raise ConfigError(
+        f"agent {name}: observations must be Box, Discrete or MultiDiscrete, got {space}"
+    )
+
+
+def flatten_obs(agent: AgentSpec, obs: Any) -> np.ndarray:
+    """One observation as the flat float32 vector every network sees."""
+    layout = agent.obs_space
+    if layout is None:
+        return np.asarray(obs, np.float32)
+    if "box" in layout:
+        return np.asarray(obs, np.float32).ravel()
+    out = np.zeros(agent.obs_dim, np.float32)
+    if "discrete" in layout:
+        out[int(obs) - layout["start"]] = 1.0
+        return out
+    start = 0
+    for n, k in zip(layout["multidiscrete"], np.asarray(obs).ravel(), strict=True):
+        out[start + int(k)] = 1.0
+        start += n
+    return out
+
+
+def _agent_spec(name: str, obs_space: Any, act_space: Any) -> AgentSpec:
+    obs_dim, layout = _obs_layout(name, obs_space)
+    if isinstance(act_space, spaces.Discrete):
+        if act_space.start != 0:
+            raise ConfigError(f"agent {name}: Discrete actions must start at 0, got {act_space}")
+        return AgentSpec(name, obs_dim, int(act_space.n), True, obs_space=layout)
+    if isinstance(act_space, spaces.MultiDiscrete) and len(act_space.nvec.shape) == 1:
+        if np.any(getattr(act_space, "start", 0) != 0):
+            raise ConfigError(f"agent {name}: MultiDiscrete actions must start at 0")
+        nvec = tuple(int(n) for n in act_space.nvec)
+        return AgentSpec(name, obs_dim, sum(nvec), True, nvec=nvec, obs_space=layout)
+    if isinstance(act_space, spaces.Box) and len(act_space.shape) == 1:
+        low, high = act_space.low.astype(np.float64), act_space.high.astype(np.float64)
+        if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high)) and np.all(high > low)):
+            raise ConfigError(f"agent {name}: Box actions need finite bounds, got {act_space}")
+        unit = bool(np.all(low == 0.0) and np.all(high == 1.0))
+        bounds = ((), ()) if unit else (tuple(low.tolist()), tuple(high.tolist()))
+        return AgentSpec(name, obs_dim, int(act_space.shape[0]), False, (), *bounds, layout)
+    raise ConfigError(
+        f"agent {name}: unsupported action space {act_space} (Box, Discrete or MultiDiscrete)"
+    )
+
+
 def spec_from_env(env: Any, cfg: EnvConfig) -> EnvSpec:
-    agents = []
-    for name in env.possible_agents:
-        obs_space = env.observation_space(name)
-        act_space = env.action_space(name)
-        if not isinstance(obs_space, spaces.Box) or len(obs_space.shape) != 1:
-            raise ConfigError(f"agent {name}: observations must be a flat Box, got {obs_space}")
-        if isinstance(act_space, spaces.Discrete):
-            agents.append(AgentSpec(name, int(obs_space.shape[0]), int(act_space.n), True))
-        elif isinstance(act_space, spaces.Box) and len(act_space.shape) == 1:
-            if not (np.all(act_space.low == 0.0) and np.all(act_space.high == 1.0)):
-                raise ConfigError(
-                    f"agent {name}: Box actions must lie in [0, 1] (MPE's action vectors), "
-                    f"got {act_space}"
-                )
-            agents.append(AgentSpec(name, int(obs_space.shape[0]), int(act_space.shape[0]), False))
-        else:
-            raise ConfigError(f"agent {name}: unsupported action space {act_space}")
+    agents = [
+        _agent_spec(name, env.observation_space(name), env.action_space(name))
+        for name in env.possible_agents
+    ]
     return EnvSpec(cfg.name, cfg.max_cycles, tuple(agents))
 
 

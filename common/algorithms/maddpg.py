@@ -1,5 +1,5 @@
 """MADDPG (Lowe et al., 2017, Algorithm 1), with independent DDPG as its local-critic variant
-and MATD3 as its twin-critic one.
+and MATD3 as its twin-critic one: the kinds maddpg, ddpg and matd3 of a roster team.
 
 Decentralised actors mu_i(o_i); one critic per agent, Q_i(x, a_1..a_N) seeing every agent's
 observation and action (maddpg) or only its own (ddpg). Actions are soft, reparameterised
@@ -7,19 +7,37 @@ samples over the actor's logits (Gumbel-softmax, or relaxed Bernoulli for the si
 which MPE accepts as action vectors. Options beyond the paper, each off by default: a team
 sharing one actor and one critic (each network runs once on the members' stacked batch), the
 others' current or joint actions in the actor loss, and n-step targets.
+
+A centralised critic sees every agent of the env, its own team's and the others'; the others'
+a' in its target come from their own teams' policies (TeamLearner.next_actions), and their
+actions in the actor loss from the batch, or with "current"/"joint" from their policies now
+(the joint gradient flows only into this team's actors: another team's critic does not train
+them).
 """
 
 from __future__ import annotations
 
 import copy
 import typing
-from collections.abc import Callable, Sequence
-from typing import Any, NamedTuple
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
+from common import exploration
+from common.algorithms.base import (
+    Batch,
+    CurrentActions,
+    Params,
+    TeamLearner,
+    TeamPolicy,
+    arrays_of,
+    load_arrays,
+    shapes_of,
+    stored,
+)
 from common.config import AlgoConfig
 from common.networks import (
     Actor,
@@ -32,32 +50,8 @@ from common.networks import (
     make_critics,
 )
 from common.replay import Transitions
+from common.roster import Team
 from common.specs import EnvSpec
-
-
-class Batch(NamedTuple):
-    """A sampled joint batch as tensors; the agent axis is the tuple index."""
-
-    obs: tuple[torch.Tensor, ...]
-    act: tuple[torch.Tensor, ...]
-    rew: tuple[torch.Tensor, ...]
-    next_obs: tuple[torch.Tensor, ...]
-    term: tuple[torch.Tensor, ...]  # float 0/1
-    steps: torch.Tensor  # float: env steps each transition spans (n-step returns)
-
-
-def to_batch(t: Transitions, device: torch.device) -> Batch:
-    def tt(arrays: tuple[np.ndarray, ...]) -> tuple[torch.Tensor, ...]:
-        return tuple(torch.as_tensor(a, device=device) for a in arrays)
-
-    return Batch(
-        obs=tt(t.obs),
-        act=tt(t.act),
-        rew=tt(t.rew),
-        next_obs=tt(t.next_obs),
-        term=tuple(torch.as_tensor(a, device=device, dtype=torch.float32) for a in t.term),
-        steps=torch.as_tensor(t.steps, device=device, dtype=torch.float32),
-    )
 
 
 def stacked(per_agent: Sequence[torch.Tensor], members: Sequence[int]) -> torch.Tensor:
@@ -66,7 +60,7 @@ def stacked(per_agent: Sequence[torch.Tensor], members: Sequence[int]) -> torch.
 
 
 def _view(
-    members: Sequence[int], seen: Sequence[Sequence[int]], pick: Callable[[int, int], torch.Tensor]
+    members: Sequence[int], seen: Mapping[int, Sequence[int]], pick: Callable[[int, int], torch.Tensor]
 ) -> list[torch.Tensor]:
     """A critic's inputs for every member, stacked: position j holds pick(member, agent seen at
     j by that member)."""
@@ -74,15 +68,15 @@ def _view(
 
 
 def group_actions(
-    actors: Sequence[Actor],
+    actors: Mapping[int, Actor] | Sequence[Actor],
     groups: Sequence[Sequence[int]],
     obs: tuple[torch.Tensor, ...],
     temperature: float | None,
     generator: torch.Generator | None,
     grad: bool = False,
 ) -> list[torch.Tensor]:
-    """mu_k(o_k) for every agent k, one pass per group; actors[k] is k's. Without gradient
-    unless `grad`."""
+    """mu_k(o_k) for every agent k of the groups, one pass per group; actors[k] is k's. Without
+    gradient unless `grad`. Entries of agents in no group are placeholders."""
     out: list[torch.Tensor] = [obs[0]] * len(obs)
     with torch.set_grad_enabled(grad):
         for members in groups:
@@ -98,7 +92,7 @@ def critic_target(
     batch: Batch,
     target_critics: Sequence[nn.Module],
     next_actions: list[torch.Tensor],
-    seen: Sequence[Sequence[int]],
+    seen: Mapping[int, Sequence[int]],
     gamma: float,
 ) -> torch.Tensor:
     """y_i = r_i + gamma^m (1 - terminated_i) Q'_i(x', a') for each member i, stacked.
@@ -122,7 +116,7 @@ def critic_loss(
     batch: Batch,
     critic: nn.Module,
     y: torch.Tensor,
-    seen: Sequence[Sequence[int]],
+    seen: Mapping[int, Sequence[int]],
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """(Q_i(x, a) - y_i)^2 on the actions that were taken, averaged over the members."""
     x = _view(members, seen, lambda _i, k: batch.obs[k])
@@ -136,7 +130,7 @@ def actor_loss(
     batch: Batch,
     actor: Actor,
     critic: nn.Module,
-    seen: Sequence[Sequence[int]],
+    seen: Mapping[int, Sequence[int]],
     temperature: float | None,
     logit_reg: float,
     generator: torch.Generator | None,
@@ -190,26 +184,28 @@ def _step(opt: torch.optim.Optimizer, loss: torch.Tensor, params: Any, clip: flo
     return float(norm)
 
 
-class MADDPG:
-    """Networks, targets and optimisers of every agent; `update` is one step of Algorithm 1."""
+class MADDPG(TeamLearner):
+    """Networks, targets and optimisers of one team's agents; `update` is one step of Algorithm 1
+    for them."""
 
-    def __init__(self, spec: EnvSpec, cfg: AlgoConfig, seed: int, device: str = "cpu"):
-        self.spec = spec
-        self.cfg = cfg
-        self.device = torch.device(device)
+    def __init__(
+        self, spec: EnvSpec, team: Team, seed: int, device: torch.device | str = "cpu"
+    ):
+        super().__init__(spec, team, seed, torch.device(device))
+        cfg = self.cfg = team.algo
         torch.manual_seed(seed)
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(seed + 1)
         centralized = cfg.name in ("maddpg", "matd3")
         # Agents of one group share an actor and a critic (algo.share_params); else one each.
-        self.groups = agent_groups(spec, cfg.share_params)
+        self.groups = agent_groups(spec, cfg.share_params, self.members)
         group_of = {i: g for g in self.groups for i in g}
-        self.seen = [critic_inputs(spec, i, centralized, group_of[i]) for i in range(spec.n_agents)]
+        self.seen = {i: critic_inputs(spec, i, centralized, group_of[i]) for i in self.members}
         arch = {"layer_norm": cfg.layer_norm, "obs_norm": cfg.obs_norm}
+        # Listed per member, in member order; a group's members hold the same module.
         self.actors = make_actors(spec, cfg.hidden, cfg.box_head, self.groups, **arch)
         self.actors.to(self.device)
-        self.actor_list = as_actors(self.actors)  # typed once, not on every update
-        # critics[j][i]: agent i's j-th critic; MATD3 keeps two per agent, the others one.
+        # critics[j][p]: member p's j-th critic; MATD3 keeps two per agent, the others one.
         n_critics = 2 if cfg.name == "matd3" else 1
         self.critics = nn.ModuleList(
             make_critics(spec, cfg.hidden, centralized, self.groups, **arch).to(self.device)
@@ -217,71 +213,125 @@ class MADDPG:
         )
         # deepcopy keeps the sharing: a group's members share one target network too.
         self.target_actors = copy.deepcopy(self.actors).requires_grad_(False)
-        self.target_actor_list = as_actors(self.target_actors)
         self.target_critics = copy.deepcopy(self.critics).requires_grad_(False)
+        # By agent index: typed once, not on every update.
+        self.actor_of = dict(zip(self.members, as_actors(self.actors), strict=True))
+        self.target_actor_of = dict(zip(self.members, as_actors(self.target_actors), strict=True))
+        self.pos = {i: p for p, i in enumerate(self.members)}
         # One optimiser per group's network, so a shared network steps once per update.
         self.actor_opts = [
-            torch.optim.Adam(self.actors[g[0]].parameters(), lr=cfg.actor_lr) for g in self.groups
+            torch.optim.Adam(self.actor_of[g[0]].parameters(), lr=cfg.actor_lr)
+            for g in self.groups
         ]
         self.critic_opts = [
-            [torch.optim.Adam(group[g[0]].parameters(), lr=cfg.critic_lr) for g in self.groups]
-            for group in _groups(self.critics)
-        ]
+            [torch.optim.Adam(self._critic(c, g[0]).parameters(), lr=cfg.critic_lr)
+             for g in self.groups]
+            for c in _groups(self.critics)
+        ]  # fmt: skip
         self.labels = ["+".join(spec.agents[i].name for i in g) for g in self.groups]
-        # obs_norm: one running mean and std per group, pooled over its members.
+        # obs_norm: one running mean and std per group, pooled over its members, and one per
+        # agent of another team that a critic sees.
         self.obs_stats = [
             RunningMoments(spec.agents[g[0]].obs_dim) for g in self.groups if cfg.obs_norm
         ]
+        outside = sorted({k for seen in self.seen.values() for k in seen} - set(self.members))
+        self.other_stats = {
+            k: RunningMoments(spec.agents[k].obs_dim) for k in outside if cfg.obs_norm
+        }
         # TD3 updates the actors (and their targets) less often than the critics.
         self.policy_delay = 2 if cfg.name == "matd3" else 1
-        self.updates = 0
         # The paper's code samples a' and a_i with Gumbel noise; without it the losses use the
         # same deterministic actions that evaluation acts with.
         self.loss_temperature = cfg.temperature if cfg.gumbel_in_loss else None
 
-    def update(self, sample: Transitions) -> dict[str, float]:
+    def _critic(self, critics: nn.ModuleList, agent: int) -> nn.Module:
+        return critics[self.pos[agent]]
+
+    def prepare(self, sample: Transitions) -> None:
         cfg = self.cfg
-        scale = lr_scale(cfg, self.updates)
+        self.scale = lr_scale(cfg, self.updates)
         for opt, lr in [(o, cfg.actor_lr) for o in self.actor_opts] + [
             (o, cfg.critic_lr) for group in self.critic_opts for o in group
         ]:
             for param_group in opt.param_groups:
-                param_group["lr"] = lr * scale
-        if self.obs_stats:
+                param_group["lr"] = lr * self.scale
+        if cfg.obs_norm:
             self._normalise(sample.obs)
-        batch = to_batch(sample, self.device)
+
+    def next_actions(self, batch: Batch) -> list[torch.Tensor]:
         t, gen = self.loss_temperature, self.generator
-        next_actions = group_actions(self.target_actor_list, self.groups, batch.next_obs, t, gen)
+        out = group_actions(self.target_actor_of, self.groups, batch.next_obs, t, gen)
+        return [out[i] for i in self.members]
+
+    def current_actions(self, batch: Batch) -> list[torch.Tensor]:
+        t, gen = self.loss_temperature, self.generator
+        out = group_actions(self.actor_of, self.groups, batch.obs, t, gen)
+        return [out[i] for i in self.members]
+
+    def update(
+        self, batch: Batch, next_actions: Sequence[torch.Tensor], current: CurrentActions
+    ) -> dict[str, float]:
+        cfg = self.cfg
+        t, gen = self.loss_temperature, self.generator
         update_actors = self.updates % self.policy_delay == 0
-        others = None  # the batch's actions, as in the paper
-        if update_actors and cfg.others_actions == "current":
-            others = group_actions(self.actor_list, self.groups, batch.obs, t, gen)
+        acts: Sequence[torch.Tensor] = batch.act  # the others' actions: the batch's (the paper)
+        if update_actors and cfg.others_actions != "replay":
+            mine = group_actions(
+                self.actor_of, self.groups, batch.obs, t, gen, cfg.others_actions == "joint"
+            )
+            outside = current() if len(self.members) < self.spec.n_agents else batch.act
+            acts = [mine[i] if i in self.pos else outside[i] for i in range(self.spec.n_agents)]
         metrics: dict[str, float] = {}
         for g, members in enumerate(self.groups):
-            lead, label = members[0], self.labels[g]
-            targets = [group[lead] for group in _groups(self.target_critics)]
-            y = critic_target(members, batch, targets, next_actions, self.seen, cfg.gamma)
+            lead = members[0]
+            targets = [self._critic(c, lead) for c in _groups(self.target_critics)]
+            y = critic_target(members, batch, targets, list(next_actions), self.seen, cfg.gamma)
             pairs = zip(_groups(self.critics), self.critic_opts, strict=True)
-            for j, (group, opts) in enumerate(pairs):
-                loss, m = critic_loss(members, batch, group[lead], y, self.seen)
-                m["critic_grad"] = _step(opts[g], loss, group[lead].parameters(), cfg.grad_clip)
+            for j, (critics, opts) in enumerate(pairs):
+                critic = self._critic(critics, lead)
+                loss, m = critic_loss(members, batch, critic, y, self.seen)
+                m["critic_grad"] = _step(opts[g], loss, critic.parameters(), cfg.grad_clip)
                 suffix = f"{j + 1}" if j else ""
-                metrics.update({f"{label}/{k}{suffix}": v for k, v in m.items()})
-            if update_actors:
-                if cfg.others_actions == "joint":  # a fresh graph for each group's loss
-                    others = group_actions(self.actor_list, self.groups, batch.obs, t, gen, True)
-                actor = self.actor_list[lead]
-                loss, m = actor_loss(
-                    members, batch, actor, _groups(self.critics)[0][lead], self.seen, t,
-                    cfg.logit_reg, gen, others,
-                )  # fmt: skip
-                m["actor_grad"] = _step(self.actor_opts[g], loss, actor.parameters(), cfg.grad_clip)
-                metrics.update({f"{label}/{k}": v for k, v in m.items()})
+                metrics.update({f"{self.labels[g]}/{k}{suffix}": v for k, v in m.items()})
+        if update_actors:
+            metrics.update(self._update_actors(batch, acts))
         soft_update(self.target_critics, self.critics, cfg.tau)
         if update_actors:
             soft_update(self.target_actors, self.actors, cfg.tau)
         self.updates += 1
-        metrics["lr_scale"] = scale
+        metrics["lr_scale"] = self.scale
+        return metrics
+
+    def _update_actors(self, batch: Batch, acts: Sequence[torch.Tensor]) -> dict[str, float]:
+        """Every group's actor loss. With "joint" the others' actions carry gradient into their
+        actors, so the losses are summed and backpropagated once before any actor steps: each
+        actor learns from every critic it moves, not only its own group's."""
+        cfg = self.cfg
+        t, gen = self.loss_temperature, self.generator
+        metrics: dict[str, float] = {}
+        losses = []
+        for g, members in enumerate(self.groups):
+            lead = members[0]
+            actor, critic = self.actor_of[lead], self._critic(_groups(self.critics)[0], lead)
+            loss, m = actor_loss(
+                members, batch, actor, critic, self.seen, t, cfg.logit_reg, gen, acts
+            )
+            losses.append(loss)
+            if cfg.others_actions != "joint":
+                m["actor_grad"] = _step(self.actor_opts[g], loss, actor.parameters(),
+                                        cfg.grad_clip)  # fmt: skip
+            metrics.update({f"{self.labels[g]}/{k}": v for k, v in m.items()})
+        if cfg.others_actions == "joint":
+            for opt in self.actor_opts:
+                opt.zero_grad(set_to_none=True)
+            torch.stack(losses).sum().backward()
+            clip = cfg.grad_clip if cfg.grad_clip > 0 else float("inf")
+            for g, members in enumerate(self.groups):
+                params = self.actor_of[members[0]].parameters()
+                metrics[f"{self.labels[g]}/actor_grad"] = float(
+                    nn.utils.clip_grad_norm_(params, clip)
+                )
+                self.actor_opts[g].step()
         return metrics
 
     def _normalise(self, obs: tuple[np.ndarray, ...]) -> None:
@@ -289,7 +339,10 @@ class MADDPG:
         input normalisation from them (critics: the observations they see; actions as is)."""
         for stats, members in zip(self.obs_stats, self.groups, strict=True):
             stats.update(np.concatenate([obs[i] for i in members]))
+        for k, stats in self.other_stats.items():
+            stats.update(obs[k])
         per_agent = {i: s for s, g in zip(self.obs_stats, self.groups, strict=True) for i in g}
+        per_agent.update(self.other_stats)
 
         def tensor(parts: list[np.ndarray]) -> torch.Tensor:
             return torch.as_tensor(np.concatenate(parts), dtype=torch.float32)
@@ -297,21 +350,18 @@ class MADDPG:
         for members in self.groups:
             lead = members[0]
             mean, std = tensor([per_agent[lead].mean]), tensor([per_agent[lead].std])
-            for actors in (self.actor_list, self.target_actor_list):
+            for actors in (self.actor_of, self.target_actor_of):
                 actors[lead].set_stats(mean, std)
             seen = self.seen[lead]
             acts = [np.zeros(self.spec.agents[k].act_dim) for k in seen]
             mean = tensor([per_agent[k].mean for k in seen] + acts)
             std = tensor([per_agent[k].std for k in seen] + [a + 1 for a in acts])
             for critics in (*_groups(self.critics), *_groups(self.target_critics)):
-                typing.cast(Normalised, critics[lead]).set_stats(mean, std)
+                typing.cast(Normalised, self._critic(critics, lead)).set_stats(mean, std)
 
-    def actor_arrays(self) -> list[dict[str, np.ndarray]]:
-        """Actor parameters as float32 arrays, in spec order: what workers need."""
-        return [
-            {k: v.detach().cpu().numpy().astype(np.float32) for k, v in a.state_dict().items()}
-            for a in self.actors
-        ]
+    def policy_arrays(self) -> Params:
+        """Actor parameters as float32 arrays, per member: what workers load."""
+        return arrays_of(list(self.actors))
 
     def state_dict(self) -> dict[str, Any]:
         return {
@@ -324,6 +374,7 @@ class MADDPG:
             "generator": self.generator.get_state(),
             "updates": self.updates,
             "obs_stats": [s.state() for s in self.obs_stats],
+            "other_stats": {str(k): s.state() for k, s in self.other_stats.items()},
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -340,3 +391,73 @@ class MADDPG:
         self.updates = int(state["updates"])
         for stats, saved in zip(self.obs_stats, state.get("obs_stats", []), strict=True):
             stats.load(saved)
+        for k, saved in state.get("other_stats", {}).items():
+            self.other_stats[int(k)].load(saved)
+
+
+class DeterministicActors(TeamPolicy):
+    """The decentralised actors mu_i(o_i) of a maddpg, ddpg or matd3 team, acting: the relaxed
+    samples of the losses (the paper's exploration), or OU or Gaussian noise on the
+    deterministic action, or without exploration the deterministic softmax or sigmoid."""
+
+    def __init__(self, spec: EnvSpec, team: Team, seed: int):
+        super().__init__(spec, team, seed)
+        algo = self.cfg = team.algo
+        self.temperature = algo.temperature
+        self.process = algo.exploration or "relaxed"
+        if self.process == "epsilon":
+            raise ValueError(f"team {team.name}: kind {team.kind} explores with relaxed, ou or "
+                             "gaussian noise; epsilon-greedy is dqn's")  # fmt: skip
+        arch = {"layer_norm": algo.layer_norm, "obs_norm": algo.obs_norm}
+        groups = [[i] for i in team.members]  # acting needs no sharing: one actor per member
+        self.actors = make_actors(spec, algo.hidden, algo.box_head, groups, **arch)
+        self.actors.requires_grad_(False)
+        self.heads = as_actors(self.actors)  # the same modules, typed; weights load in place
+        self.generator = torch.Generator()
+        self.generator.manual_seed(seed)
+        self.ou: list[exploration.OrnsteinUhlenbeck] = []
+        self.env_steps = 0
+
+    def shapes(self) -> list[dict[str, tuple[int, ...]]]:
+        return shapes_of(list(self.actors))
+
+    def load(self, params: Params) -> None:
+        load_arrays(list(self.actors), params)
+
+    def set_progress(self, env_steps: int) -> None:
+        self.env_steps = env_steps
+
+    def episodes_ended(self, envs: np.ndarray) -> None:
+        for process in self.ou:
+            process.reset(envs)
+
+    def exploration(self) -> dict[str, float]:
+        if self.process in ("ou", "gaussian"):
+            return {"sigma": exploration.sigma(self.cfg, self.env_steps)}
+        return {"temperature": self.temperature}
+
+    def act(self, obs: Sequence[np.ndarray], explore: bool) -> list[np.ndarray]:
+        """Stored actions [K, act_dim_i]: soft samples at the temperature, or the deterministic
+        softmax(logits) or sigmoid(logits) with noise added, or without exploration as is."""
+        out = []
+        relaxed = explore and self.process == "relaxed"
+        with torch.no_grad():
+            for p, (actor, o) in enumerate(zip(self.heads, obs, strict=True)):
+                temperature = self.temperature if relaxed else None
+                a = actor.action(actor(torch.from_numpy(o)), temperature, self.generator).numpy()
+                if explore and not relaxed:
+                    a = exploration.noisy(a, self._noise(p, a.shape))
+                out.append(stored(self.agents[p], a))
+        return out
+
+    def _noise(self, member: int, shape: tuple[int, ...]) -> np.ndarray:
+        scale = exploration.sigma(self.cfg, self.env_steps)
+        if self.process == "gaussian":
+            return (scale * self.rng.standard_normal(shape)).astype(np.float32)
+        if len(self.ou) != len(self.heads) or self.ou[member].x.shape != shape:
+            self.ou = [
+                exploration.OrnsteinUhlenbeck(shape[0], a.act_dim, self.cfg.ou_theta,
+                                              self.cfg.ou_mu, self.rng)
+                for a in self.agents
+            ]  # fmt: skip
+        return self.ou[member].sample(scale)

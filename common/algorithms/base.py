@@ -1,0 +1,175 @@
+"""The seam between the processes and the kinds of agents.
+
+A worker needs, per team, a TeamPolicy: act on a batch of its members' observations (explore
+or not), load new parameters, say whether it trains. The learner needs, per team, a
+TeamLearner: its members' next actions a' for every centralised critic's target, its current
+actions for the others' actor losses, an update from a joint batch, its state for checkpoints,
+and the parameters its workers' policies load. Every kind implements both; `kinds.py` maps a
+kind's name to its two classes.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
+from typing import Any, ClassVar, NamedTuple
+
+import numpy as np
+import torch
+
+from common.replay import Transitions
+from common.roster import Team
+from common.specs import AgentSpec, EnvSpec
+
+
+class Batch(NamedTuple):
+    """A sampled joint batch as tensors; the agent axis is the tuple index (spec order)."""
+
+    obs: tuple[torch.Tensor, ...]
+    act: tuple[torch.Tensor, ...]
+    rew: tuple[torch.Tensor, ...]
+    next_obs: tuple[torch.Tensor, ...]
+    term: tuple[torch.Tensor, ...]  # float 0/1
+    steps: torch.Tensor  # float: env steps each transition spans (n-step returns)
+
+
+def to_batch(t: Transitions, device: torch.device) -> Batch:
+    def tt(arrays: tuple[np.ndarray, ...]) -> tuple[torch.Tensor, ...]:
+        return tuple(torch.as_tensor(a, device=device) for a in arrays)
+
+    return Batch(
+        obs=tt(t.obs),
+        act=tt(t.act),
+        rew=tt(t.rew),
+        next_obs=tt(t.next_obs),
+        term=tuple(torch.as_tensor(a, device=device, dtype=torch.float32) for a in t.term),
+        steps=torch.as_tensor(t.steps, device=device, dtype=torch.float32),
+    )
+
+
+Params = list[dict[str, np.ndarray]]
+"""A team's network parameters as float32 arrays, one dict per member: what workers load."""
+
+CurrentActions = Callable[[], Sequence[torch.Tensor]]
+"""Every agent's action from its team's current policy on the batch's observations, without
+gradient: computed once per update, on the first call."""
+
+
+def one_hot(agent: AgentSpec, probs: np.ndarray) -> np.ndarray:
+    """The stored form of a categorical choice: argmax of each segment, one-hot."""
+    out = np.zeros_like(probs, dtype=np.float32)
+    start = 0
+    for n in agent.segments:
+        pick = np.argmax(probs[:, start : start + n], axis=-1)
+        out[np.arange(len(probs)), start + pick] = 1.0
+        start += n
+    return out
+
+
+def stored(agent: AgentSpec, soft: np.ndarray) -> np.ndarray:
+    """What replay stores for a soft action: a Box action as is, a categorical one as the
+    one-hot of what is executed (the argmax of a Gumbel-perturbed softmax is an exact sample)."""
+    return one_hot(agent, soft) if agent.discrete else soft.astype(np.float32, copy=False)
+
+
+def uniform_actions(agent: AgentSpec, n: int, rng: np.random.Generator) -> np.ndarray:
+    """n uniformly random actions of the agent's space, stored form."""
+    if not agent.discrete:
+        return rng.random((n, agent.act_dim), dtype=np.float32)
+    out = np.zeros((n, agent.act_dim), np.float32)
+    start = 0
+    for size in agent.segments:
+        out[np.arange(n), start + rng.integers(0, size, n)] = 1.0
+        start += size
+    return out
+
+
+class TeamPolicy(ABC):
+    """Acting for one team, on workers, the evaluator and (for the kinds that do not train)
+    the learner."""
+
+    trainable: ClassVar[bool] = True
+
+    def __init__(self, spec: EnvSpec, team: Team, seed: int):
+        self.spec = spec
+        self.team = team
+        self.agents = [spec.agents[i] for i in team.members]
+        self.rng = np.random.default_rng(seed)
+
+    @abstractmethod
+    def act(self, obs: Sequence[np.ndarray], explore: bool) -> list[np.ndarray]:
+        """Stored-form actions [K, act_dim] for each member from its observations [K, obs_dim]."""
+
+    def shapes(self) -> list[dict[str, tuple[int, ...]]]:
+        """The parameters `load` takes, per member (nothing for kinds that do not train)."""
+        return []
+
+    def load(self, params: Params) -> None:
+        raise TypeError(f"kind {self.team.kind} loads no weights")
+
+    def episodes_ended(self, envs: np.ndarray) -> None:
+        """The envs (a boolean mask) whose episode just ended: per-episode noise restarts."""
+
+    def set_progress(self, env_steps: int) -> None:
+        """The run's global env step, for exploration schedules."""
+
+    def exploration(self) -> dict[str, float]:
+        """The exploration schedule's current values, for metrics."""
+        return {}
+
+
+class TeamLearner(ABC):
+    """Training for one team in the learner."""
+
+    trainable: ClassVar[bool] = True
+
+    def __init__(self, spec: EnvSpec, team: Team, seed: int, device: torch.device):
+        self.spec = spec
+        self.team = team
+        self.members = list(team.members)
+        self.device = device
+        self.updates = 0
+
+    def prepare(self, sample: Transitions) -> None:
+        """Before the batch is made: schedules and input statistics that follow the data."""
+
+    @abstractmethod
+    def next_actions(self, batch: Batch) -> list[torch.Tensor]:
+        """a' for each member on batch.next_obs, from the policy other critics' targets use."""
+
+    @abstractmethod
+    def current_actions(self, batch: Batch) -> list[torch.Tensor]:
+        """Each member's action now on batch.obs, without gradient."""
+
+    def update(
+        self, batch: Batch, next_actions: Sequence[torch.Tensor], current: CurrentActions
+    ) -> dict[str, float]:
+        """One update on the joint batch; next_actions and current() hold every agent's."""
+        return {}
+
+    def policy_arrays(self) -> Params:
+        """What this team's workers load (nothing for kinds that do not train)."""
+        return []
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        pass
+
+
+def arrays_of(modules: Sequence[torch.nn.Module]) -> Params:
+    """Module parameters and buffers as float32 arrays, one dict per module."""
+    return [
+        {k: v.detach().cpu().numpy().astype(np.float32) for k, v in m.state_dict().items()}
+        for m in modules
+    ]
+
+
+def load_arrays(modules: Sequence[torch.nn.Module], params: Params) -> None:
+    for module, p in zip(modules, params, strict=True):
+        module.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in p.items()})
+
+
+def shapes_of(modules: Sequence[torch.nn.Module]) -> list[dict[str, tuple[int, ...]]]:
+    return [{k: tuple(v.shape) for k, v in m.state_dict().items()} for m in modules]

@@ -1,0 +1,160 @@
+"""The kinds that never train: random, scripted, frozen and human. They act on workers and send
+their transitions like any agent; in the learner they only answer for their next actions a',
+which the centralised critics of the trainable teams need."""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from common.algorithms.base import Batch, TeamLearner, TeamPolicy, uniform_actions
+from common.config import ConfigError
+from common.roster import Team
+from common.specs import EnvSpec
+
+
+class RandomPolicy(TeamPolicy):
+    """Uniform over each member's action space, explore or not."""
+
+    trainable = False
+
+    def act(self, obs: Sequence[np.ndarray], explore: bool) -> list[np.ndarray]:
+        return [uniform_actions(a, len(o), self.rng) for a, o in zip(self.agents, obs, strict=True)]
+
+
+def load_function(path: str, where: str) -> Callable[[np.ndarray], Any]:
+    """'package.module:function' imported; a one-line ConfigError if it does not import."""
+    module_name, _, name = path.partition(":")
+    if not module_name or not name:
+        raise ConfigError(f"{where}: function {path!r} must look like 'package.module:function'")
+    try:
+        fn = getattr(importlib.import_module(module_name), name)
+    except Exception as e:  # an import runs arbitrary module code: any error is the user's
+        raise ConfigError(f"{where}: cannot import {path!r} ({type(e).__name__}: {e})") from None
+    if not callable(fn):
+        raise ConfigError(f"{where}: {path!r} is not callable")
+    return fn  # type: ignore[no-any-return]
+
+
+class ScriptedPolicy(TeamPolicy):
+    """A Python function of one observation, returning one action as the env takes it; the
+    same function for every member, called once per member and env."""
+
+    trainable = False
+
+    def __init__(self, spec: EnvSpec, team: Team, seed: int):
+        super().__init__(spec, team, seed)
+        self.fn = load_function(team.config.function, f"roster.{team.name}")
+
+    def act(self, obs: Sequence[np.ndarray], explore: bool) -> list[np.ndarray]:
+        out = []
+        for agent, o in zip(self.agents, obs, strict=True):
+            rows = []
+            for row in o:
+                try:
+                    rows.append(agent.from_env(self.fn(row)))
+                except ValueError as e:
+                    raise RuntimeError(
+                        f"scripted team {self.team.name}: {self.team.config.function} returned "
+                        f"a bad action: {e}"
+                    ) from None
+            out.append(np.stack(rows) if rows else np.zeros((0, agent.act_dim), np.float32))
+        return out
+
+
+class FrozenPolicy(TeamPolicy):
+    """Each member plays an actor from a checkpoint of this project, without noise: by default
+    the checkpoint's agent of the same name, or the one `source` names."""
+
+    trainable = False
+
+    def __init__(self, spec: EnvSpec, team: Team, seed: int):
+        super().__init__(spec, team, seed)
+        from common.checkpoint import frozen_actor  # the checkpoint module builds policies
+
+        where = f"roster.{team.name}"
+        self.players = [
+            frozen_actor(team.config.checkpoint, team.config.source or agent.name, agent, where)
+            for agent in self.agents
+        ]
+
+    def act(self, obs: Sequence[np.ndarray], explore: bool) -> list[np.ndarray]:
+        return [play(o) for play, o in zip(self.players, obs, strict=True)]
+
+
+# Arrow keys to MPE's movement components: 1 is -x, 2 +x, 3 -y, 4 +y, 0 no-op (the same order
+# for Box and Discrete actions in mpe2).
+ARROWS = {"left": 1, "right": 2, "down": 3, "up": 4}
+
+
+class HumanPolicy(TeamPolicy):
+    """A person at the keyboard, through `marl play`: the arrow keys held now move the agent
+    (no key held: no-op). `held` is set by whoever reads the keyboard."""
+
+    trainable = False
+
+    def __init__(self, spec: EnvSpec, team: Team, seed: int):
+        super().__init__(spec, team, seed)
+        for agent in self.agents:
+            if agent.nvec or agent.act_dim < 5 or (agent.discrete and agent.act_dim != 5):
+                raise ConfigError(
+                    f"agent {agent.name}: a human drives MPE movement (Box(5+) or Discrete(5) "
+                    f"actions), not {agent.space_name}"
+                )
+        self.held: set[str] = set()
+
+    def act(self, obs: Sequence[np.ndarray], explore: bool) -> list[np.ndarray]:
+        out = []
+        for agent, o in zip(self.agents, obs, strict=True):
+            a = np.zeros((len(o), agent.act_dim), np.float32)
+            pressed = [ARROWS[k] for k in sorted(self.held) if k in ARROWS]
+            if agent.discrete:  # one movement: the first key held, or no-op
+                a[:, pressed[0] if pressed else 0] = 1.0
+            elif pressed:
+                a[:, pressed] = 1.0
+            else:
+                a[:, 0] = 1.0
+            out.append(a)
+        return out
+
+
+class FixedLearner(TeamLearner):
+    """A team that never trains, in the learner: a' from its own policy (a uniform sample for
+    random, the function for scripted, the checkpoint's actor for frozen). A human cannot be
+    asked what they would have done: a' is the action they took in the sampled transition,
+    since a held key usually stays held for the next step."""
+
+    trainable = False
+
+    def __init__(self, spec: EnvSpec, team: Team, seed: int, device: torch.device):
+        super().__init__(spec, team, seed, device)
+        self.policy: TeamPolicy | None = None
+        if team.kind != "human":
+            self.policy = policy_class(team.kind)(spec, team, seed)
+
+    def _ask(self, obs: tuple[torch.Tensor, ...], fallback: tuple[torch.Tensor, ...]) -> list[
+        torch.Tensor
+    ]:
+        if self.policy is None:
+            return [fallback[i] for i in self.members]
+        actions = self.policy.act([obs[i].cpu().numpy() for i in self.members], explore=False)
+        return [torch.as_tensor(a, device=self.device) for a in actions]
+
+    def next_actions(self, batch: Batch) -> list[torch.Tensor]:
+        return self._ask(batch.next_obs, batch.act)
+
+    def current_actions(self, batch: Batch) -> list[torch.Tensor]:
+        return self._ask(batch.obs, batch.act)
+
+
+def policy_class(kind: str) -> type[TeamPolicy]:
+    return {
+        "random": RandomPolicy,
+        "scripted": ScriptedPolicy,
+        "frozen": FrozenPolicy,
+        "human": HumanPolicy,
+    }[kind]

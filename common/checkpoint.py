@@ -1,0 +1,149 @@
+"""Checkpoints: reading them safely, checking they fit a run, and the policies they hold.
+
+A checkpoint holds only tensors, numbers, strings and containers: torch.load with
+weights_only=True reads it back, so loading one cannot run code. Format 2 keeps one state per
+roster team and, under "policies", each trainable team's acting parameters per member (what
+evaluation, frozen opponents and users load); format 1 (before rosters) held one MADDPG over
+every agent and is read as the team "all".
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from common import config as config_mod
+from common.config import ConfigError, RunConfig
+from common.roster import DEFAULT_TEAM, Team, resolve
+from common.specs import AgentSpec, EnvSpec
+
+FORMAT = 2
+
+
+def spec_from_dict(d: dict[str, Any]) -> EnvSpec:
+    agents = []
+    for a in d["agents"]:
+        agents.append(
+            AgentSpec(
+                a["name"], int(a["obs_dim"]), int(a["act_dim"]), bool(a["discrete"]),
+                tuple(a.get("nvec", ())), tuple(a.get("low", ())), tuple(a.get("high", ())),
+                a.get("obs_space"),
+            )
+        )  # fmt: skip
+    return EnvSpec(d["env"], int(d["max_cycles"]), tuple(agents))
+
+
+def _upgrade(state: dict[str, Any]) -> dict[str, Any]:
+    """A format-1 checkpoint (one MADDPG over every agent) as format 2's team "all"."""
+    algo = state["config"].setdefault("algo", {})
+    algo.setdefault("box_head", "softmax")  # before algo.box_head, all used the softmax head
+    for key in ("share_params", "layer_norm", "obs_norm"):  # all off before the keys existed
+        algo.setdefault(key, False)
+    if state["format"] == 1:
+        maddpg = state.pop("algo")
+        per_member: list[dict[str, torch.Tensor]] = [{} for _ in state["spec"]["agents"]]
+        for key, value in maddpg["actors"].items():
+            index, name = key.split(".", 1)
+            per_member[int(index)][name] = value
+        state["teams"] = {DEFAULT_TEAM: maddpg}
+        state["policies"] = {DEFAULT_TEAM: per_member}
+        state["counters"].setdefault("updates", int(maddpg["updates"]))
+        state["format"] = FORMAT
+    return state
+
+
+def load(path: str | Path) -> dict[str, Any]:
+    """A checkpoint's contents; a one-line ConfigError for a missing, truncated or foreign file."""
+    path = Path(path)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise ConfigError(f"checkpoint {path} not found") from None
+    except Exception as e:  # a truncated or foreign file; torch's own message is pages long
+        raise ConfigError(f"{path}: not a readable checkpoint ({type(e).__name__})") from None
+    if not isinstance(state, dict) or state.get("format") not in (1, FORMAT):
+        raise ConfigError(f"{path}: not a checkpoint of this program (format {FORMAT})")
+    try:
+        return _upgrade(state)
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise ConfigError(f"{path}: a damaged checkpoint ({type(e).__name__}: {e})") from None
+
+
+def saved_run(path: Path, state: dict[str, Any]) -> tuple[RunConfig, EnvSpec, list[Team]]:
+    """The config, env spec and teams a checkpoint was trained with."""
+    cfg = config_mod.from_dict(state["config"], source=str(path))
+    spec = spec_from_dict(state["spec"])
+    return cfg, spec, resolve(cfg, spec)
+
+
+def check_fits(path: Path, state: dict[str, Any], spec: EnvSpec, teams: list[Team]) -> None:
+    """A checkpoint resumes only into the same env spec and roster, and weights only into
+    networks of the same architecture: else a one-line ConfigError saying what differs."""
+    if state["spec"] != spec.to_dict():
+        raise ConfigError(f"{path}: checkpoint is for env spec {state['spec']}, not this run's")
+    _, _, saved = saved_run(path, state)
+    by_name = {t.name: t for t in saved}
+    if set(by_name) != {t.name for t in teams}:
+        raise ConfigError(
+            f"{path}: trained with teams {', '.join(by_name)}, this run has "
+            f"{', '.join(t.name for t in teams)}"
+        )
+    for team in teams:
+        old, new = by_name[team.name].describe(), team.describe()
+        if old == new:
+            continue
+        if old["kind"] != new["kind"] or old["members"] != new["members"]:
+            raise ConfigError(
+                f"{path}: team {team.name} was {old['kind']} of agents {old['members']}, this run "
+                f"has {new['kind']} of {new['members']}"
+            )
+        for key, value in dict(old.get("arch", {})).items():  # type: ignore[call-overload]
+            now = getattr(team.algo, key)
+            if value != now:
+                where = "algo" if not team.config.algo else f"roster.{team.name}"
+                raise ConfigError(
+                    f"{path}: team {team.name} trained with algo.{key} = {value!r}, this run "
+                    f"has {now!r}: pass --set {where}.{key}={value}"
+                )
+
+
+def policy_arrays(state: dict[str, Any], team: str) -> list[dict[str, np.ndarray]]:
+    return [{k: v.numpy() for k, v in member.items()} for member in state["policies"][team]]
+
+
+def frozen_actor(
+    checkpoint: str, source: str, agent: AgentSpec, where: str
+) -> Callable[[np.ndarray], np.ndarray]:
+    """Agent `source`'s policy from a checkpoint, acting without noise for `agent`, who must
+    observe and act alike; a one-line ConfigError otherwise."""
+    from common.algorithms.kinds import policy_for
+
+    path = Path(checkpoint)
+    state = load(path)
+    _, spec, teams = saved_run(path, state)
+    if source not in spec.names:
+        raise ConfigError(
+            f"{where}: {path} has no agent {source!r} (it has {', '.join(spec.names)}): "
+            "a checkpoint for another env? set source = 'AGENT'"
+        )
+    index = spec.names.index(source)
+    theirs = spec.agents[index]
+    if (theirs.obs_dim, theirs.space_name) != (agent.obs_dim, agent.space_name):
+        raise ConfigError(
+            f"{where}: {path}'s {source} observes {theirs.obs_dim} values and acts in "
+            f"{theirs.space_name}; {agent.name} here observes {agent.obs_dim} and acts in "
+            f"{agent.space_name}: a checkpoint for another env"
+        )
+    team = next(t for t in teams if index in t.members)
+    if not team.trainable:
+        raise ConfigError(f"{where}: {source} in {path} is of kind {team.kind}, not a trained one")
+    solo = dataclasses.replace(team, members=(index,))
+    policy = policy_for(spec, solo, 0)
+    params = policy_arrays(state, team.name)[team.members.index(index)]
+    policy.load([params])
+    return lambda obs: policy.act([obs], explore=False)[0]
