@@ -338,7 +338,9 @@ def _build_team(name: str, data: Any) -> TeamConfig:
         if key in RUN_WIDE:
             raise ConfigError(f"{where}.{key}: {key} holds for the whole run; set it in [algo]")
         if key not in hints or key == "name":
-            known = sorted({"agents", "kind", "function", "checkpoint", "source", *hints} - {"name"})
+            known = sorted(
+                {"agents", "kind", "function", "checkpoint", "source", *hints} - {"name"}
+            )
             raise ConfigError(f"unknown key '{where}.{key}' (known: {', '.join(known)})")
         algo[key] = _check_value(f"{where}.{key}", value, hints[key], f"algo.{key}")
     return TeamConfig(tuple(agents), kind, algo=types.MappingProxyType(algo), **own)

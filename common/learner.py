@@ -22,8 +22,8 @@ from common.algorithms.base import Params, TeamLearner, to_batch
 from common.algorithms.kinds import learner_for
 from common.config import ConfigError, RunConfig
 from common.replay import JointReplay, Transitions
-from common.roster import Team, digest, resolve
 from common.rollout import Episode, JointPolicy, Rollout, VectorEnv, env_seeds, team_seed
+from common.roster import Team, digest, resolve
 from common.specs import EnvSpec, env_spec
 
 
@@ -92,31 +92,8 @@ class LearnerCore:
         return sampled / after if after > 0 else 0.0
 
     def update(self) -> dict[str, float]:
-        """One update of every trainable team on one sampled joint batch. Each critic's a'
-        comes from the next actions of every team, asked before any team changes."""
         sample = self.replay.sample(self.cfg.algo.batch_size, self.rng)
-        for learner in self.learners:
-            learner.prepare(sample)
-        batch = to_batch(sample, self.device)
-        next_actions = list(batch.act)
-        for learner in self.learners:
-            for i, a in zip(learner.members, learner.next_actions(batch), strict=True):
-                next_actions[i] = a
-        asked: list[torch.Tensor] = []
-
-        def current() -> list[torch.Tensor]:
-            if not asked:
-                asked.extend(batch.act)
-                for learner in self.learners:
-                    for i, a in zip(learner.members, learner.current_actions(batch), strict=True):
-                        asked[i] = a
-            return asked
-
-        metrics: dict[str, float] = {}
-        for learner in self.trainable:
-            for k, v in learner.update(batch, next_actions, current).items():
-                # agent-labelled keys (speaker_0/critic_loss) are unique; the rest get the team
-                metrics[k if "/" in k else f"{learner.team.name}/{k}"] = v
+        metrics = joint_update(self.learners, sample, self.device)
         self.updates += 1
         return metrics
 
@@ -171,6 +148,38 @@ class LearnerCore:
         else:  # refill before training again, holding the ratio from here
             self.base_inserted, self.base_sampled = self.inserted, self.sampled
         return dict(state["extra"])
+
+
+def joint_update(
+    learners: list[TeamLearner], sample: Transitions, device: torch.device | str = "cpu"
+) -> dict[str, float]:
+    """One update of every trainable team on one sampled joint batch. Each critic's a' comes
+    from the next actions of every team, asked before any team changes; the others' current
+    actions (for "current" and "joint" actor losses) likewise, once, when first wanted."""
+    for learner in learners:
+        learner.prepare(sample)
+    batch = to_batch(sample, torch.device(device))
+    next_actions = list(batch.act)
+    for learner in learners:
+        for i, a in zip(learner.members, learner.next_actions(batch), strict=True):
+            next_actions[i] = a
+    asked: list[torch.Tensor] = []
+
+    def current() -> list[torch.Tensor]:
+        if not asked:
+            asked.extend(batch.act)
+            for learner in learners:
+                for i, a in zip(learner.members, learner.current_actions(batch), strict=True):
+                    asked[i] = a
+        return asked
+
+    metrics: dict[str, float] = {}
+    for learner in learners:
+        if learner.trainable:
+            for k, v in learner.update(batch, next_actions, current).items():
+                # agent-labelled keys (speaker_0/critic_loss) are unique; the rest get the team
+                metrics[k if "/" in k else f"{learner.team.name}/{k}"] = v
+    return metrics
 
 
 def policy_from_checkpoint(path: Path) -> tuple[RunConfig, EnvSpec, JointPolicy]:

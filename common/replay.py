@@ -84,9 +84,7 @@ def build(spec: EnvSpec, make: Callable[[Field, AgentSpec | None], np.ndarray]) 
 
 def empty(spec: EnvSpec, n: int) -> Transitions:
     """n zeroed transitions (steps 1)."""
-    return build(
-        spec, lambda f, a: np.full(f.shape(n, a), f.default or 0, dtype=_native(f))
-    )
+    return build(spec, lambda f, a: np.full(f.shape(n, a), f.default or 0, dtype=_native(f)))
 
 
 def _map(parts: list[Transitions], fn: Callable[[list[np.ndarray]], np.ndarray]) -> Transitions:

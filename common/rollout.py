@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import zlib
 from collections import deque
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -73,9 +72,6 @@ def env_seeds(seed: int, worker: str, n: int) -> list[int]:
     return [int(s.generate_state(1)[0]) for s in ss.spawn(n)]
 
 
-Measure = Callable[[Any], dict[str, float]]
-
-
 @dataclass
 class Episode:
     env: int  # index of the env in its VectorEnv
@@ -88,9 +84,9 @@ class Episode:
 class VectorEnv:
     """K PettingZoo parallel envs; finished envs reset at once, the real final obs kept."""
 
-    def __init__(
-        self, cfg: EnvConfig, spec: EnvSpec, seeds: list[int], measure: Measure | None = None
-    ):
+    def __init__(self, cfg: EnvConfig, spec: EnvSpec, seeds: list[int], measure: Any = None):
+        """`measure`: a task's measures (evaluation.TaskMeasure): called with the env at an
+        episode's end, and its `per_step` part after every step, summed over the episode."""
         self.spec = spec
         self.measure = measure
         self.envs = [make_env(cfg) for _ in seeds]
@@ -131,6 +127,10 @@ class VectorEnv:
                     f"env {spec.env}: agents {missing} left mid-episode; only envs whose agents "
                     "all stay until the episode ends are supported"
                 )
+            if self.measure is not None and self.measure.per_step is not None:
+                running = self.running[k]
+                for key, v in self.measure.per_step(env.unwrapped).items():
+                    running[key] = running.get(key, 0.0) + v
             next_obs.append(o)
             rew.append([float(r[a.name]) for a in spec.agents])
             term.append([bool(te[a.name]) for a in spec.agents])
@@ -154,6 +154,8 @@ class VectorEnv:
         new_obs = list(next_obs)
         for j in (int(x) for x in np.flatnonzero(done)):
             measures = self.measure(self.envs[j].unwrapped) if self.measure else {}
+            measures.update(self.running[j])
+            self.running[j] = {}
             per_agent = tuple(float(x) for x in self.returns[j])
             finished.append(
                 Episode(j, float(sum(per_agent)), int(self.lengths[j]), measures, per_agent)
@@ -204,10 +206,8 @@ class NStep:
             ends = {"next_obs": last.next_obs, "term": last.term, "trunc": last.trunc}
             # the rest (obs, act, version, ...) as the first step's; not _replace: Transitions'
             # own __len__ counts rows, which NamedTuple._make would mistake for fields
-            parts.append(
-                Transitions(**{**first._asdict(), **ends, "rew": tuple(rew),
-                               "steps": np.full(idx.size, m, np.uint8)})
-            )  # fmt: skip
+            fields: dict[str, Any] = {**first._asdict(), **ends, "rew": tuple(rew)}
+            parts.append(Transitions(**{**fields, "steps": np.full(idx.size, m, np.uint8)}))
         self.age[done] = 0
         return concat(parts) if parts else select(t, slice(0, 0))
 

@@ -67,9 +67,7 @@ def resolve(cfg: RunConfig, spec: EnvSpec) -> list[Team]:
     """The run's teams in the order of their first agent; every agent in exactly one team.
     Raises ConfigError (one line) for an agent in no team or two, a pattern that matches no
     agent, or a space the team's kind cannot act in."""
-    roster = dict(cfg.roster) or {
-        DEFAULT_TEAM: TeamConfig(agents=("*",), kind=cfg.algo.name)
-    }
+    roster = dict(cfg.roster) or {DEFAULT_TEAM: TeamConfig(agents=("*",), kind=cfg.algo.name)}
     owner: dict[int, str] = {}
     members: dict[str, list[int]] = {}
     for name, entry in roster.items():

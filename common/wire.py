@@ -15,10 +15,10 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from common.replay import Transitions
+from common.replay import FIELDS, Field, Transitions
 from common.specs import EnvSpec
 
-SCHEMA = 1
+SCHEMA = 2
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MAX_TRANSITIONS = 65_536  # per message
 _NAME = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
@@ -43,16 +43,18 @@ class TransitionMsg:
     seq: int  # per worker incarnation, from 0, +1 per message
     env_steps: int  # worker's joint transitions produced before this message
     transitions: Transitions
-    episodes: list[tuple[float, int]] = field(default_factory=list)  # (summed return, length)
+    episodes: list[tuple[int, tuple[float, ...]]] = field(default_factory=list)
+    """Finished episodes: (length, return of each agent in spec order)."""
 
 
 @dataclass
 class WeightsMsg:
     version: int
     updates: int
-    spec: str  # EnvSpec.digest() of the learner's run
+    spec: str  # roster.digest() of the learner's run: env spec and roster
     learner: str  # the learner's incarnation: versions restart with a new learner
-    actors: list[dict[str, np.ndarray]]
+    teams: dict[str, list[dict[str, np.ndarray]]]  # per trainable team, per member
+    steps: int = 0  # transitions the learner has inserted: the run's clock for schedules
 
 
 def _pack(obj: dict[str, Any]) -> bytes:
@@ -92,6 +94,10 @@ def _get(obj: dict[str, Any], key: str, typ: type | tuple[type, ...]) -> Any:
     return value
 
 
+def _is_number(value: Any, typ: Any) -> bool:
+    return isinstance(value, typ) and not isinstance(value, bool)
+
+
 def _uint(obj: dict[str, Any], key: str) -> int:
     value = _get(obj, key, int)
     if value < 0 or value >= 1 << 62:
@@ -113,34 +119,45 @@ def _array(raw: Any, key: str, dtype: str, shape: tuple[int, ...], finite: bool)
     return arr
 
 
+# Bounds of plausible values: a finite but absurd number poisons the statistics it enters.
+MAX_ABS_REWARD = 1e6
+MAX_ABS_RETURN = 1e9
+
+
 def encode_transitions(m: TransitionMsg) -> bytes:
     t = m.transitions
-    agents = [
-        {
-            "obs": np.ascontiguousarray(t.obs[i], "<f4").tobytes(),
-            "act": np.ascontiguousarray(t.act[i], "<f4").tobytes(),
-            "rew": np.ascontiguousarray(t.rew[i], "<f4").tobytes(),
-            "next_obs": np.ascontiguousarray(t.next_obs[i], "<f4").tobytes(),
-            "term": np.ascontiguousarray(t.term[i], "u1").tobytes(),
-        }
-        for i in range(len(t.obs))
-    ]
-    return _pack(
-        {
-            "schema": SCHEMA,
-            "kind": "transitions",
-            "worker": m.worker,
-            "incarnation": m.incarnation,
-            "seq": m.seq,
-            "env_steps": m.env_steps,
-            "n": len(t),
-            "trunc": np.ascontiguousarray(t.trunc, "u1").tobytes(),
-            "version": np.ascontiguousarray(t.version, "<i8").tobytes(),
-            "steps": np.ascontiguousarray(t.steps, "u1").tobytes(),
-            "agents": agents,
-            "episodes": [[float(r), int(n)] for r, n in m.episodes],
-        }
-    )
+    n_agents = len(t.obs)
+    agents: list[dict[str, bytes]] = [{} for _ in range(n_agents)]
+    obj: dict[str, Any] = {
+        "schema": SCHEMA,
+        "kind": "transitions",
+        "worker": m.worker,
+        "incarnation": m.incarnation,
+        "seq": m.seq,
+        "env_steps": m.env_steps,
+        "n": len(t),
+        "agents": agents,
+        "episodes": [[int(n), [float(r) for r in rets]] for n, rets in m.episodes],
+    }
+    for f in FIELDS:
+        value = getattr(t, f.name)
+        if f.per_agent:
+            for i in range(n_agents):
+                agents[i][f.name] = np.ascontiguousarray(value[i], f.dtype).tobytes()
+        else:
+            obj[f.name] = np.ascontiguousarray(value, f.dtype).tobytes()
+    return _pack(obj)
+
+
+def _field(raw: Any, f: Field, key: str, shape: tuple[int, ...]) -> np.ndarray:
+    if raw is None and f.default is not None:  # a sender from before the field existed
+        return np.full(shape, f.default, np.dtype(f.dtype).newbyteorder("="))
+    arr = _array(raw, key, f.dtype, shape, f.finite)
+    if f.boolean:
+        if arr.max(initial=0) > 1:
+            raise WireError("bad_value", f"{key} is not boolean")
+        return arr.astype(np.bool_)
+    return arr.astype(np.dtype(f.dtype).newbyteorder("="), copy=False)
 
 
 def decode_transitions(data: bytes, spec: EnvSpec) -> TransitionMsg:
@@ -155,92 +172,104 @@ def decode_transitions(data: bytes, spec: EnvSpec) -> TransitionMsg:
     agents = _get(obj, "agents", list)
     if len(agents) != spec.n_agents:
         raise WireError("bad_shape", f"{len(agents)} agents, expected {spec.n_agents}")
-    fields: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "act", "rew", "next_obs", "term")}
     for a, raw in zip(spec.agents, agents, strict=True):
         if not isinstance(raw, dict):
             raise WireError("bad_type", f"agent {a.name} entry is not a map")
-        dims = {
-            "obs": (n, a.obs_dim),
-            "act": (n, a.act_dim),
-            "rew": (n,),
-            "next_obs": (n, a.obs_dim),
-        }
-        for key, shape in dims.items():
-            fields[key].append(_array(raw.get(key), f"{a.name}.{key}", "<f4", shape, True))
-        term = _array(raw.get("term"), f"{a.name}.term", "u1", (n,), False)
-        if term.max(initial=0) > 1:
-            raise WireError("bad_value", f"{a.name}.term is not boolean")
-        fields["term"].append(term.astype(np.bool_))
-    trunc = _array(obj.get("trunc"), "trunc", "u1", (n,), False)
-    if trunc.max(initial=0) > 1:
-        raise WireError("bad_value", "trunc is not boolean")
-    version = _array(obj.get("version"), "version", "<i8", (n,), False)
-    steps = np.ones(n, np.uint8)  # absent: 1-step transitions, as before n-step returns
-    if obj.get("steps") is not None:
-        steps = _array(obj["steps"], "steps", "u1", (n,), False)
-        if steps.min(initial=1) < 1:
-            raise WireError("bad_value", "steps must be >= 1")
+    values: dict[str, Any] = {}
+    for f in FIELDS:
+        if f.per_agent:
+            values[f.name] = tuple(
+                _field(raw.get(f.name), f, f"{a.name}.{f.name}", f.shape(n, a))
+                for a, raw in zip(spec.agents, agents, strict=True)
+            )
+        else:
+            values[f.name] = _field(obj.get(f.name), f, f.name, f.shape(n, None))
+    t = Transitions(**values)
+    # Actions are stored in [0, 1] whatever the space (specs.py); rewards of sane size.
+    for a, act, rew in zip(spec.agents, t.act, t.rew, strict=True):
+        if act.size and (act.min() < 0.0 or act.max() > 1.0):
+            raise WireError("bad_value", f"{a.name}.act outside [0, 1]")
+        if rew.size and np.abs(rew).max() > MAX_ABS_REWARD:
+            raise WireError("bad_value", f"{a.name}.rew beyond {MAX_ABS_REWARD:g}")
+    if t.steps.min(initial=1) < 1:
+        raise WireError("bad_value", "steps must be >= 1")
     episodes = []
     for e in _get(obj, "episodes", list):
-        ok = isinstance(e, list) and len(e) == 2 and isinstance(e[0], float | int)
-        if not ok or not isinstance(e[1], int) or not np.isfinite(e[0]):
-            raise WireError("bad_value", "episodes must be [[return, length], ...]")
-        episodes.append((float(e[0]), int(e[1])))
-    t = Transitions(
-        obs=tuple(fields["obs"]),
-        act=tuple(fields["act"]),
-        rew=tuple(fields["rew"]),
-        next_obs=tuple(fields["next_obs"]),
-        term=tuple(fields["term"]),
-        trunc=trunc.astype(np.bool_),
-        version=version.astype(np.int64),
-        steps=steps.astype(np.uint8),
-    )
+        if not (isinstance(e, list) and len(e) == 2 and _is_number(e[0], int)):
+            raise WireError("bad_value", "episodes must be [[length, [return per agent]], ...]")
+        rets = e[1]
+        if not (isinstance(rets, list) and len(rets) == spec.n_agents):
+            raise WireError("bad_value", f"an episode needs {spec.n_agents} returns, one per agent")
+        if not all(_is_number(r, float | int) for r in rets):
+            raise WireError("bad_value", "episode returns must be numbers")
+        if not 1 <= e[0] <= spec.max_cycles:
+            raise WireError("bad_value", f"episode length {e[0]} outside [1, {spec.max_cycles}]")
+        if not all(np.isfinite(r) and abs(r) <= MAX_ABS_RETURN for r in rets):
+            raise WireError("bad_value", "episode returns must be finite and of sane size")
+        episodes.append((int(e[0]), tuple(float(r) for r in rets)))
     return TransitionMsg(
         worker, incarnation, _uint(obj, "seq"), _uint(obj, "env_steps"), t, episodes
     )
 
 
 def encode_weights(m: WeightsMsg) -> bytes:
-    actors = [
-        {k: [list(v.shape), np.ascontiguousarray(v, "<f4").tobytes()] for k, v in a.items()}
-        for a in m.actors
-    ]
+    teams = {
+        name: [
+            {k: [list(v.shape), np.ascontiguousarray(v, "<f4").tobytes()] for k, v in p.items()}
+            for p in members
+        ]
+        for name, members in m.teams.items()
+    }
     return _pack(
         {
             "schema": SCHEMA,
             "kind": "weights",
             "version": m.version,
             "updates": m.updates,
+            "steps": m.steps,
             "spec": m.spec,
             "learner": m.learner,
-            "actors": actors,
+            "teams": teams,
         }
     )
 
 
-def decode_weights(data: bytes, spec: str, shapes: list[dict[str, tuple[int, ...]]]) -> WeightsMsg:
-    """Decode actor weights; `shapes` is what the receiving actors hold, parameter by parameter."""
+Shapes = dict[str, list[dict[str, tuple[int, ...]]]]
+"""Per trainable team, per member: each parameter's shape."""
+
+
+def decode_weights(data: bytes, spec: str, shapes: Shapes) -> WeightsMsg:
+    """Decode weights; `spec` is the receiver's run digest (env spec and roster), `shapes` what
+    its policies hold, team by team and parameter by parameter."""
     obj = _unpack(data, "weights")
     digest = _get(obj, "spec", str)
     if digest != spec:
-        raise WireError("spec_mismatch", f"weights for env spec {digest}, this process has {spec}")
-    actors = _get(obj, "actors", list)
-    if len(actors) != len(shapes):
-        raise WireError("bad_shape", f"{len(actors)} actors, expected {len(shapes)}")
-    out = []
-    for i, (raw, want) in enumerate(zip(actors, shapes, strict=True)):
-        if not isinstance(raw, dict) or set(raw) != set(want):
-            raise WireError("bad_shape", f"actor {i}: parameters differ from this network's")
-        params = {}
-        for k, shape in want.items():
-            entry = raw[k]
-            if not (isinstance(entry, list) and len(entry) == 2 and tuple(entry[0]) == shape):
-                raise WireError("bad_shape", f"actor {i}.{k}: expected shape {shape}")
-            params[k] = _array(entry[1], f"actor {i}.{k}", "<f4", shape, True)
-        out.append(params)
+        raise WireError(
+            "spec_mismatch", f"weights for env spec and roster {digest}, this process has {spec}"
+        )
+    teams = _get(obj, "teams", dict)
+    if set(teams) != set(shapes):
+        raise WireError("bad_shape", f"teams {sorted(teams)}, expected {sorted(shapes)}")
+    out: dict[str, list[dict[str, np.ndarray]]] = {}
+    for name, want_members in shapes.items():
+        members = teams[name]
+        if not isinstance(members, list) or len(members) != len(want_members):
+            raise WireError("bad_shape", f"team {name}: expected {len(want_members)} members")
+        out[name] = []
+        for i, (raw, want) in enumerate(zip(members, want_members, strict=True)):
+            where = f"team {name} member {i}"
+            if not isinstance(raw, dict) or set(raw) != set(want):
+                raise WireError("bad_shape", f"{where}: parameters differ from this network's")
+            params = {}
+            for k, shape in want.items():
+                entry = raw[k]
+                if not (isinstance(entry, list) and len(entry) == 2 and tuple(entry[0]) == shape):
+                    raise WireError("bad_shape", f"{where}.{k}: expected shape {shape}")
+                params[k] = _array(entry[1], f"{where}.{k}", "<f4", shape, True)
+            out[name].append(params)
     learner = _get(obj, "learner", str)
-    return WeightsMsg(_uint(obj, "version"), _uint(obj, "updates"), digest, learner, out)
+    steps = _uint(obj, "steps") if "steps" in obj else 0
+    return WeightsMsg(_uint(obj, "version"), _uint(obj, "updates"), digest, learner, out, steps)
 
 
 def encode_json(obj: dict[str, Any]) -> bytes:

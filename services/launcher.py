@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from common import bus, wire
+from common.evaluation import summary
 from services.runtime import PARENT_ENV, StopFlag, log
 
 
@@ -143,8 +144,19 @@ class Launcher:
         return codes
 
 
+def returns_text(st: dict[str, Any]) -> str:
+    """return(100): summed over agents for a one-team run, else each team's own."""
+
+    def fmt(r: float | None) -> str:
+        return "-" if r is None else f"{r:7.2f}"
+
+    teams = st.get("return_recent") or {}
+    if len(teams) <= 1:
+        return f"return(100) {fmt(st.get('return_recent_total'))}"
+    return "return(100) " + "  ".join(f"{name} {fmt(r).strip()}" for name, r in teams.items())
+
+
 def progress_line(st: dict[str, Any], ev: dict[str, Any] | None) -> str:
-    ret = st.get("return_recent")
     alive = sum(w["alive"] for w in st["workers"].values())
     gaps = sum(w["gaps"] for w in st["workers"].values())
     line = (
@@ -152,14 +164,12 @@ def progress_line(st: dict[str, Any], ev: dict[str, Any] | None) -> str:
         f"({st['transitions_per_s']:>7.0f}/s)  "
         f"updates {st['updates']:>7} ({st['updates_per_s']:>5.1f}/s)"
         f"  v{st['version']}  spi {st['samples_per_insert']:.1f}  "
-        f"return(100) {'-' if ret is None else f'{ret:7.2f}'}  workers {alive}  gaps {gaps}"
+        f"{returns_text(st)}  workers {alive}  gaps {gaps}"
     )
     if st["rejected"]:
         line += f"  rejected {sum(st['rejected'].values())}"
     if ev:
-        line += f"  | eval {ev['return']:.2f}"
-        if "reach" in ev:
-            line += f" reach {ev['reach']:.2f}"
+        line += f"  | eval {summary(ev)}"
     return line
 
 

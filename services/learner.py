@@ -64,7 +64,11 @@ class Learner:
         self.lock = threading.Lock()  # guards self.workers against the liveliness callback
         self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(INBOX_MESSAGES)
         self.rejected = OncePerReason("transition message")
+        self.teams = self.core.teams
+        # The last 100 training episodes' returns: per team (its agents' sum) and summed over
+        # every agent (meaningful where the task is cooperative: a single team).
         self.returns: deque[float] = deque(maxlen=100)
+        self.team_returns = {t.name: deque[float](maxlen=100) for t in self.teams}
         self.episodes = 0
         self.started = time.monotonic()
         self.elapsed_before = 0.0  # wall time of earlier runs of a resumed learner
@@ -139,7 +143,10 @@ class Learner:
             info.env_steps = msg.env_steps + n
             info.lag = float(now_version - msg.transitions.version.mean())
             info.version = int(msg.transitions.version.max())
-            self.returns.extend(ret for ret, _ in msg.episodes)
+            for _, rets in msg.episodes:
+                self.returns.append(sum(rets))
+                for team in self.teams:
+                    self.team_returns[team.name].append(sum(rets[i] for i in team.members))
             self.episodes += len(msg.episodes)
         self.core.add(msg.transitions)
 
@@ -175,8 +182,9 @@ class Learner:
     def publish_weights(self) -> None:
         version, arrays = self.core.next_weights()
         msg = wire.WeightsMsg(
-            version, self.core.updates, self.spec.digest(), self.incarnation, arrays
-        )
+            version, self.core.updates, self.core.digest, self.incarnation, arrays,
+            self.core.inserted,
+        )  # fmt: skip
         self.weights_bytes = wire.encode_weights(msg)
         self.weights_pub.put(self.weights_bytes)
 
@@ -194,6 +202,7 @@ class Learner:
         with self.lock:
             workers = {name: w.public() for name, w in self.workers.items()}
             returns = list(self.returns)
+            team_returns = {name: list(r) for name, r in self.team_returns.items()}
         return {
             "run": self.keys.run,
             "state": self.state(),
@@ -207,12 +216,21 @@ class Learner:
             "updates_per_s": updates_per_s,
             "transitions_per_s": transitions_per_s,
             "episodes": self.episodes,
-            "return_recent": round(float(np.mean(returns)), 3) if returns else None,
+            "return_recent": {
+                name: round(float(np.mean(r)), 3) if r else None for name, r in team_returns.items()
+            },
+            "return_recent_total": (
+                round(float(np.mean(returns)), 3) if returns and len(self.teams) == 1 else None
+            ),
+            "teams": {
+                t.name: {"kind": t.kind, "agents": [self.spec.names[i] for i in t.members]}
+                for t in self.teams
+            },
             "workers": workers,
             "rejected": self.rejected.snapshot(),
             "elapsed_s": round(self.elapsed(), 1),
             "env": self.spec.env,
-            "spec": self.spec.digest(),
+            "spec": self.core.digest,
             "learner": self.incarnation,
         }
 
@@ -334,8 +352,11 @@ def run(
             link.connect,
             learner.spec.env,
             learner.spec.n_agents,
-            learner.spec.digest(),
+            learner.core.digest,
         )
+        for team in learner.teams:
+            log.info("team %s: %s, agents %s", team.name, team.kind,
+                     ", ".join(learner.spec.names[i] for i in team.members))  # fmt: skip
         reason = learner.run(stop)
         st = learner.status()
         log.info(

@@ -11,6 +11,8 @@ from collections import defaultdict
 from typing import Any
 
 from common import bus, wire
+from common.evaluation import summary
+from services.launcher import returns_text
 from services.runtime import StopFlag
 
 
@@ -84,14 +86,18 @@ def render(snap: dict[str, Any]) -> str:
     if not st:
         lines.append("learner: not answering (not started, or unreachable)")
     else:
-        ret = st.get("return_recent")
         lines += [
             f"learner {st['state']}  elapsed {st['elapsed_s']:.0f}s  env {st['env']}",
             f"  weights v{st['version']}  updates {st['updates']} ({st['updates_per_s']}/s)  "
             f"transitions {st['transitions']} ({st['transitions_per_s']}/s)",
             f"  replay {st['replay_size']}  samples/insert {st['samples_per_insert']} "
             f"(target {st['target_samples_per_insert']})  episodes {st['episodes']}  "
-            f"return(100) {'-' if ret is None else f'{ret:.2f}'}",
+            f"{returns_text(st)}",
+            "  teams: "
+            + "  ".join(
+                f"{name} ({t['kind']}: {', '.join(t['agents'])})"
+                for name, t in st.get("teams", {}).items()
+            ),
             f"  rejected {st['rejected'] or 'none'}",
             "workers:",
         ]
@@ -103,8 +109,7 @@ def render(snap: dict[str, Any]) -> str:
             )
     ev = snap["metrics"].get("eval")
     if ev:
-        extra = "  ".join(f"{k} {ev[k]:.3f}" for k in ("reach", "distance") if k in ev)
-        lines.append(f"eval v{ev['version']}: return {ev['return']:.2f}  {extra}")
+        lines.append(f"eval v{ev['version']}: {summary(ev)}")
     lines.append("topics:")
     for topic, t in snap["topics"].items():
         lines.append(

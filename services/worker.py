@@ -16,9 +16,10 @@ import torch
 
 from common import bus, wire
 from common.config import ConfigError, RunConfig
-from common.evaluation import evaluate
+from common.evaluation import evaluate, summary
 from common.replay import Transitions, concat
-from common.rollout import Policy, Rollout, VectorEnv, env_seeds
+from common.rollout import JointPolicy, Rollout, VectorEnv, env_seeds
+from common.roster import Team, digest, resolve
 from common.specs import EnvSpec, env_spec
 from services.runtime import OncePerReason, StopFlag, incarnation, log
 
@@ -28,8 +29,8 @@ WAIT_LOG_S = 5.0
 class WeightsInbox:
     """Holds the newest weights message seen (subscription or query), decoded on take()."""
 
-    def __init__(self, spec: EnvSpec, policy: Policy):
-        self.digest = spec.digest()
+    def __init__(self, spec: EnvSpec, policy: JointPolicy):
+        self.digest = digest(spec, policy.teams)
         self.shapes = policy.shapes()
         self.lock = threading.Lock()
         self.latest: bytes | None = None
@@ -107,6 +108,23 @@ def worker_seed(cfg: RunConfig, worker: str) -> int:
     return cfg.seed * 7919 + zlib.crc32(worker.encode()) % 100_000
 
 
+def acting_teams(cfg: RunConfig, spec: EnvSpec) -> list[Team]:
+    """The run's teams, for a process that acts without a person at the keyboard."""
+    teams = resolve(cfg, spec)
+    for team in teams:
+        if team.kind == "human":
+            raise ConfigError(
+                f"team {team.name} is human: a person plays through `marl play --human AGENT`, "
+                "not in a worker or evaluator"
+            )
+    return teams
+
+
+def load_weights(policy: JointPolicy, msg: wire.WeightsMsg) -> None:
+    policy.load(msg.teams, msg.version)
+    policy.set_progress(msg.steps)
+
+
 def run(
     cfg: RunConfig,
     link: bus.Link,
@@ -120,7 +138,7 @@ def run(
     stop = StopFlag().install()
     keys = bus.Keys(run_name)
     spec = env_spec(cfg.env)
-    policy = Policy(spec, cfg.algo, worker_seed(cfg, worker))
+    policy = JointPolicy(spec, acting_teams(cfg, spec), worker_seed(cfg, worker))
     weights = WeightsInbox(spec, policy)
     credit = Credit(worker)
     session = bus.open_client(link)
@@ -154,7 +172,7 @@ def run(
 
 
 def _await_weights(
-    session: Any, keys: bus.Keys, weights: WeightsInbox, policy: Policy, stop: StopFlag
+    session: Any, keys: bus.Keys, weights: WeightsInbox, policy: JointPolicy, stop: StopFlag
 ) -> wire.WeightsMsg | None:
     """Loads weights newer than the policy's, by query (a late joiner gets the latest at once)
     or by the subscription; None when stopped or the learner trains another spec."""
@@ -168,11 +186,11 @@ def _await_weights(
         weights.arrived.wait(0.2)
         msg = weights.take(policy.version)
         if msg is not None:
-            policy.load(msg.actors, msg.version)
+            load_weights(policy, msg)
             return msg
         if weights.mismatch:
             log.error(
-                "the learner of run %r trains another env spec (%s): check --config",
+                "the learner of run %r trains another env spec or roster (%s): check --config",
                 keys.run,
                 weights.mismatch,
             )
@@ -198,8 +216,9 @@ def _loop(
     batch_n = cfg.worker.batch_transitions
     pending: list[Transitions] = []
     pending_n = 0
-    episodes: list[tuple[float, int]] = []
-    recent: deque[float] = deque(maxlen=100)
+    episodes: list[tuple[int, tuple[float, ...]]] = []
+    teams = rollout.policy.teams
+    recent = {t.name: deque[float](maxlen=100) for t in teams}
     seq = 0
     last_report = time.monotonic()
     steps_at_report = 0
@@ -219,7 +238,7 @@ def _loop(
     while not stop:
         msg = weights.take(rollout.policy.version)  # swap weights only between steps
         if msg is not None:
-            rollout.policy.load(msg.actors, msg.version)
+            load_weights(rollout.policy, msg)
         if credit.room() - pending_n < k:
             flush()  # send what credit covers, then wait for more
             since = last_log = time.monotonic()
@@ -233,27 +252,29 @@ def _loop(
         pending.append(t)
         pending_n += len(t)
         for e in done:
-            episodes.append((e.ret, e.length))
-            recent.append(e.ret)
+            episodes.append((e.length, e.agent_returns))
+            for team in teams:
+                recent[team.name].append(sum(e.agent_returns[i] for i in team.members))
         if pending_n >= batch_n:
             flush()
         now = time.monotonic()
         if now - last_report >= 10.0:
             rate = (rollout.steps - steps_at_report) / (now - last_report)
-            ret = float(np.mean(recent)) if recent else float("nan")
+            rets = {name: round(float(np.mean(r)), 3) if r else None for name, r in recent.items()}
             log.info(
-                "%d steps (%.0f/s), weights v%d, return(100) %.2f",
+                "%d steps (%.0f/s), weights v%d, return(100) %s",
                 rollout.steps,
                 rate,
                 rollout.policy.version,
-                ret,
+                "  ".join(f"{name} {r}" for name, r in rets.items()),
             )
             report = {
                 "steps": rollout.steps,
                 "steps_per_s": round(rate, 1),
                 "version": rollout.policy.version,
                 "seq": seq,
-                "return_recent": None if np.isnan(ret) else round(ret, 3),
+                "return_recent": rets,
+                "exploration": rollout.policy.exploration(),
             }
             metrics_pub.put(wire.encode_json(report))
             last_report, steps_at_report = now, rollout.steps
@@ -271,7 +292,7 @@ def run_evaluator(
     stop = StopFlag().install()
     keys = bus.Keys(run_name)
     spec = env_spec(cfg.env)
-    policy = Policy(spec, cfg.algo, cfg.seed)
+    policy = JointPolicy(spec, acting_teams(cfg, spec), cfg.seed)
     weights = WeightsInbox(spec, policy)
     session = bus.open_client(link)
     started = time.monotonic()
@@ -298,12 +319,7 @@ def run_evaluator(
             if out is not None:
                 with out.open("a") as f:
                     f.write(json.dumps(record) + "\n")
-            log.info(
-                "eval v%d: return %.2f %s",
-                policy.version,
-                result["return"],
-                {k: round(v, 3) for k, v in result.items() if k not in ("return", "episodes")},
-            )
+            log.info("eval v%d: %s", policy.version, summary(result))
             stop.wait(cfg.eval.every_s)
         del entities
     finally:

@@ -38,7 +38,10 @@ def test_int_accepted_for_float_but_not_the_reverse() -> None:
         ({"algo": 3}, r"\[algo\] must be a table"),
         ({"algo": {"gamma": 1.5}}, r"gamma must be in \[0, 1\]"),
         ({"algo": {"hidden": 0}}, r"hidden must be > 0"),
-        ({"algo": {"name": "ppo"}}, r"algo\.name must be one of maddpg, ddpg, matd3, got 'ppo'"),
+        (
+            {"algo": {"name": "ppo"}},
+            r"algo\.name must be one of maddpg, ddpg, matd3, dqn, sac, got 'ppo'",
+        ),
         ({"algo": {"box_head": "tanh"}}, r"algo\.box_head must be one of sigmoid, softmax"),
         ({"algo": {"others_actions": "x"}}, r"algo\.others_actions must be one of replay, curr"),
         ({"algo": {"share_params": 1}}, r"algo\.share_params must be bool, got 1"),

@@ -8,18 +8,21 @@ import pytest
 import torch
 
 from common import config
+from common.algorithms.base import to_batch
 from common.algorithms.maddpg import (
     MADDPG,
+    DeterministicActors,
     actor_loss,
     critic_loss,
     critic_target,
     group_actions,
     soft_update,
-    to_batch,
 )
 from common.networks import Actor, as_actors, gumbel_softmax, make_actors, relaxed_bernoulli
 from common.replay import Transitions
 from common.specs import AgentSpec, EnvSpec, env_spec
+from tests import builders
+from tests.builders import maddpg, update
 
 SPEC = EnvSpec(
     "test",
@@ -29,26 +32,11 @@ SPEC = EnvSpec(
 
 
 def random_transitions(n: int, seed: int = 0, spec: EnvSpec = SPEC) -> Transitions:
-    rng = np.random.default_rng(seed)
-
-    def soft(dim: int) -> np.ndarray:
-        x = rng.random((n, dim)).astype(np.float32)
-        return x / x.sum(axis=1, keepdims=True)
-
-    return Transitions(
-        obs=tuple(rng.normal(size=(n, a.obs_dim)).astype(np.float32) for a in spec.agents),
-        act=tuple(soft(a.act_dim) for a in spec.agents),
-        rew=tuple(rng.normal(size=n).astype(np.float32) for _ in spec.agents),
-        next_obs=tuple(rng.normal(size=(n, a.obs_dim)).astype(np.float32) for a in spec.agents),
-        term=tuple(rng.random(n) < 0.2 for _ in spec.agents),
-        trunc=rng.random(n) < 0.1,
-        version=np.zeros(n, np.int64),
-        steps=rng.integers(1, 4, n).astype(np.uint8),
-    )
+    return builders.random_transitions(n, spec, seed)
 
 
 def make(name: str = "maddpg") -> MADDPG:
-    return MADDPG(SPEC, config.AlgoConfig(name=name, hidden=16), seed=0)
+    return maddpg(SPEC, name=name, hidden=16)
 
 
 def Q(algo: MADDPG, agent: int, twin: int = 0, target: bool = False) -> torch.nn.Module:
@@ -80,7 +68,7 @@ def test_critic_loss_puts_no_gradient_into_actors_or_targets() -> None:
     algo = make()
     batch = to_batch(random_transitions(32), algo.device)
     zero_grads(algo)
-    nxt = group_actions(algo.target_actor_list, algo.groups, batch.next_obs, 1.0, None)
+    nxt = group_actions(algo.target_actor_of, algo.groups, batch.next_obs, 1.0, None)
     y = critic_target([0], batch, [Q(algo, 0, target=True)], nxt, algo.seen, 0.95)
     loss, m = critic_loss([0], batch, Q(algo, 0), y, algo.seen)
     loss.backward()
@@ -97,7 +85,7 @@ def test_critic_target_is_the_bellman_backup() -> None:
     t = random_transitions(64)
     batch = to_batch(t, algo.device)
     torch.manual_seed(1)
-    nxt = group_actions(algo.target_actor_list, algo.groups, batch.next_obs, 1.0, None)
+    nxt = group_actions(algo.target_actor_of, algo.groups, batch.next_obs, 1.0, None)
     y = critic_target([0], batch, [Q(algo, 0, target=True)], nxt, algo.seen, 0.9)
     _, m = critic_loss([0], batch, Q(algo, 0), y, algo.seen)
     with torch.no_grad():
@@ -112,7 +100,7 @@ def test_targets_stay_frozen_until_the_soft_update() -> None:
     before = copy.deepcopy(algo.target_critics.state_dict())
     online_before = copy.deepcopy(algo.critics.state_dict())
     algo.cfg = config.AlgoConfig(hidden=16, tau=0.0)  # tau 0: the soft update changes nothing
-    algo.update(random_transitions(64))
+    update(algo, random_transitions(64))
     after = algo.target_critics.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)
     assert any(not torch.equal(online_before[k], algo.critics.state_dict()[k]) for k in before)
@@ -129,7 +117,7 @@ def test_update_changes_every_network_and_reports_finite_metrics() -> None:
     algo = make()
     nets = {n: copy.deepcopy(getattr(algo, n).state_dict()) for n in
             ("actors", "critics", "target_actors", "target_critics")}  # fmt: skip
-    metrics = algo.update(random_transitions(128))
+    metrics = update(algo, random_transitions(128))
     for name, before in nets.items():
         now = getattr(algo, name).state_dict()
         assert any(not torch.equal(before[k], now[k]) for k in before), name
@@ -139,7 +127,7 @@ def test_update_changes_every_network_and_reports_finite_metrics() -> None:
 
 def test_ddpg_critics_see_only_their_own_agent() -> None:
     algo = make("ddpg")
-    assert algo.seen == [[0], [1]]
+    assert algo.seen == {0: [0], 1: [1]}
     assert Q(algo, 0).net[0].in_features == 3 + 3  # speaker obs + speaker action
     assert Q(make(), 0).net[0].in_features == 3 + 3 + 11 + 5
 
@@ -201,13 +189,13 @@ def test_low_temperature_sharpens() -> None:
 def test_state_dict_round_trip_restores_the_learner() -> None:
     """Through bytes, as a checkpoint goes, and loadable with weights_only=True (no pickle code)."""
     a, b = make(), make()
-    a.update(random_transitions(64))
+    update(a, random_transitions(64))
     buf = io.BytesIO()
     torch.save(a.state_dict(), buf)
     buf.seek(0)
     b.load_state_dict(torch.load(buf, weights_only=True))
     t = random_transitions(64, seed=3)
-    assert a.update(t) == b.update(t)
+    assert update(a, t) == update(b, t)
 
 
 def test_learning_rate_schedule_is_a_function_of_the_update_count() -> None:
@@ -216,17 +204,16 @@ def test_learning_rate_schedule_is_a_function_of_the_update_count() -> None:
     cfg = config.AlgoConfig(lr_final_fraction=0.1, lr_decay_updates=100)
     assert [lr_scale(cfg, u) for u in (0, 50, 100, 1000)] == pytest.approx([1.0, 0.55, 0.1, 0.1])
     assert lr_scale(config.AlgoConfig(), 10**6) == 1.0
-    algo = MADDPG(SPEC, config.AlgoConfig(hidden=8, actor_lr=1e-2, lr_final_fraction=0.5,
-                                          lr_decay_updates=2), seed=0)  # fmt: skip
+    algo = maddpg(SPEC, hidden=8, actor_lr=1e-2, lr_final_fraction=0.5, lr_decay_updates=2)
     for _ in range(3):
-        algo.update(random_transitions(16))
+        update(algo, random_transitions(16))
     assert algo.actor_opts[0].param_groups[0]["lr"] == pytest.approx(0.5e-2)
 
 
 def test_deterministic_losses_without_gumbel() -> None:
     """gumbel_in_loss = false: the actor loss sees the deterministic action (here the sigmoid
     head's sigmoid(logits)), so it needs no noise."""
-    algo = MADDPG(SPEC, config.AlgoConfig(hidden=16, gumbel_in_loss=False), seed=0)
+    algo = maddpg(SPEC, hidden=16, gumbel_in_loss=False)
     batch = to_batch(random_transitions(32), algo.device)
     losses = [
         actor_loss([0], batch, algo.actors[0], Q(algo, 0), algo.seen,
@@ -235,7 +222,7 @@ def test_deterministic_losses_without_gumbel() -> None:
     ]  # fmt: skip
     assert losses[0] == losses[1]
     t = algo.loss_temperature
-    nxt = group_actions(algo.target_actor_list, algo.groups, batch.next_obs, t, None)
+    nxt = group_actions(algo.target_actor_of, algo.groups, batch.next_obs, t, None)
     expected = torch.sigmoid(algo.target_actors[1](batch.next_obs[1]))
     assert torch.allclose(nxt[1], expected)
 
@@ -244,7 +231,7 @@ def test_matd3_twin_critics_clipped_target_and_delayed_actors() -> None:
     algo = make("matd3")
     assert len(algo.critics) == 2 and algo.policy_delay == 2
     batch = to_batch(random_transitions(64), algo.device)
-    nxt = group_actions(algo.target_actor_list, algo.groups, batch.next_obs, 1.0, None)
+    nxt = group_actions(algo.target_actor_of, algo.groups, batch.next_obs, 1.0, None)
     twins = [Q(algo, 1, j, target=True) for j in range(2)]
     y = critic_target([1], batch, twins, nxt, algo.seen, 0.9)
     with torch.no_grad():
@@ -252,9 +239,9 @@ def test_matd3_twin_critics_clipped_target_and_delayed_actors() -> None:
     expected = batch.rew[1] + 0.9**batch.steps * (1 - batch.term[1]) * torch.minimum(*qs)
     assert torch.allclose(y, expected)
     actor_before = copy.deepcopy(algo.actors.state_dict())
-    m1 = algo.update(random_transitions(64))  # update 0: critics and actors
+    m1 = update(algo, random_transitions(64))  # update 0: critics and actors
     actor_mid = copy.deepcopy(algo.actors.state_dict())
-    m2 = algo.update(random_transitions(64, seed=1))  # update 1: critics only
+    m2 = update(algo, random_transitions(64, seed=1))  # update 1: critics only
     assert any(not torch.equal(actor_before[k], actor_mid[k]) for k in actor_mid)
     assert all(torch.equal(actor_mid[k], v) for k, v in algo.actors.state_dict().items())
     assert "speaker/actor_loss" in m1 and "speaker/actor_loss" not in m2
@@ -270,7 +257,7 @@ TEAM = EnvSpec(
 
 
 def shared(name: str = "maddpg", **kw: object) -> MADDPG:
-    return MADDPG(TEAM, config.AlgoConfig(name=name, hidden=16, share_params=True, **kw), seed=0)
+    return maddpg(TEAM, name=name, hidden=16, share_params=True, **kw)
 
 
 def test_teams_share_one_actor_and_one_critic() -> None:
@@ -285,10 +272,10 @@ def test_teams_share_one_actor_and_one_critic() -> None:
     assert algo.target_actors[1] is algo.target_actors[2]
     assert len(algo.actor_opts) == 2 and len(algo.critic_opts[0]) == 2
     # each member's critic sees itself first, then its team mates, then the others
-    assert algo.seen == [[0, 1, 2, 3], [1, 2, 3, 0], [2, 1, 3, 0], [3, 1, 2, 0]]
-    metrics = algo.update(random_transitions(64, spec=TEAM))
+    assert algo.seen == {0: [0, 1, 2, 3], 1: [1, 2, 3, 0], 2: [2, 1, 3, 0], 3: [3, 1, 2, 0]}
+    metrics = update(algo, random_transitions(64, spec=TEAM))
     assert {"adversary_0/critic_loss", "agent_0+agent_1+agent_2/actor_loss"} <= set(metrics)
-    arrays = algo.actor_arrays()
+    arrays = algo.policy_arrays()
     assert all(np.array_equal(arrays[1][k], arrays[3][k]) for k in arrays[1])
 
 
@@ -321,31 +308,30 @@ def _seat(batch: object, seen: list[int]) -> tuple[list[torch.Tensor], list[torc
 
 def test_shared_networks_survive_a_checkpoint() -> None:
     a, b = shared("matd3"), shared("matd3")
-    a.update(random_transitions(64, spec=TEAM))
+    update(a, random_transitions(64, spec=TEAM))
     buf = io.BytesIO()
     torch.save(a.state_dict(), buf)
     buf.seek(0)
     b.load_state_dict(torch.load(buf, weights_only=True))
     assert b.actors[1] is b.actors[2]
     t = random_transitions(64, seed=3, spec=TEAM)
-    assert a.update(t) == b.update(t)
+    assert update(a, t) == update(b, t)
 
 
 def test_current_others_replace_the_batch_actions_in_the_actor_loss() -> None:
     """others_actions = current: the actor loss no longer depends on what the others did in
     the batch, only on their current actors."""
-    algo = MADDPG(SPEC, config.AlgoConfig(hidden=16, gumbel_in_loss=False,
-                                          others_actions="current"), seed=0)  # fmt: skip
+    algo = maddpg(SPEC, hidden=16, gumbel_in_loss=False, others_actions="current")
     batch = to_batch(random_transitions(32), algo.device)
     other = batch._replace(act=(torch.rand_like(batch.act[0]), batch.act[1]))
     losses = []
     for b in (batch, other):
-        current = group_actions(algo.actor_list, algo.groups, b.obs, None, None)
+        current = group_actions(algo.actor_of, algo.groups, b.obs, None, None)
         losses.append(actor_loss([1], b, algo.actors[1], Q(algo, 1), algo.seen, None, 1e-3, None,
                                  current)[0].item())  # fmt: skip
     replay = actor_loss([1], other, algo.actors[1], Q(algo, 1), algo.seen, None, 1e-3, None)
     assert losses[0] == losses[1] != replay[0].item()
-    assert np.isfinite(algo.update(random_transitions(64))["listener/actor_loss"])
+    assert np.isfinite(update(algo, random_transitions(64))["listener/actor_loss"])
 
 
 def test_running_moments_match_the_whole_data() -> None:
@@ -361,47 +347,45 @@ def test_running_moments_match_the_whole_data() -> None:
 
 
 def test_obs_norm_standardises_actor_and_critic_inputs_and_travels_with_the_weights() -> None:
-    from common.rollout import Policy
-
-    cfg = config.AlgoConfig(hidden=16, obs_norm=True, layer_norm=True, gumbel_in_loss=False)
-    algo = MADDPG(SPEC, cfg, seed=0)
+    cfg = {"hidden": 16, "obs_norm": True, "layer_norm": True, "gumbel_in_loss": False}
+    algo = maddpg(SPEC, **cfg)
     t = random_transitions(64)
     for i in range(2):
         t.obs[i][:] = t.obs[i] * 5.0 + 2.0
-    algo.update(t)
+    update(algo, t)
     mean = [t.obs[i].mean(axis=0) for i in range(2)]
-    assert np.allclose(algo.actor_list[1].in_mean.numpy(), mean[1], atol=1e-5)
-    assert np.allclose(algo.target_actor_list[1].in_std.numpy(), t.obs[1].std(axis=0), atol=1e-4)
+    assert np.allclose(algo.actor_of[1].in_mean.numpy(), mean[1], atol=1e-5)
+    assert np.allclose(algo.target_actor_of[1].in_std.numpy(), t.obs[1].std(axis=0), atol=1e-4)
     critic_mean = Q(algo, 0, target=True).in_mean.numpy()  # type: ignore[union-attr]
     assert np.allclose(critic_mean, np.concatenate([*mean, np.zeros(3 + 5)]), atol=1e-5)
     assert any(isinstance(m, torch.nn.LayerNorm) for m in algo.actors.modules())
-    policy = Policy(SPEC, cfg, 0)  # a worker: the statistics arrive with the weights
-    policy.load(algo.actor_arrays(), 1)
+    policy = DeterministicActors(SPEC, algo.team, 0)  # a worker: statistics come with weights
+    policy.load(algo.policy_arrays())
     obs = [t.obs[i][:5] for i in range(2)]
     with torch.no_grad():
         want = torch.sigmoid(algo.actors[1](torch.from_numpy(obs[1]))).numpy()
     assert np.allclose(policy.act(obs, explore=False)[1], want, atol=1e-6)
-    other, buf = MADDPG(SPEC, cfg, seed=5), io.BytesIO()
+    other, buf = maddpg(SPEC, seed=5, **cfg), io.BytesIO()
     torch.save(algo.state_dict(), buf)  # as a checkpoint goes (in memory, Adam shares state)
     buf.seek(0)
     other.load_state_dict(torch.load(buf, weights_only=True))
     assert other.obs_stats[0].count == 64
     t2 = random_transitions(64, seed=4)
-    assert other.update(t2) == algo.update(t2)
+    assert update(other, t2) == update(algo, t2)
 
 
 def test_joint_others_carry_the_gradient_to_every_actor() -> None:
     """others_actions = joint: the listener's loss moves the speaker's actor too (a centralised
     policy gradient); with current others it does not."""
     for mode, speaker_moved in (("current", False), ("joint", True)):
-        algo = MADDPG(SPEC, config.AlgoConfig(hidden=16, others_actions=mode), seed=0)
+        algo = maddpg(SPEC, hidden=16, others_actions=mode)
         batch = to_batch(random_transitions(32), algo.device)
         zero_grads(algo)
-        others = group_actions(algo.actor_list, algo.groups, batch.obs, 1.0, None, mode == "joint")
+        others = group_actions(algo.actor_of, algo.groups, batch.obs, 1.0, None, mode == "joint")
         loss, _ = actor_loss([1], batch, algo.actors[1], Q(algo, 1), algo.seen, 1.0, 1e-3, None,
                              others)  # fmt: skip
         loss.backward()
         assert all(g is not None for g in grads(algo.actors[1]))
         assert all((g is not None) == speaker_moved for g in grads(algo.actors[0]))
         assert all(g is None for g in grads(algo.critics))
-        assert np.isfinite(algo.update(random_transitions(64))["listener/actor_loss"])
+        assert np.isfinite(update(algo, random_transitions(64))["listener/actor_loss"])

@@ -37,15 +37,15 @@ def test_wrap_around(adds: list[int], pos: int, size: int, kept: list[int]) -> N
         replay.add(numbered(start, n))
         start += n
     assert (replay.pos, replay.size, replay.added) == (pos, size, start)
-    assert replay.version[:size].tolist() == kept
-    assert replay.obs[1][:size, 0].tolist() == kept
+    assert replay.store.version[:size].tolist() == kept
+    assert replay.store.obs[1][:size, 0].tolist() == kept
 
 
 def test_heterogeneous_agents_and_shared_indices() -> None:
     replay = JointReplay(SPEC, capacity=100)
     replay.add(numbered(0, 60))
-    assert replay.obs[0].shape == (100, 3) and replay.obs[1].shape == (100, 11)
-    assert replay.act[0].shape == (100, 3) and replay.act[1].shape == (100, 5)
+    assert replay.store.obs[0].shape == (100, 3) and replay.store.obs[1].shape == (100, 11)
+    assert replay.store.act[0].shape == (100, 3) and replay.store.act[1].shape == (100, 5)
     sample = replay.sample(256, np.random.default_rng(0))
     ids = sample.version
     assert ids.max() < 60
@@ -75,7 +75,9 @@ def test_save_and_load(tmp_path) -> None:
     assert (b.pos, b.size, b.added) == (a.pos, a.size, a.added)
     for name in ("obs", "act", "rew", "next_obs", "term"):
         for i in range(2):
-            assert np.array_equal(getattr(a, name)[i], getattr(b, name)[i])
-    assert np.array_equal(a.steps, b.steps) and a.steps.max() > 1  # n-step horizons kept
+            assert np.array_equal(getattr(a.store, name)[i], getattr(b.store, name)[i])
+    assert (
+        np.array_equal(a.store.steps, b.store.steps) and a.store.steps.max() > 1
+    )  # n-step horizons kept
     with pytest.raises(ValueError, match="capacity"):
         JointReplay(SPEC, capacity=9).load(tmp_path / "r.npz")

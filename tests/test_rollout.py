@@ -10,10 +10,17 @@ from common import config
 from common.config import ConfigError
 from common.evaluation import evaluate
 from common.learner import LearnerCore, learn, policy_from_checkpoint
-from common.networks import as_actors
+from common.algorithms.base import arrays_of, stored
 from common.replay import Transitions, concat
-from common.rollout import Policy, Rollout, VectorEnv, env_actions, env_seeds
-from common.specs import env_spec, make_env
+from common.rollout import JointPolicy, Rollout, VectorEnv, env_seeds
+from common.specs import EnvSpec, env_spec, make_env
+from tests.builders import teams
+
+
+def Policy(spec: EnvSpec, seed: int = 0, **algo: object) -> JointPolicy:
+    """Every agent's policy of a run on `spec` with these [algo] settings."""
+    return JointPolicy(spec, teams(spec, **algo), seed)
+
 
 SL = config.from_dict({"env": {"name": "simple_speaker_listener_v4", "max_cycles": 25}})
 
@@ -62,7 +69,7 @@ def test_env_seeds_are_reproducible_and_distinct() -> None:
 
 def test_exploration_is_applied_and_eval_is_deterministic() -> None:
     spec = env_spec(SL.env)
-    policy = Policy(spec, config.AlgoConfig(hidden=16), seed=0)
+    policy = Policy(spec, hidden=16)
     policy.version = 4
     obs = [np.zeros((3, a.obs_dim), np.float32) for a in spec.agents]
     noisy = policy.act(obs, explore=True)
@@ -84,8 +91,8 @@ def test_discrete_agents_store_one_hot_of_the_executed_action() -> None:
     spec = env_spec(cfg.env)
     assert spec.agents[0].discrete and spec.agents[0].act_dim == 5
     soft = [np.array([[0.1, 0.6, 0.1, 0.1, 0.1]], np.float32)]
-    assert env_actions(spec, soft)[0].tolist() == [[0, 1, 0, 0, 0]]
-    policy = Policy(spec, config.AlgoConfig(hidden=16), 0)
+    assert stored(spec.agents[0], soft[0]).tolist() == [[0, 1, 0, 0, 0]]
+    policy = Policy(spec, hidden=16)
     t, _ = Rollout(VectorEnv(cfg.env, spec, [0]), policy).step()
     assert t.act[0].sum() == 1.0 and set(np.unique(t.act[0])) <= {0.0, 1.0}
 
@@ -109,7 +116,7 @@ def test_in_process_training_is_deterministic() -> None:
                             "learner": {"learning_starts": 100}})  # fmt: skip
     a = learn(cfg, 600, envs=2)
     b = learn(cfg, 600, envs=2)
-    sa, sb = a.core.algo.state_dict(), b.core.algo.state_dict()
+    sa, sb = a.core.learners[0].state_dict(), b.core.learners[0].state_dict()
     assert all(torch.equal(sa["critics"][k], sb["critics"][k]) for k in sa["critics"])
     assert [e.ret for e in a.episodes] == [e.ret for e in b.episodes]
     c = learn(config.from_dict({**config.to_dict(cfg), "seed": 1}), 600, envs=2)
@@ -132,10 +139,10 @@ def test_checkpoints_keep_their_action_head(tmp_path: Path) -> None:
     del state["config"]["algo"]["box_head"]
     torch.save(state, path)
     _, _, policy = policy_from_checkpoint(path)
-    assert [a.head for a in as_actors(policy.actors)] == ["softmax"]
+    assert [a.head for a in policy.policies[0].heads] == ["softmax"]  # type: ignore[attr-defined]
 
 
-def _stream(policy: Policy, n_step: int, gamma: float, steps: int) -> list[Transitions]:
+def _stream(policy: JointPolicy, n_step: int, gamma: float, steps: int) -> list[Transitions]:
     spec = policy.spec
     rollout = Rollout(VectorEnv(SPREAD.env, spec, [5, 6]), policy, n_step, gamma)
     try:
@@ -151,8 +158,9 @@ def test_n_step_transitions_fold_the_one_step_stream() -> None:
     """n = 3 on real envs: every step's transition comes out once, with the discounted sum of
     the next 3 rewards (fewer at the episode's end), the observation 3 steps on, and steps."""
     spec = env_spec(SPREAD.env)
-    policies = [Policy(spec, config.AlgoConfig(hidden=8), 0) for _ in range(2)]
-    policies[1].actors.load_state_dict(policies[0].actors.state_dict())  # the same actions
+    policies = [Policy(spec, hidden=8) for _ in range(2)]
+    first = policies[0].policies[0]
+    policies[1].load({"all": arrays_of(list(first.actors))}, 0)  # type: ignore[attr-defined]
     one = concat(_stream(policies[0], 1, 0.9, 10))
     three = concat(_stream(policies[1], 3, 0.9, 10))
     assert len(three) == len(one) == 20  # 2 envs x 2 episodes of 5 steps, all flushed

@@ -7,9 +7,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from common import wire
-from common.replay import Transitions
+from common.replay import empty
 from common.specs import AgentSpec, EnvSpec
 from common.wire import WireError
+from tests.builders import random_transitions
 
 SPEC = EnvSpec("test", 25, (AgentSpec("a", 3, 3, False), AgentSpec("b", 11, 5, True)))
 floats = st.floats(-1e6, 1e6, allow_nan=False, width=32)
@@ -19,18 +20,10 @@ floats = st.floats(-1e6, 1e6, allow_nan=False, width=32)
 def transition_msgs(draw: st.DrawFn) -> wire.TransitionMsg:
     n = draw(st.integers(1, 40))
     seed = draw(st.integers(0, 2**32 - 1))
-    rng = np.random.default_rng(seed)
-    t = Transitions(
-        obs=tuple(rng.normal(size=(n, a.obs_dim)).astype(np.float32) for a in SPEC.agents),
-        act=tuple(rng.random((n, a.act_dim)).astype(np.float32) for a in SPEC.agents),
-        rew=tuple(rng.normal(size=n).astype(np.float32) for _ in SPEC.agents),
-        next_obs=tuple(rng.normal(size=(n, a.obs_dim)).astype(np.float32) for a in SPEC.agents),
-        term=tuple(rng.random(n) < 0.5 for _ in SPEC.agents),
-        trunc=rng.random(n) < 0.5,
-        version=rng.integers(0, 10**6, n),
-        steps=rng.integers(1, 4, n).astype(np.uint8),
-    )
-    episodes = draw(st.lists(st.tuples(floats.map(float), st.integers(1, 1000)), max_size=5))
+    t = random_transitions(n, SPEC, seed)
+    t.version[:] = np.random.default_rng(seed).integers(0, 10**6, n)
+    returns = st.tuples(floats.map(float), floats.map(float))
+    episodes = draw(st.lists(st.tuples(st.integers(1, 25), returns), max_size=5))
     worker = draw(st.from_regex(r"[A-Za-z0-9_.\-]{1,64}", fullmatch=True))
     return wire.TransitionMsg(
         worker, "inc-1", draw(st.integers(0, 2**40)), draw(st.integers(0, 2**40)), t, episodes
@@ -60,20 +53,15 @@ def test_arbitrary_bytes_are_refused_never_crash(data: bytes) -> None:
 
 
 def _valid_obj(n: int = 4) -> dict:
-    m = wire.TransitionMsg(
-        "w0", "inc", 0, 0,
-        Transitions(
-            obs=tuple(np.zeros((n, a.obs_dim), np.float32) for a in SPEC.agents),
-            act=tuple(np.zeros((n, a.act_dim), np.float32) for a in SPEC.agents),
-            rew=tuple(np.zeros(n, np.float32) for _ in SPEC.agents),
-            next_obs=tuple(np.zeros((n, a.obs_dim), np.float32) for a in SPEC.agents),
-            term=tuple(np.zeros(n, bool) for _ in SPEC.agents),
-            trunc=np.zeros(n, bool),
-            version=np.zeros(n, np.int64),
-            steps=np.ones(n, np.uint8),
-        ),
-    )  # fmt: skip
+    m = wire.TransitionMsg("w0", "inc", 0, 0, empty(SPEC, n), [(25, (1.0, 2.0))])
     return msgpack.unpackb(wire.encode_transitions(m))
+
+
+def _set(o: dict, agent: int, key: str, value: float) -> None:
+    """Set every element of one agent's float array field to `value`."""
+    arr = np.frombuffer(o["agents"][agent][key], np.float32).copy()
+    arr[:] = value
+    o["agents"][agent][key] = arr.tobytes()
 
 
 def _nan_obs(o: dict) -> None:
@@ -96,6 +84,11 @@ MUTATIONS = {
     "bad_episodes": lambda o: o.update(episodes=[["x", 1]]),
     "n_mismatch": lambda o: o.update(n=5),
     "zero_steps": lambda o: o.update(steps=b"\x00" * 4),
+    "act_outside_box": lambda o: _set(o, 0, "act", 7.5),
+    "huge_reward": lambda o: _set(o, 1, "rew", 1e30),
+    "episode_too_long": lambda o: o.update(episodes=[[26, [0.0, 0.0]]]),
+    "episode_huge_return": lambda o: o.update(episodes=[[25, [1.7e308, 0.0]]]),
+    "episode_missing_agent": lambda o: o.update(episodes=[[25, [0.0]]]),
 }
 
 
@@ -107,7 +100,10 @@ def test_malformed_fields_are_refused_with_a_reason(name: str) -> None:
         wire.decode_transitions(msgpack.packb(obj), SPEC)
     expected = {"wrong_agents": "bad_shape", "bool_field": "bad_value", "bad_worker": "bad_value",
                 "bad_episodes": "bad_value", "n_mismatch": "bad_shape",
-                "zero_steps": "bad_value"}  # fmt: skip
+                "zero_steps": "bad_value", "act_outside_box": "bad_value",
+                "huge_reward": "bad_value", "episode_too_long": "bad_value",
+                "episode_huge_return": "bad_value",
+                "episode_missing_agent": "bad_value"}  # fmt: skip
     assert e.value.reason == expected.get(name, name)
 
 
@@ -131,28 +127,31 @@ def test_oversized_and_non_map_messages() -> None:
 def _weights(version: int = 3) -> wire.WeightsMsg:
     rng = np.random.default_rng(0)
     actors = [{"w": rng.normal(size=(4, 3)).astype(np.float32), "b": np.ones(4, np.float32)}]
-    return wire.WeightsMsg(version, 10, SPEC.digest(), "L1", actors)
+    return wire.WeightsMsg(version, 10, SPEC.digest(), "L1", {"team": actors}, 77)
 
 
 def test_weights_round_trip_and_checks() -> None:
     m = _weights()
-    shapes = [{"w": (4, 3), "b": (4,)}]
+    shapes = {"team": [{"w": (4, 3), "b": (4,)}]}
     data = wire.encode_weights(m)
     out = wire.decode_weights(data, SPEC.digest(), shapes)
-    assert (out.version, out.updates, out.learner) == (3, 10, "L1")
-    assert np.array_equal(out.actors[0]["w"], m.actors[0]["w"])
+    assert (out.version, out.updates, out.learner, out.steps) == (3, 10, "L1", 77)
+    assert np.array_equal(out.teams["team"][0]["w"], m.teams["team"][0]["w"])
     assert wire.peek_version(data) == 3
     with pytest.raises(WireError) as e:
         wire.decode_weights(data, "another-spec", shapes)
     assert e.value.reason == "spec_mismatch"
     with pytest.raises(WireError) as e:
-        wire.decode_weights(data, SPEC.digest(), [{"w": (4, 4), "b": (4,)}])
+        wire.decode_weights(data, SPEC.digest(), {"team": [{"w": (4, 4), "b": (4,)}]})
     assert e.value.reason == "bad_shape"
     with pytest.raises(WireError) as e:
-        wire.decode_weights(data, SPEC.digest(), [{"w": (4, 3)}])
+        wire.decode_weights(data, SPEC.digest(), {"team": [{"w": (4, 3)}]})
+    assert e.value.reason == "bad_shape"
+    with pytest.raises(WireError) as e:  # weights for another roster's teams
+        wire.decode_weights(data, SPEC.digest(), {"other": [{"w": (4, 3), "b": (4,)}]})
     assert e.value.reason == "bad_shape"
     bad = _weights()
-    bad.actors[0]["b"][0] = np.inf
+    bad.teams["team"][0]["b"][0] = np.inf
     with pytest.raises(WireError) as e:
         wire.decode_weights(wire.encode_weights(bad), SPEC.digest(), shapes)
     assert e.value.reason == "non_finite"
@@ -162,7 +161,7 @@ def test_weights_round_trip_and_checks() -> None:
 @settings(max_examples=100, deadline=None)
 def test_weights_decoder_refuses_garbage(data: bytes) -> None:
     with pytest.raises(WireError):
-        wire.decode_weights(data, SPEC.digest(), [{"w": (4, 3)}])
+        wire.decode_weights(data, SPEC.digest(), {"team": [{"w": (4, 3)}]})
     assert wire.peek_version(data) is None
 
 

@@ -107,10 +107,10 @@ class TeamPolicy(ABC):
     def load(self, params: Params) -> None:
         raise TypeError(f"kind {self.team.kind} loads no weights")
 
-    def episodes_ended(self, envs: np.ndarray) -> None:
+    def episodes_ended(self, envs: np.ndarray) -> None:  # noqa: B027 (a hook)
         """The envs (a boolean mask) whose episode just ended: per-episode noise restarts."""
 
-    def set_progress(self, env_steps: int) -> None:
+    def set_progress(self, env_steps: int) -> None:  # noqa: B027 (a hook)
         """The run's global env step, for exploration schedules."""
 
     def exploration(self) -> dict[str, float]:
@@ -130,7 +130,7 @@ class TeamLearner(ABC):
         self.device = device
         self.updates = 0
 
-    def prepare(self, sample: Transitions) -> None:
+    def prepare(self, sample: Transitions) -> None:  # noqa: B027 (a hook)
         """Before the batch is made: schedules and input statistics that follow the data."""
 
     @abstractmethod
@@ -154,7 +154,7 @@ class TeamLearner(ABC):
     def state_dict(self) -> dict[str, Any]:
         return {}
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
+    def load_state_dict(self, state: dict[str, Any]) -> None:  # noqa: B027 (a hook)
         pass
 
 

@@ -37,7 +37,7 @@ def load_function(path: str, where: str) -> Callable[[np.ndarray], Any]:
         raise ConfigError(f"{where}: cannot import {path!r} ({type(e).__name__}: {e})") from None
     if not callable(fn):
         raise ConfigError(f"{where}: {path!r} is not callable")
-    return fn  # type: ignore[no-any-return]
+    return fn
 
 
 class ScriptedPolicy(TeamPolicy):
@@ -136,9 +136,9 @@ class FixedLearner(TeamLearner):
         if team.kind != "human":
             self.policy = policy_class(team.kind)(spec, team, seed)
 
-    def _ask(self, obs: tuple[torch.Tensor, ...], fallback: tuple[torch.Tensor, ...]) -> list[
-        torch.Tensor
-    ]:
+    def _ask(
+        self, obs: tuple[torch.Tensor, ...], fallback: tuple[torch.Tensor, ...]
+    ) -> list[torch.Tensor]:
         if self.policy is None:
             return [fallback[i] for i in self.members]
         actions = self.policy.act([obs[i].cpu().numpy() for i in self.members], explore=False)

@@ -60,7 +60,9 @@ def stacked(per_agent: Sequence[torch.Tensor], members: Sequence[int]) -> torch.
 
 
 def _view(
-    members: Sequence[int], seen: Mapping[int, Sequence[int]], pick: Callable[[int, int], torch.Tensor]
+    members: Sequence[int],
+    seen: Mapping[int, Sequence[int]],
+    pick: Callable[[int, int], torch.Tensor],
 ) -> list[torch.Tensor]:
     """A critic's inputs for every member, stacked: position j holds pick(member, agent seen at
     j by that member)."""
@@ -188,9 +190,7 @@ class MADDPG(TeamLearner):
     """Networks, targets and optimisers of one team's agents; `update` is one step of Algorithm 1
     for them."""
 
-    def __init__(
-        self, spec: EnvSpec, team: Team, seed: int, device: torch.device | str = "cpu"
-    ):
+    def __init__(self, spec: EnvSpec, team: Team, seed: int, device: torch.device | str = "cpu"):
         super().__init__(spec, team, seed, torch.device(device))
         cfg = self.cfg = team.algo
         torch.manual_seed(seed)
@@ -220,8 +220,7 @@ class MADDPG(TeamLearner):
         self.pos = {i: p for p, i in enumerate(self.members)}
         # One optimiser per group's network, so a shared network steps once per update.
         self.actor_opts = [
-            torch.optim.Adam(self.actor_of[g[0]].parameters(), lr=cfg.actor_lr)
-            for g in self.groups
+            torch.optim.Adam(self.actor_of[g[0]].parameters(), lr=cfg.actor_lr) for g in self.groups
         ]
         self.critic_opts = [
             [torch.optim.Adam(self._critic(c, g[0]).parameters(), lr=cfg.critic_lr)

@@ -1,0 +1,299 @@
+"""Independent double DQN (van Hasselt et al., 2016): the kind dqn of a roster team.
+
+Each member learns its own action values Q_i(o_i, .) from its own observation, treating the
+other agents as part of the environment (independent Q-learning; Tan, 1993). A Discrete action
+has one Q head; a MultiDiscrete action one head per component, concatenated in the stored
+action's order, each learned as its own one-step decision with the agent's reward (the
+components are valued independently, so a greedy action is the argmax of each head).
+
+The Q network learns at `algo.critic_lr` (it is a critic; dqn has no actor and ignores
+`actor_lr`), with maddpg's learning-rate decay, gradient clipping and soft target updates.
+Workers explore epsilon-greedily on the run's global env step (`exploration.epsilon`).
+With `algo.share_params`, agents of one kind share one Q network, trained on all members'
+transitions stacked on the batch axis.
+
+Centralised critics of other teams see this team's a' as the greedy one-hot action of the
+target network (`next_actions`), the action a converged target policy would take.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from common import exploration
+from common.algorithms.base import (
+    Batch,
+    CurrentActions,
+    Params,
+    TeamLearner,
+    TeamPolicy,
+    arrays_of,
+    load_arrays,
+    one_hot,
+    shapes_of,
+    uniform_actions,
+)
+from common.algorithms.maddpg import _step, lr_scale, soft_update, stacked
+from common.config import AlgoConfig, ConfigError
+from common.networks import agent_groups, mlp
+from common.replay import Transitions
+from common.roster import Team
+from common.specs import EnvSpec
+
+
+def check_supported(spec: EnvSpec, team: Team) -> None:
+    """A one-line ConfigError for what dqn cannot do: explore otherwise than epsilon-greedily,
+    normalise observations, or act in a Box."""
+    algo = team.algo
+    if algo.exploration not in ("", "epsilon"):
+        raise ConfigError(
+            f"team {team.name}: kind dqn explores epsilon-greedily only, not "
+            f"algo.exploration = {algo.exploration!r}"
+        )
+    if algo.obs_norm:
+        raise ConfigError(f"team {team.name}: kind dqn does not implement algo.obs_norm = true")
+    for i in team.members:
+        agent = spec.agents[i]
+        if not agent.discrete:
+            raise ConfigError(
+                f"team {team.name}: kind dqn needs categorical actions, {agent.name} acts in "
+                f"{agent.space_name}"
+            )
+
+
+def q_network(spec: EnvSpec, agent: int, cfg: AlgoConfig) -> nn.Sequential:
+    """Q_i(o_i, .): the agent's observation -> one value per stored action component, i.e. the
+    heads of every categorical segment, concatenated."""
+    a = spec.agents[agent]
+    return mlp(a.obs_dim, a.act_dim, cfg.hidden, cfg.layer_norm)
+
+
+def heads(x: torch.Tensor, segments: Sequence[int]) -> tuple[torch.Tensor, ...]:
+    """The per-segment parts of the last axis: one Q head (or one one-hot) per component."""
+    return torch.split(x, list(segments), dim=-1)
+
+
+def greedy(q: torch.Tensor, segments: Sequence[int]) -> torch.Tensor:
+    """The stored form of argmax_a Q(o, a): a one-hot per component, concatenated."""
+    return torch.cat(
+        [F.one_hot(h.argmax(dim=-1), h.shape[-1]).to(q.dtype) for h in heads(q, segments)],
+        dim=-1,
+    )
+
+
+def taken(q: torch.Tensor, act: torch.Tensor, segments: Sequence[int]) -> torch.Tensor:
+    """Q_c(o, a_c) for every component c, [B, C]: a_c is the argmax of the stored one-hot
+    (exact for the one-hot actions replay holds)."""
+    return torch.stack(
+        [
+            h.gather(-1, a.argmax(dim=-1, keepdim=True)).squeeze(-1)
+            for h, a in zip(heads(q, segments), heads(act, segments), strict=True)
+        ],
+        dim=-1,
+    )
+
+
+def td_target(
+    rew: torch.Tensor,
+    term: torch.Tensor,
+    discount: torch.Tensor,
+    q_next_target: torch.Tensor,
+    q_next_online: torch.Tensor | None,
+    segments: Sequence[int],
+) -> torch.Tensor:
+    """y_c = r + gamma^m (1 - terminated) Q'_c(o', a*_c) per component c, [B, C].
+
+    Double DQN: a*_c = argmax Q_c(o') of the online network (`q_next_online`), valued by the
+    target network, which curbs the overestimation of max (van Hasselt et al., 2016); with
+    `q_next_online` None, a*_c is the target network's own argmax, i.e. y uses max Q'_c.
+    `discount` is gamma^m for a transition spanning m env steps (n-step returns; r already
+    holds the discounted sum of its m rewards). Truncation is not termination: a time-limit
+    cut still bootstraps.
+    """
+    chooser = heads(q_next_target if q_next_online is None else q_next_online, segments)
+    values = [
+        h.gather(-1, c.argmax(dim=-1, keepdim=True)).squeeze(-1)
+        for h, c in zip(heads(q_next_target, segments), chooser, strict=True)
+    ]
+    bootstrap = torch.stack(values, dim=-1)
+    return rew.unsqueeze(-1) + (discount * (1.0 - term)).unsqueeze(-1) * bootstrap
+
+
+def q_loss(
+    q: torch.Tensor, act: torch.Tensor, y: torch.Tensor, segments: Sequence[int]
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """Huber(Q_c(o, a_c) - y_c) (delta 1), averaged over the batch and the components.
+
+    Huber rather than the square, as in DQN (Mnih et al., 2015): early targets are far off and
+    a squared error's gradient grows with them; within 1 of the target it is the square's.
+    `y` enters as a constant: the loss moves only the online network.
+    """
+    q_a = taken(q, act, segments)
+    loss = F.smooth_l1_loss(q_a, y.detach())
+    return loss, {"q_loss": loss.item(), "q": q_a.mean().item(), "target": y.mean().item()}
+
+
+def _per_member(spec: EnvSpec, groups: Sequence[Sequence[int]], cfg: AlgoConfig) -> nn.ModuleList:
+    """One Q network per group, listed once for each member in member order: a group's
+    members hold the same module."""
+    per_agent: dict[int, nn.Module] = {}
+    for group in groups:
+        net = q_network(spec, group[0], cfg)
+        per_agent.update(dict.fromkeys(group, net))
+    return nn.ModuleList(per_agent[i] for i in sorted(per_agent))
+
+
+class DQN(TeamLearner):
+    """Q networks, their targets and optimisers for one team's agents; `update` is one double
+    DQN step for every member."""
+
+    def __init__(self, spec: EnvSpec, team: Team, seed: int, device: torch.device | str = "cpu"):
+        super().__init__(spec, team, seed, torch.device(device))
+        check_supported(spec, team)
+        cfg = self.cfg = team.algo
+        torch.manual_seed(seed)
+        # Agents of one group share a Q network (algo.share_params); else one each.
+        self.groups = agent_groups(spec, cfg.share_params, self.members)
+        self.q = _per_member(spec, self.groups, cfg).to(self.device)
+        # A deepcopy keeps the sharing: a group's members share one target network too.
+        self.target_q = copy.deepcopy(self.q).requires_grad_(False)
+        self.pos = {i: p for p, i in enumerate(self.members)}
+        # One optimiser per group's network, so a shared network steps once per update.
+        self.opts = [
+            torch.optim.Adam(self.q[self.pos[g[0]]].parameters(), lr=cfg.critic_lr)
+            for g in self.groups
+        ]
+        self.labels = ["+".join(spec.agents[i].name for i in g) for g in self.groups]
+        self.scale = lr_scale(cfg, self.updates)
+
+    def online(self, agent: int) -> nn.Module:
+        return self.q[self.pos[agent]]
+
+    def target(self, agent: int) -> nn.Module:
+        return self.target_q[self.pos[agent]]
+
+    def prepare(self, sample: Transitions) -> None:
+        self.scale = lr_scale(self.cfg, self.updates)
+        for opt in self.opts:
+            for param_group in opt.param_groups:
+                param_group["lr"] = self.cfg.critic_lr * self.scale
+
+    def _greedy(self, nets: nn.ModuleList, obs: tuple[torch.Tensor, ...]) -> list[torch.Tensor]:
+        with torch.no_grad():
+            return [
+                greedy(nets[p](obs[i]), self.spec.agents[i].segments)
+                for p, i in enumerate(self.members)
+            ]
+
+    def next_actions(self, batch: Batch) -> list[torch.Tensor]:
+        """The target network's greedy one-hot action on o', per member."""
+        return self._greedy(self.target_q, batch.next_obs)
+
+    def current_actions(self, batch: Batch) -> list[torch.Tensor]:
+        """The online network's greedy one-hot action on o, per member."""
+        return self._greedy(self.q, batch.obs)
+
+    def loss(self, group: int, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+        """The Q loss of one group, its members' transitions stacked on the batch axis."""
+        members = self.groups[group]
+        lead = members[0]
+        segments = self.spec.agents[lead].segments
+        with torch.no_grad():
+            next_obs = stacked(batch.next_obs, members)
+            q_next_online = self.online(lead)(next_obs) if self.cfg.double_q else None
+            discount = (self.cfg.gamma**batch.steps).repeat(len(members))
+            y = td_target(
+                stacked(batch.rew, members),
+                stacked(batch.term, members),
+                discount,
+                self.target(lead)(next_obs),
+                q_next_online,
+                segments,
+            )
+        q = self.online(lead)(stacked(batch.obs, members))
+        return q_loss(q, stacked(batch.act, members), y, segments)
+
+    def update(
+        self, batch: Batch, next_actions: Sequence[torch.Tensor], current: CurrentActions
+    ) -> dict[str, float]:
+        """One step for every group; the others' actions are not needed (independent
+        learners)."""
+        metrics: dict[str, float] = {}
+        for g, members in enumerate(self.groups):
+            loss, m = self.loss(g, batch)
+            params = self.online(members[0]).parameters()
+            m["q_grad"] = _step(self.opts[g], loss, params, self.cfg.grad_clip)
+            metrics.update({f"{self.labels[g]}/{k}": v for k, v in m.items()})
+        soft_update(self.target_q, self.q, self.cfg.tau)
+        self.updates += 1
+        metrics["lr_scale"] = self.scale
+        return metrics
+
+    def policy_arrays(self) -> Params:
+        """Q network parameters as float32 arrays, per member: what workers load."""
+        return arrays_of(list(self.q))
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "q": self.q.state_dict(),
+            "target_q": self.target_q.state_dict(),
+            "opts": [o.state_dict() for o in self.opts],
+            "updates": self.updates,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.q.load_state_dict(state["q"])
+        self.target_q.load_state_dict(state["target_q"])
+        for o, s in zip(self.opts, state["opts"], strict=True):
+            o.load_state_dict(s)
+        self.updates = int(state["updates"])
+        self.scale = lr_scale(self.cfg, self.updates)
+
+
+class GreedyQ(TeamPolicy):
+    """A dqn team acting: the greedy action of each member's Q network (argmax per component),
+    and when exploring, per env row with probability epsilon a uniformly random action."""
+
+    def __init__(self, spec: EnvSpec, team: Team, seed: int):
+        super().__init__(spec, team, seed)
+        check_supported(spec, team)
+        self.cfg = team.algo
+        # Acting needs no sharing: one network per member, loaded with its group's weights.
+        self.q = nn.ModuleList(q_network(spec, i, self.cfg) for i in team.members)
+        self.q.requires_grad_(False)
+        self.env_steps = 0
+
+    def shapes(self) -> list[dict[str, tuple[int, ...]]]:
+        return shapes_of(list(self.q))
+
+    def load(self, params: Params) -> None:
+        load_arrays(list(self.q), params)
+
+    def set_progress(self, env_steps: int) -> None:
+        self.env_steps = env_steps
+
+    def exploration(self) -> dict[str, float]:
+        return {"epsilon": exploration.epsilon(self.cfg, self.env_steps)}
+
+    def act(self, obs: Sequence[np.ndarray], explore: bool) -> list[np.ndarray]:
+        """Stored one-hot actions [K, act_dim_i] per member: greedy, or with exploration each
+        row replaced by a uniform random action with probability epsilon."""
+        eps = exploration.epsilon(self.cfg, self.env_steps)
+        out = []
+        with torch.no_grad():
+            for net, agent, o in zip(self.q, self.agents, obs, strict=True):
+                q = net(torch.as_tensor(o, dtype=torch.float32)).numpy()
+                a = one_hot(agent, q)
+                if explore:
+                    random = self.rng.random(len(o)) < eps
+                    if random.any():
+                        a[random] = uniform_actions(agent, int(random.sum()), self.rng)
+                out.append(a)
+        return out
