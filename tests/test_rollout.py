@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from common import config
+from common.algorithms.base import arrays_of, stored
 from common.config import ConfigError
 from common.evaluation import evaluate
 from common.learner import LearnerCore, learn, policy_from_checkpoint
-from common.algorithms.base import arrays_of, stored
 from common.replay import Transitions, concat
 from common.rollout import JointPolicy, Rollout, VectorEnv, env_seeds
 from common.specs import EnvSpec, env_spec, make_env

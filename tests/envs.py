@@ -1,0 +1,82 @@
+"""A small PettingZoo ParallelEnv that is not MPE, for the tests: the spaces MPE lacks.
+
+"matcher" sees a target as one-hot parts (a Box) and answers with a MultiDiscrete([3, 2])
+action: +1 for each component it matches. "pointer" sees the target's first part as a
+Discrete observation and answers in Box([-1, -1], [1, 1]): it is paid -|a - (part - 1, 0)|.
+New targets every step; episodes are truncated at max_cycles. Loaded by the processes as
+'tests.envs:matching' (the project root is on their path).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+
+class Matching(ParallelEnv):  # type: ignore[misc]
+    metadata = {"name": "matching_v0", "render_modes": []}
+
+    def __init__(self, max_cycles: int = 10):
+        self.possible_agents = ["matcher_0", "pointer_0"]
+        self.agents = list(self.possible_agents)
+        self.max_cycles = max_cycles
+        self._spaces = {
+            "matcher_0": (spaces.Box(0.0, 1.0, (5,), np.float32), spaces.MultiDiscrete([3, 2])),
+            "pointer_0": (spaces.Discrete(3), spaces.Box(-1.0, 1.0, (2,), np.float32)),
+        }
+        self.rng = np.random.default_rng()
+        self.target = np.zeros(2, np.int64)
+        self.t = 0
+
+    def observation_space(self, agent: str) -> Any:
+        return self._spaces[agent][0]
+
+    def action_space(self, agent: str) -> Any:
+        return self._spaces[agent][1]
+
+    def _obs(self) -> dict[str, Any]:
+        box = np.zeros(5, np.float32)
+        box[self.target[0]] = 1.0
+        box[3 + self.target[1]] = 1.0
+        return {"matcher_0": box, "pointer_0": int(self.target[0])}
+
+    def _draw(self) -> None:
+        self.target = np.array([self.rng.integers(3), self.rng.integers(2)])
+
+    def reset(self, seed: int | None = None, options: Any = None) -> tuple[dict, dict]:
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        self.agents = list(self.possible_agents)
+        self.t = 0
+        self._draw()
+        return self._obs(), {a: {} for a in self.agents}
+
+    def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        pick = np.asarray(actions["matcher_0"]).astype(np.int64)
+        point = np.asarray(actions["pointer_0"], np.float64)
+        want = np.array([self.target[0] - 1.0, 0.0])
+        rewards = {
+            "matcher_0": float((pick == self.target).sum()),
+            "pointer_0": -float(np.abs(point - want).sum()),
+        }
+        self.t += 1
+        self._draw()
+        done = self.t >= self.max_cycles
+        trunc = {a: done for a in self.agents}
+        return (
+            self._obs(),
+            rewards,
+            {a: False for a in self.agents},
+            trunc,
+            {a: {} for a in self.agents},
+        )
+
+    def close(self) -> None:
+        pass
+
+
+def matching(max_cycles: int = 10) -> Matching:
+    return Matching(max_cycles)

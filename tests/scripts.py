@@ -1,0 +1,25 @@
+"""Scripted policies for the tests ('tests.scripts:NAME' in a roster), and one that breaks."""
+
+import numpy as np
+
+CALLS = {"n": 0}
+
+
+def still(obs: np.ndarray) -> np.ndarray:
+    """An MPE mover that never moves (Box(5): no force along x or y)."""
+    CALLS["n"] += 1
+    return np.zeros(5, np.float32)
+
+
+def chase_first(obs: np.ndarray) -> np.ndarray:
+    """simple_adversary's adversary: straight at the first good agent (obs[4:6] is its
+    position relative to the adversary)."""
+    dx, dy = float(obs[4]), float(obs[5])
+    return np.array([0.0, max(-dx, 0), max(dx, 0), max(-dy, 0), max(dy, 0)], np.float32)
+
+
+def bad_action(obs: np.ndarray) -> str:
+    return "left"
+
+
+raise_on_import = None
