@@ -9,7 +9,7 @@ New targets every step; episodes are truncated at max_cycles. Loaded by the proc
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium import spaces
@@ -17,7 +17,7 @@ from pettingzoo import ParallelEnv
 
 
 class Matching(ParallelEnv):  # type: ignore[misc]
-    metadata = {"name": "matching_v0", "render_modes": []}
+    metadata: ClassVar[dict[str, Any]] = {"name": "matching_v0", "render_modes": []}
 
     def __init__(self, max_cycles: int = 10):
         self.possible_agents = ["matcher_0", "pointer_0"]

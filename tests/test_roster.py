@@ -74,8 +74,8 @@ def test_bad_rosters_are_one_line_errors(roster: dict, message: str) -> None:
         ({"agents": "*", "kind": "scripted"}, r"scripted team needs function"),
         ({"agents": "*", "kind": "frozen"}, r"frozen team needs checkpoint"),
         ({"agents": "*", "kind": "ddpg", "n_step": 3}, r"n_step holds for the whole run"),
-        ({"agents": "*", "kind": "ddpg", "learning_rate": 3}, r"unknown key 'roster\.t\.learning_rate'"),
-        ({"agents": "*", "kind": "ddpg", "exploration": "boltzmann"}, r"roster\.t\.exploration must"),
+        ({"agents": "*", "kind": "ddpg", "lr": 3}, r"unknown key 'roster\.t\.lr'"),
+        ({"agents": "*", "kind": "ddpg", "exploration": "soft"}, r"roster\.t\.exploration must"),
         ({"kind": "ddpg"}, r"roster\.t\.agents must be"),
     ],
 )  # fmt: skip
@@ -150,8 +150,12 @@ def test_joint_gradient_reaches_every_group_actor_at_its_step() -> None:
 
     algo.actor_opts[0].register_step_pre_hook(at_step)
     joint_update([algo], sample)
-    assert all(torch.allclose(g, s, atol=1e-6) for g, s in zip(seen["grad"], seen["sum"]))
-    assert not all(torch.allclose(g, o, atol=1e-6) for g, o in zip(seen["grad"], seen["own"]))
+    assert all(
+        torch.allclose(g, s, atol=1e-6) for g, s in zip(seen["grad"], seen["sum"], strict=True)
+    )
+    assert not all(
+        torch.allclose(g, o, atol=1e-6) for g, o in zip(seen["grad"], seen["own"], strict=True)
+    )
 
 
 def test_non_trainable_kinds_never_change_and_never_publish() -> None:
@@ -215,7 +219,7 @@ def test_checkpoints_resume_only_into_the_same_roster(tmp_path: Path) -> None:
     swapped = copy.deepcopy(MIXED)
     swapped["roster"]["adversary"]["kind"] = "maddpg"
     other = run(swapped)
-    with pytest.raises(ConfigError, match="team adversary was ddpg .* this run has maddpg"):
+    with pytest.raises(ConfigError, match=r"team adversary was ddpg .* this run has maddpg"):
         LearnerCore(other, spec).load(path)
     assert digest(spec, resolve(other, spec)) != digest(spec, resolve(cfg, spec))
     no_roster = run(ADVERSARY)
