@@ -121,15 +121,20 @@ def main() -> int:
     metrics = read_jsonl(run_dir / "metrics.jsonl")
     last = metrics[-1]
     evals = read_jsonl(run_dir / "eval.jsonl")
-    curve = [{"wall_s": round(e["time"] - started, 1), "version": e["version"],
-              "updates": e["updates"], "return": e["return"], "reach": e.get("reach"),
-              "distance": e.get("distance")} for e in evals]  # fmt: skip
+
+    def point(e: dict[str, Any], wall_s: float, version: int, updates: int) -> dict[str, Any]:
+        teams = {f"team_{k}": v for k, v in e.get("teams", {}).items()} if multi else {}
+        return {"wall_s": round(wall_s, 1), "version": version, "updates": updates,
+                "return": e["return"], "reach": e.get("reach"), "distance": e.get("distance"),
+                **teams, **{k: e[k] for k in measures if k in e}}  # fmt: skip
+
+    measures = ("good_success", "adversary_success", "touches", "bob_success", "eve_success")
+    multi = len(cfg.roster) > 1
+    curve = [point(e, e["time"] - started, e["version"], e["updates"]) for e in evals]
 
     _, spec, policy = policy_from_checkpoint(run_dir / "checkpoint.pt")
     final = evaluate(policy, cfg.env, spec, cfg.eval.episodes, cfg.eval.seed)
-    curve.append({"wall_s": round(last["elapsed_s"], 1), "version": policy.version,
-                  "updates": last["updates"], "return": final["return"],
-                  "reach": final.get("reach"), "distance": final.get("distance")})  # fmt: skip
+    curve.append(point(final, last["elapsed_s"], policy.version, last["updates"]))
 
     with (out / "curve.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(curve[0]))
@@ -152,9 +157,11 @@ def main() -> int:
     print(f"final: return {final['return']:.2f}  best {best['return']:.2f} at {best['wall_s']:.0f}s"
           f"  time to -20: {reached}  updates {last['updates']}  spi {last['samples_per_insert']}"
           f"  gaps {last['gaps']}  results in {out}")  # fmt: skip
+    extra = "".join(f" {k}={v:.3f}" for k, v in curve[-1].items()
+                    if k.startswith("team_") or k in measures)  # fmt: skip
     print(f"RESULT return={final['return']:.3f} reach={final.get('reach', float('nan')):.3f} "
           f"distance={final.get('distance', float('nan')):.4f} steps={last['transitions']} "
-          f"wall_s={last['elapsed_s']:.0f}")  # fmt: skip
+          f"wall_s={last['elapsed_s']:.0f}{extra}")  # fmt: skip
     return 0
 
 

@@ -169,6 +169,6 @@ def summary(result: dict[str, Any]) -> str:
     parts = [f"return {result['return']:.2f}"]
     if len(result.get("teams", {})) > 1:
         parts += [f"{name} {r:.2f}" for name, r in result["teams"].items()]
-    skip = {"return", "return_std", "episodes", "agents", "teams"}
+    skip = {"return", "return_std", "episodes", "agents", "teams", "time", "wall_s"}
     parts += [f"{k} {v:.3f}" for k, v in result.items() if k not in skip and isinstance(v, float)]
     return "  ".join(parts)

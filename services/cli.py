@@ -107,6 +107,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true")
     p.add_argument("--every", type=float, default=5.0, help="seconds between progress lines")
 
+    p = sub.add_parser("play", help="drive one agent with the arrow keys in the mpe2 window")
+    _add_config(p)
+    p.add_argument("--human", required=True, metavar="AGENT", help="the agent you drive")
+    p.add_argument("--checkpoint", help="the others act from this checkpoint's actors")
+    p.add_argument("--episodes", type=int, default=5)
+
     p = sub.add_parser("scale", help="ask a running `marl up` for N workers")
     p.add_argument("workers", type=int)
     _add_bus(p)
@@ -170,6 +176,10 @@ def _dispatch(a: argparse.Namespace) -> int:
         return launcher.run(
             _config_args(a), a.workers, a.envs, a.run, run_dir, a.listen, a.eval, a.resume, a.every
         )
+    if a.cmd == "play":
+        from services import play
+
+        return play.run_cli(config_mod.load(a.config, a.set), a.human, a.checkpoint, a.episodes)
     if a.cmd == "scale":
         from common import bus, wire
 

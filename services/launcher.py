@@ -145,7 +145,7 @@ class Launcher:
 
 
 def returns_text(st: dict[str, Any]) -> str:
-    """return(100): summed over agents for a one-team run, else each team's own."""
+    """return(100): summed over agents for a one-team run, else each team's own and the sum."""
 
     def fmt(r: float | None) -> str:
         return "-" if r is None else f"{r:7.2f}"
@@ -153,7 +153,8 @@ def returns_text(st: dict[str, Any]) -> str:
     teams = st.get("return_recent") or {}
     if len(teams) <= 1:
         return f"return(100) {fmt(st.get('return_recent_total'))}"
-    return "return(100) " + "  ".join(f"{name} {fmt(r).strip()}" for name, r in teams.items())
+    each = "  ".join(f"{name} {fmt(r).strip()}" for name, r in teams.items())
+    return f"return(100) {each}  sum {fmt(st.get('return_recent_total')).strip()}"
 
 
 def progress_line(st: dict[str, Any], ev: dict[str, Any] | None) -> str:

@@ -66,7 +66,7 @@ class Learner:
         self.rejected = OncePerReason("transition message")
         self.teams = self.core.teams
         # The last 100 training episodes' returns: per team (its agents' sum) and summed over
-        # every agent (meaningful where the task is cooperative: a single team).
+        # every agent (which means something in cooperative tasks only).
         self.returns: deque[float] = deque(maxlen=100)
         self.team_returns = {t.name: deque[float](maxlen=100) for t in self.teams}
         self.episodes = 0
@@ -219,9 +219,7 @@ class Learner:
             "return_recent": {
                 name: round(float(np.mean(r)), 3) if r else None for name, r in team_returns.items()
             },
-            "return_recent_total": (
-                round(float(np.mean(returns)), 3) if returns and len(self.teams) == 1 else None
-            ),
+            "return_recent_total": round(float(np.mean(returns)), 3) if returns else None,
             "teams": {
                 t.name: {"kind": t.kind, "agents": [self.spec.names[i] for i in t.members]}
                 for t in self.teams

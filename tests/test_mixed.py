@@ -29,8 +29,9 @@ CONFIGS = sorted((ROOT / "configs").glob("*.toml"))
 
 def up(config: Path, run_dir: Path, endpoint: str, *extra: str) -> subprocess.Popen[str]:
     sets = [a for s in SMALL for a in ("--set", s)]
-    cmd = [sys.executable, "-m", "services.cli", "up", "--config", str(config), "--workers", "1",
-           "--run-dir", str(run_dir), "--listen", endpoint, "--every", "1", *sets, *extra]  # fmt: skip
+    cmd = [sys.executable, "-m", "services.cli", "up", "--config", str(config), "--workers",
+           "1", "--run-dir", str(run_dir), "--listen", endpoint, "--every", "1", *sets,
+           *extra]  # fmt: skip
     return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True, start_new_session=True)  # fmt: skip
 
@@ -84,9 +85,11 @@ def test_mixed_match_trains_each_team_with_its_kind(tmp_path: Path, endpoint: st
             session.close()
     out = finish(proc)
     assert proc.returncode == 0, out
-    assert st["teams"] == {"adversary": {"kind": "ddpg", "agents": ["adversary_0"]},
-                           "good": {"kind": "maddpg", "agents": ["agent_0", "agent_1"]}}
-    assert set(st["return_recent"]) == {"adversary", "good"} and st["return_recent_total"] is None
+    assert st["teams"] == {
+        "adversary": {"kind": "ddpg", "agents": ["adversary_0"]},
+        "good": {"kind": "maddpg", "agents": ["agent_0", "agent_1"]},
+    }
+    assert set(st["return_recent"]) == {"adversary", "good"} and st["return_recent_total"] < 0
     assert "return(100) adversary" in out and " good " in out
     losses = last_record(run_dir)["losses"]
     assert {"adversary_0/critic_loss", "agent_0/actor_loss", "agent_1/critic_loss"} <= set(losses)
