@@ -164,9 +164,9 @@ def _dispatch(a: argparse.Namespace) -> int:
 
         if a.workers < 0:
             raise ConfigError(f"--workers must be >= 0, got {a.workers}")
-        from common.specs import env_spec
+        from services.worker import acting_policy
 
-        env_spec(config_mod.load(a.config, a.set).env)  # fail here, not in every child
+        acting_policy(config_mod.load(a.config, a.set), 0)  # fail here, not in every child
         run_dir = Path(a.run_dir or f"runs/{a.run}")
         if not a.resume and (run_dir / "checkpoint.pt").exists():
             raise ConfigError(

@@ -120,6 +120,13 @@ def acting_teams(cfg: RunConfig, spec: EnvSpec) -> list[Team]:
     return teams
 
 
+def acting_policy(cfg: RunConfig, seed: int) -> JointPolicy:
+    """Every team's policy for a worker or evaluator: builds (so checks) the env, the roster,
+    scripted functions and frozen checkpoints, each failure a one-line ConfigError."""
+    spec = env_spec(cfg.env)
+    return JointPolicy(spec, acting_teams(cfg, spec), seed)
+
+
 def load_weights(policy: JointPolicy, msg: wire.WeightsMsg) -> None:
     policy.load(msg.teams, msg.version)
     policy.set_progress(msg.steps)
@@ -137,8 +144,8 @@ def run(
     torch.set_num_threads(1)
     stop = StopFlag().install()
     keys = bus.Keys(run_name)
-    spec = env_spec(cfg.env)
-    policy = JointPolicy(spec, acting_teams(cfg, spec), worker_seed(cfg, worker))
+    policy = acting_policy(cfg, worker_seed(cfg, worker))
+    spec = policy.spec
     weights = WeightsInbox(spec, policy)
     credit = Credit(worker)
     session = bus.open_client(link)
@@ -291,8 +298,8 @@ def run_evaluator(
     torch.set_num_threads(1)
     stop = StopFlag().install()
     keys = bus.Keys(run_name)
-    spec = env_spec(cfg.env)
-    policy = JointPolicy(spec, acting_teams(cfg, spec), cfg.seed)
+    policy = acting_policy(cfg, cfg.seed)
+    spec = policy.spec
     weights = WeightsInbox(spec, policy)
     session = bus.open_client(link)
     started = time.monotonic()

@@ -34,6 +34,24 @@ def test_missing_config_file() -> None:
         ('[algo]\nactor_lr = "fast"\n', "algo.actor_lr must be float, got 'fast'"),
         ("[env]\nname = 'pong_v3'\n", "unknown env 'pong_v3'"),
         ("[learner]\nsamples_per_insert = 0\n", "learner.samples_per_insert must be > 0"),
+        (
+            '[env]\nname = "simple_adversary_v3"\n[roster.a]\nagents = "agent_*"\nkind = "ddpg"\n',
+            "agent(s) adversary_0 of simple_adversary_v3 in no team of the roster (teams: a)",
+        ),
+        ('[roster.a]\nagents = "*"\nkind = "magic"\n', "roster.a.kind must be one of maddpg"),
+        (
+            '[roster.a]\nagents = "*"\nkind = "scripted"\nfunction = "nowhere.mod:act"\n',
+            "roster.a: cannot import 'nowhere.mod:act' (ModuleNotFoundError",
+        ),
+        (
+            '[roster.a]\nagents = "*"\nkind = "frozen"\ncheckpoint = "missing.pt"\n',
+            "checkpoint missing.pt not found",
+        ),
+        ('[roster.a]\nagents = "*"\nkind = "human"\n', "team a is human: a person plays"),
+        (
+            '[roster.a]\nagents = "*"\nkind = "dqn"\n',
+            "agent speaker_0: kind dqn (team a) cannot act in Box(3); kinds that can: maddpg",
+        ),
     ],
 )
 def test_bad_config_stops_up_before_anything_starts(

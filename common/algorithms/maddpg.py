@@ -38,7 +38,7 @@ from common.algorithms.base import (
     shapes_of,
     stored,
 )
-from common.config import AlgoConfig
+from common.config import AlgoConfig, ConfigError
 from common.networks import (
     Actor,
     Normalised,
@@ -405,8 +405,8 @@ class DeterministicActors(TeamPolicy):
         self.temperature = algo.temperature
         self.process = algo.exploration or "relaxed"
         if self.process == "epsilon":
-            raise ValueError(f"team {team.name}: kind {team.kind} explores with relaxed, ou or "
-                             "gaussian noise; epsilon-greedy is dqn's")  # fmt: skip
+            raise ConfigError(f"team {team.name}: kind {team.kind} explores with relaxed, ou or "
+                              "gaussian noise; epsilon-greedy is dqn's")  # fmt: skip
         arch = {"layer_norm": algo.layer_norm, "obs_norm": algo.obs_norm}
         groups = [[i] for i in team.members]  # acting needs no sharing: one actor per member
         self.actors = make_actors(spec, algo.hidden, algo.box_head, groups, **arch)
