@@ -177,7 +177,7 @@ def as_actors(modules: nn.ModuleList) -> list[Actor]:
     return out
 
 
-def _shared(groups: list[list[int]], build: Callable[[int], nn.Module]) -> nn.ModuleList:
+def shared_modules(groups: list[list[int]], build: Callable[[int], nn.Module]) -> nn.ModuleList:
     """One module per group, built for its first agent and listed once per member."""
     per_agent: dict[int, nn.Module] = {}
     for group in groups:
@@ -201,7 +201,7 @@ def make_actors(
         head = "softmax" if a.discrete else box_head
         return Actor(a.obs_dim, a.act_dim, hidden, head, segments=a.segments, **arch)
 
-    return _shared(groups or agent_groups(spec, False), build)
+    return shared_modules(groups or agent_groups(spec, False), build)
 
 
 def make_critics(
@@ -221,7 +221,7 @@ def make_critics(
         dim = sum(spec.agents[k].obs_dim + spec.agents[k].act_dim for k in seen)
         return Critic(dim, hidden, **arch)
 
-    return _shared(groups, build)
+    return shared_modules(groups, build)
 
 
 def gumbel_softmax(

@@ -40,7 +40,7 @@ from common.algorithms.base import (
     shapes_of,
     uniform_actions,
 )
-from common.algorithms.maddpg import _step, lr_scale, soft_update, stacked
+from common.algorithms.maddpg import lr_scale, optimizer_step, soft_update, stacked
 from common.config import AlgoConfig, ConfigError
 from common.networks import agent_groups, mlp
 from common.replay import Transitions
@@ -229,7 +229,7 @@ class DQN(TeamLearner):
         for g, members in enumerate(self.groups):
             loss, m = self.loss(g, batch)
             params = self.online(members[0]).parameters()
-            m["q_grad"] = _step(self.opts[g], loss, params, self.cfg.grad_clip)
+            m["q_grad"] = optimizer_step(self.opts[g], loss, params, self.cfg.grad_clip)
             metrics.update({f"{self.labels[g]}/{k}": v for k, v in m.items()})
         soft_update(self.target_q, self.q, self.cfg.tau)
         self.updates += 1

@@ -59,7 +59,7 @@ def stacked(per_agent: Sequence[torch.Tensor], members: Sequence[int]) -> torch.
     return torch.cat([per_agent[i] for i in members])
 
 
-def _view(
+def critic_view(
     members: Sequence[int],
     seen: Mapping[int, Sequence[int]],
     pick: Callable[[int, int], torch.Tensor],
@@ -105,8 +105,8 @@ def critic_target(
     (Fujimoto et al., 2018). Truncation is not termination: a time-limit cut still bootstraps.
     """
     with torch.no_grad():
-        x = _view(members, seen, lambda _i, k: batch.next_obs[k])
-        a = _view(members, seen, lambda _i, k: next_actions[k])
+        x = critic_view(members, seen, lambda _i, k: batch.next_obs[k])
+        a = critic_view(members, seen, lambda _i, k: next_actions[k])
         q_next = torch.stack([tc(x, a) for tc in target_critics]).min(dim=0).values
         rew, term = stacked(batch.rew, members), stacked(batch.term, members)
         discount = (gamma**batch.steps).repeat(len(members))
@@ -121,8 +121,8 @@ def critic_loss(
     seen: Mapping[int, Sequence[int]],
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """(Q_i(x, a) - y_i)^2 on the actions that were taken, averaged over the members."""
-    x = _view(members, seen, lambda _i, k: batch.obs[k])
-    q = critic(x, _view(members, seen, lambda _i, k: batch.act[k]))
+    x = critic_view(members, seen, lambda _i, k: batch.obs[k])
+    q = critic(x, critic_view(members, seen, lambda _i, k: batch.act[k]))
     loss = torch.mean((q - y) ** 2)
     return loss, {"critic_loss": loss.item(), "q": q.mean().item(), "target": y.mean().item()}
 
@@ -150,8 +150,8 @@ def actor_loss(
     own = dict(zip(members, actions, strict=True))
     acts = others if others is not None else batch.act
     frozen = {name: p.detach() for name, p in critic.named_parameters()}
-    x = _view(members, seen, lambda _i, k: batch.obs[k])
-    a = _view(members, seen, lambda i, k: own[i] if k == i else acts[k])
+    x = critic_view(members, seen, lambda _i, k: batch.obs[k])
+    a = critic_view(members, seen, lambda i, k: own[i] if k == i else acts[k])
     q = torch.func.functional_call(critic, frozen, (x, a))
     reg = torch.mean(logits**2)
     loss = -q.mean() + logit_reg * reg
@@ -173,12 +173,14 @@ def lr_scale(cfg: AlgoConfig, updates: int) -> float:
     return 1.0 + (cfg.lr_final_fraction - 1.0) * progress
 
 
-def _groups(critics: nn.ModuleList) -> list[nn.ModuleList]:
+def critic_groups(critics: nn.ModuleList) -> list[nn.ModuleList]:
     """The per-agent critic lists held in a ModuleList (one per twin)."""
     return [typing.cast(nn.ModuleList, group) for group in critics]
 
 
-def _step(opt: torch.optim.Optimizer, loss: torch.Tensor, params: Any, clip: float) -> float:
+def optimizer_step(
+    opt: torch.optim.Optimizer, loss: torch.Tensor, params: Any, clip: float
+) -> float:
     opt.zero_grad(set_to_none=True)
     loss.backward()
     norm = nn.utils.clip_grad_norm_(params, clip if clip > 0 else float("inf"))
@@ -225,7 +227,7 @@ class MADDPG(TeamLearner):
         self.critic_opts = [
             [torch.optim.Adam(self._critic(c, g[0]).parameters(), lr=cfg.critic_lr)
              for g in self.groups]
-            for c in _groups(self.critics)
+            for c in critic_groups(self.critics)
         ]  # fmt: skip
         self.labels = ["+".join(spec.agents[i].name for i in g) for g in self.groups]
         # obs_norm: one running mean and std per group, pooled over its members, and one per
@@ -283,13 +285,13 @@ class MADDPG(TeamLearner):
         metrics: dict[str, float] = {}
         for g, members in enumerate(self.groups):
             lead = members[0]
-            targets = [self._critic(c, lead) for c in _groups(self.target_critics)]
+            targets = [self._critic(c, lead) for c in critic_groups(self.target_critics)]
             y = critic_target(members, batch, targets, list(next_actions), self.seen, cfg.gamma)
-            pairs = zip(_groups(self.critics), self.critic_opts, strict=True)
+            pairs = zip(critic_groups(self.critics), self.critic_opts, strict=True)
             for j, (critics, opts) in enumerate(pairs):
                 critic = self._critic(critics, lead)
                 loss, m = critic_loss(members, batch, critic, y, self.seen)
-                m["critic_grad"] = _step(opts[g], loss, critic.parameters(), cfg.grad_clip)
+                m["critic_grad"] = optimizer_step(opts[g], loss, critic.parameters(), cfg.grad_clip)
                 suffix = f"{j + 1}" if j else ""
                 metrics.update({f"{self.labels[g]}/{k}{suffix}": v for k, v in m.items()})
         if update_actors:
@@ -311,13 +313,13 @@ class MADDPG(TeamLearner):
         losses = []
         for g, members in enumerate(self.groups):
             lead = members[0]
-            actor, critic = self.actor_of[lead], self._critic(_groups(self.critics)[0], lead)
+            actor, critic = self.actor_of[lead], self._critic(critic_groups(self.critics)[0], lead)
             loss, m = actor_loss(
                 members, batch, actor, critic, self.seen, t, cfg.logit_reg, gen, acts
             )
             losses.append(loss)
             if cfg.others_actions != "joint":
-                m["actor_grad"] = _step(self.actor_opts[g], loss, actor.parameters(),
+                m["actor_grad"] = optimizer_step(self.actor_opts[g], loss, actor.parameters(),
                                         cfg.grad_clip)  # fmt: skip
             metrics.update({f"{self.labels[g]}/{k}": v for k, v in m.items()})
         if cfg.others_actions == "joint":
@@ -355,7 +357,7 @@ class MADDPG(TeamLearner):
             acts = [np.zeros(self.spec.agents[k].act_dim) for k in seen]
             mean = tensor([per_agent[k].mean for k in seen] + acts)
             std = tensor([per_agent[k].std for k in seen] + [a + 1 for a in acts])
-            for critics in (*_groups(self.critics), *_groups(self.target_critics)):
+            for critics in (*critic_groups(self.critics), *critic_groups(self.target_critics)):
                 typing.cast(Normalised, self._critic(critics, lead)).set_stats(mean, std)
 
     def policy_arrays(self) -> Params:

@@ -36,17 +36,17 @@ from common.algorithms.base import (
     shapes_of,
 )
 from common.algorithms.maddpg import (
-    _groups,
-    _step,
-    _view,
+    critic_groups,
     critic_loss,
+    critic_view,
     lr_scale,
+    optimizer_step,
     soft_update,
     stacked,
 )
 from common.config import ConfigError
 from common.exploration import categorical_entropy_target
-from common.networks import _shared, agent_groups, critic_inputs, make_critics, mlp
+from common.networks import agent_groups, critic_inputs, make_critics, mlp, shared_modules
 from common.roster import Team
 from common.specs import EnvSpec
 
@@ -100,7 +100,7 @@ def make_stochastic_actors(
         a = spec.agents[i]
         return StochasticActor(a.obs_dim, a.act_dim, hidden, a.discrete, layer_norm)
 
-    return _shared(groups, build)
+    return shared_modules(groups, build)
 
 
 def as_stochastic(modules: nn.ModuleList) -> list[StochasticActor]:
@@ -234,8 +234,8 @@ def critic_target(
     not termination, so a time-limit cut still bootstraps.
     """
     with torch.no_grad():
-        x = _view(members, seen, lambda _i, k: batch.next_obs[k])
-        a = _view(members, seen, lambda _i, k: next_actions[k])
+        x = critic_view(members, seen, lambda _i, k: batch.next_obs[k])
+        a = critic_view(members, seen, lambda _i, k: next_actions[k])
         if discrete:
             own, n = seen[members[0]].index(members[0]), own_next.log_prob.shape[-1]
             q = min_q_each(target_critics, x, a, own, n)
@@ -268,12 +268,12 @@ def actor_loss(
     gradient into the critics; alpha is a constant here.
     """
     out = actor(stacked(batch.obs, members))
-    x = _view(members, seen, lambda _i, k: batch.obs[k])
+    x = critic_view(members, seen, lambda _i, k: batch.obs[k])
     if actor.discrete:
         log_probs = F.log_softmax(out, dim=-1)
         probs = log_probs.exp()
         with torch.no_grad():
-            a = _view(members, seen, lambda _i, k: others[k])
+            a = critic_view(members, seen, lambda _i, k: others[k])
             q = min_q_each(critics, x, a, seen[members[0]].index(members[0]), out.shape[-1])
         loss = (probs * (alpha * log_probs - q)).sum(dim=-1).mean()
         entropy = -(probs * log_probs).sum(dim=-1).mean().detach()
@@ -281,7 +281,7 @@ def actor_loss(
     else:
         s = squashed_gaussian(out, generator)
         own = dict(zip(members, s.action.split(len(batch.obs[0])), strict=True))
-        a = _view(members, seen, lambda i, k: own[i] if k == i else others[k])
+        a = critic_view(members, seen, lambda i, k: own[i] if k == i else others[k])
         frozen = [{n: p.detach() for n, p in c.named_parameters()} for c in critics]
         q = min_q(critics, x, a, frozen)
         loss = (alpha * s.log_prob - q).mean()
@@ -346,7 +346,7 @@ class SAC(TeamLearner):
         self.critic_opts = [
             [torch.optim.Adam(self._critic(c, g[0]).parameters(), lr=cfg.critic_lr)
              for g in self.groups]
-            for c in _groups(self.critics)
+            for c in critic_groups(self.critics)
         ]  # fmt: skip
         self.alpha_opts = [torch.optim.Adam([la], lr=cfg.alpha_lr) for la in self.log_alphas]
         self.labels = ["+".join(spec.agents[i].name for i in g) for g in self.groups]
@@ -398,25 +398,27 @@ class SAC(TeamLearner):
         for g, members in enumerate(self.groups):
             lead, label = members[0], self.labels[g]
             alpha = self.log_alphas[g].detach().exp()
-            targets = [self._critic(c, lead) for c in _groups(self.target_critics)]
+            targets = [self._critic(c, lead) for c in critic_groups(self.target_critics)]
             y = critic_target(members, batch, targets, nxt, own_next[g], self.seen, cfg.gamma,
                               alpha, self.discrete[g])  # fmt: skip
-            pairs = zip(_groups(self.critics), self.critic_opts, strict=True)
+            pairs = zip(critic_groups(self.critics), self.critic_opts, strict=True)
             for j, (critics, opts) in enumerate(pairs):
                 critic = self._critic(critics, lead)
                 loss, m = critic_loss(members, batch, critic, y, self.seen)
-                m["critic_grad"] = _step(opts[g], loss, critic.parameters(), cfg.grad_clip)
+                m["critic_grad"] = optimizer_step(opts[g], loss, critic.parameters(), cfg.grad_clip)
                 suffix = f"{j + 1}" if j else ""
                 metrics.update({f"{label}/{k}{suffix}": v for k, v in m.items()})
             # The actor against the critics just stepped, as in the paper's Algorithm 1.
             actor = self.actor_of[lead]
-            twins = [self._critic(c, lead) for c in _groups(self.critics)]
+            twins = [self._critic(c, lead) for c in critic_groups(self.critics)]
             loss, entropy, m = actor_loss(members, batch, actor, twins, self.seen, alpha,
                                           self.generator, others)  # fmt: skip
-            m["actor_grad"] = _step(self.actor_opts[g], loss, actor.parameters(), cfg.grad_clip)
+            m["actor_grad"] = optimizer_step(
+                self.actor_opts[g], loss, actor.parameters(), cfg.grad_clip
+            )
             # The temperature is one scalar: no clipping.
             a_loss = alpha_loss(self.log_alphas[g], entropy, self.target_entropy[g])
-            _step(self.alpha_opts[g], a_loss, [self.log_alphas[g]], 0.0)
+            optimizer_step(self.alpha_opts[g], a_loss, [self.log_alphas[g]], 0.0)
             m["alpha"] = float(self.log_alphas[g].detach().exp())
             metrics.update({f"{label}/{k}": v for k, v in m.items()})
         soft_update(self.target_critics, self.critics, cfg.tau)
