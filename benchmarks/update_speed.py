@@ -1,16 +1,22 @@
-"""Learner update speed alone: MADDPG.update on a fixed random batch, one torch thread, no
-env, no bus. Compares algo variants on the same config.
+"""Learner update speed alone: LearnerCore.update on a replay of random transitions, no env, no
+bus. Two modes.
 
-    python benchmarks/update_speed.py --config configs/simple_spread.toml \
-        --variant base algo.share_params=false algo.others_actions=replay \
-        --variant shared algo.share_params=true
+    python benchmarks/update_speed.py --config configs/simple_spread.toml --compare
+        today's plain path (fp32, 1 torch thread, no prefetching) against the default path
+        (learner.threads, learner.precision, learner.prefetch as configured: by default every
+        free core, bf16 autocast where the CPU has bf16 units, the next batch prepared in a
+        thread), alternating rounds on the same batches in one run, and prints
+        RESULT config=<name> baseline_per_s=<x> new_per_s=<y> ratio=<y/x>
 
-Prints one line per variant: UPDATES variant=<name> per_s=<x>.
+    python benchmarks/update_speed.py --config configs/simple_spread.toml \\
+        --variant shared algo.share_params=true --variant plain algo.share_params=false
+        one line per variant: UPDATES variant=<name> per_s=<x> (the default path)
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -18,50 +24,68 @@ from pathlib import Path
 import numpy as np
 import torch
 
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as `marl` sets it, before torch loads
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from common import config as config_mod  # noqa: E402
-from common.algorithms.maddpg import MADDPG  # noqa: E402
-from common.replay import Transitions  # noqa: E402
-from common.specs import EnvSpec, env_spec  # noqa: E402
+from common.learner import LearnerCore, torch_threads  # noqa: E402
+from common.specs import env_spec  # noqa: E402
+from tests.builders import random_transitions  # noqa: E402
+
+BASELINE = ["learner.precision=fp32", "learner.threads=1", "learner.prefetch=false"]
 
 
-def random_batch(spec: EnvSpec, n: int, rng: np.random.Generator) -> Transitions:
-    def f(*shape: int) -> np.ndarray:
-        return rng.random(shape, dtype=np.float32)
+def make(path: str, sets: list[str]) -> tuple[LearnerCore, int]:
+    cfg = config_mod.load(path, sets)
+    spec = env_spec(cfg.env)
+    core = LearnerCore(cfg, spec)
+    core.add(random_transitions(50_000, spec, seed=0))
+    return core, torch_threads(cfg.learner)
 
-    return Transitions(
-        obs=tuple(f(n, a.obs_dim) for a in spec.agents),
-        act=tuple(f(n, a.act_dim) for a in spec.agents),
-        rew=tuple(f(n) for _ in spec.agents),
-        next_obs=tuple(f(n, a.obs_dim) for a in spec.agents),
-        term=tuple(np.zeros(n, np.bool_) for _ in spec.agents),
-        trunc=np.zeros(n, np.bool_),
-        version=np.zeros(n, np.int64),
-        steps=np.ones(n, np.uint8),
-    )
+
+def rate(core: LearnerCore, threads: int, updates: int) -> float:
+    if core.tuner is None:
+        torch.set_num_threads(threads)
+    else:
+        torch.set_num_threads(core.tuner.current)
+    for _ in range(3):  # warm-up
+        core.update()
+    start = time.perf_counter()
+    for _ in range(updates):
+        core.update()
+    return updates / (time.perf_counter() - start)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--config", required=True)
-    ap.add_argument("--variant", nargs="+", action="append", required=True,
+    ap.add_argument("--compare", action="store_true")
+    ap.add_argument("--variant", nargs="+", action="append", default=[],
                     help="a name, then --set style overrides")  # fmt: skip
-    ap.add_argument("--updates", type=int, default=50)
+    ap.add_argument("--updates", type=int, default=30, help="per round")
+    ap.add_argument("--rounds", type=int, default=3)
     a = ap.parse_args()
-    torch.set_num_threads(1)
+    if a.compare:
+        base, base_threads = make(a.config, BASELINE)
+        new, new_threads = make(a.config, [])
+        rates: dict[str, list[float]] = {"base": [], "new": []}
+        for _ in range(a.rounds):  # alternate, so load changes hit both alike
+            rates["base"].append(rate(base, base_threads, a.updates))
+            rates["new"].append(rate(new, new_threads, a.updates))
+        b, n = float(np.median(rates["base"])), float(np.median(rates["new"]))
+        now = new.tuner.current if new.tuner else new_threads
+        print(f"new path: up to {new_threads} threads ({now} at the end), bf16 {new.bf16}, "
+              f"prefetch {new.prefetcher is not None}, device {new.device}")  # fmt: skip
+        print(
+            f"RESULT config={Path(a.config).stem} baseline_per_s={b:.1f} new_per_s={n:.1f} "
+            f"ratio={n / b:.2f}"
+        )
+        new.close()
     for name, *sets in a.variant:
-        cfg = config_mod.load(a.config, sets)
-        spec = env_spec(cfg.env)
-        algo = MADDPG(spec, cfg.algo, seed=0)
-        batch = random_batch(spec, cfg.algo.batch_size, np.random.default_rng(0))
-        for _ in range(5):  # warm-up
-            algo.update(batch)
-        start = time.perf_counter()
-        for _ in range(a.updates):
-            algo.update(batch)
-        print(f"UPDATES variant={name} per_s={a.updates / (time.perf_counter() - start):.1f}")
+        core, threads = make(a.config, sets)
+        print(f"UPDATES variant={name} per_s={rate(core, threads, a.updates):.1f}")
+        core.close()
     return 0
 
 

@@ -151,10 +151,24 @@ class LearnerConfig:
     """Seconds between metrics records and publications."""
     save_replay: bool = False
     """Also store the replay buffer in checkpoints (large)."""
-    threads: int = 1
-    """Torch threads for the learner's updates (workers act on one thread each). More pays
-    only with cores the workers leave idle: on 2 cores shared with 2 workers, 2 threads cut
-    the spread learner from 36 to 25 updates/s."""
+    worker_timeout_s: float = 5.0
+    """A worker holding unused credit that sends nothing this long is marked gone, credit freed."""
+    max_workers: int = 256
+    """Worker ids the learner keeps books for; new ids beyond it are refused (gone ones expire)."""
+    threads: int = 0
+    """Torch threads for the learner's updates; 0: every core this process may use, up to 8.
+    Workers mostly wait for credit, so their cores are the learner's to use (workers act on one
+    thread each)."""
+    precision: str = "auto"
+    """Arithmetic of the updates: "fp32"; "bf16", bfloat16 autocast for the hidden layers (each
+    network's output layer stays fp32, so Q values keep their resolution); "auto", bf16 on
+    hardware with bf16 matrix units (CPUs with AMX or AVX-512 BF16, CUDA GPUs that have them),
+    else fp32."""
+    prefetch: bool = True
+    """Sample and prepare the next batch in a background thread while an update runs."""
+    device: str = "auto"
+    """Where updates run: "cpu", "cuda" (an error when no GPU is present) or "auto" (cuda if
+    present). Workers always act on CPU."""
 
 
 @dataclass(frozen=True)
@@ -163,6 +177,8 @@ class WorkerConfig:
     """Envs stepped in lockstep per worker, with one batched inference per step."""
     batch_transitions: int = 200
     """Joint transitions per published message."""
+    metrics_every_s: float = 10.0
+    """Seconds between a worker's metrics messages (steps, refused messages by reason)."""
 
 
 @dataclass(frozen=True)
@@ -233,8 +249,9 @@ _POSITIVE = {
     "capacity",
     "samples_per_insert",
     "publish_every",
+    "worker_timeout_s",
+    "max_workers",
     "envs",
-    "threads",
     "batch_transitions",
     "episodes",
     "every_s",
@@ -253,6 +270,7 @@ _NON_NEGATIVE = {
     "checkpoint_every_s",
     "metrics_every_s",
     "seed",
+    "threads",
     "noise_sigma",
     "noise_sigma_final",
     "noise_decay_steps",
@@ -264,6 +282,8 @@ _CHOICES = {
     "algo.exploration": ("", "relaxed", "ou", "gaussian", "epsilon"),
     "algo.epsilon_decay": ("linear", "exponential"),
     "algo.critic_input": ("all", "own"),
+    "learner.precision": ("auto", "fp32", "bf16"),
+    "learner.device": ("auto", "cpu", "cuda"),
     "algo.box_head": ("sigmoid", "softmax"),
     "algo.others_actions": ("replay", "current", "joint"),
 }

@@ -6,9 +6,14 @@ in-process rollout); only where transitions come from differs.
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import math
+import os
+import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,13 +23,104 @@ import torch
 
 from common import checkpoint
 from common import config as config_mod
-from common.algorithms.base import Params, TeamLearner, to_batch
+from common.algorithms.base import Batch, Params, TeamLearner, to_batch
 from common.algorithms.kinds import learner_for
-from common.config import ConfigError, RunConfig
+from common.config import ConfigError, LearnerConfig, RunConfig
 from common.replay import JointReplay, Transitions
 from common.rollout import Episode, JointPolicy, Rollout, VectorEnv, env_seeds, team_seed
 from common.roster import Team, digest, resolve
 from common.specs import EnvSpec, env_spec
+
+
+def torch_threads(lc: LearnerConfig) -> int:
+    """The learner's most torch threads: as configured, or every core this process may use, up
+    to 8 (beyond that small MLPs gain little)."""
+    if lc.threads:
+        return lc.threads
+    return max(1, min(8, len(os.sched_getaffinity(0))))
+
+
+class ThreadTuner:
+    """Chooses the learner's torch threads from what is free now, by measuring: more threads
+    pay on idle cores and lose badly on busy ones (2 threads ran 15 updates/s where 1 ran 20
+    with the cores shared). Every `every_s` it times `probe` updates with the other choice
+    and keeps whichever ran faster."""
+
+    def __init__(self, most: int, every_s: float = 30.0, probe: int = 10):
+        self.choices = sorted({1, most})
+        self.current = self.choices[-1]
+        self.every_s, self.probe = every_s, probe
+        self.rates: dict[int, float] = {}
+        self.started = time.perf_counter()
+        self.count = 0
+        self.trying: int | None = None  # the choice being probed
+        self.last_probe = time.perf_counter()
+        torch.set_num_threads(self.current)
+
+    def after_update(self) -> None:
+        if len(self.choices) == 1:
+            return
+        self.count += 1
+        now = time.perf_counter()
+        if self.count < self.probe:
+            return
+        measured = self.trying if self.trying is not None else self.current
+        self.rates[measured] = self.count / (now - self.started)
+        if self.trying is not None:  # a probe ended: keep the faster
+            self.current = max(self.rates, key=lambda c: self.rates[c])
+            self.trying = None
+            self.last_probe = now
+        elif now - self.last_probe >= self.every_s or len(self.rates) < len(self.choices):
+            self.trying = next(c for c in self.choices if c != self.current)
+        torch.set_num_threads(self.trying if self.trying is not None else self.current)
+        self.count, self.started = 0, time.perf_counter()
+
+
+def learner_device(lc: LearnerConfig) -> torch.device:
+    if lc.device == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("learner.device = 'cuda' but torch sees no CUDA device")
+    if lc.device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(lc.device)
+
+
+def bf16_hardware(device: torch.device) -> bool:
+    """Whether `device` has bf16 matrix units that make autocast pay."""
+    if device.type == "cuda":
+        return bool(torch.cuda.is_bf16_supported())
+    cpu = torch.cpu
+    return bool(cpu._is_amx_tile_supported() or cpu._is_avx512_bf16_supported())
+
+
+def autocast(device: torch.device, enabled: bool) -> contextlib.AbstractContextManager[object]:
+    """bf16 autocast for one update's forward and backward passes (entered anew each update:
+    autocast caches casts of the weights, which the optimiser then changes in place)."""
+    if not enabled:
+        return contextlib.nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
+class Prefetcher:
+    """Samples and prepares the next batch in a thread while an update runs. The replay is
+    locked while a batch is gathered and while transitions are added, so no batch holds a
+    half-written row."""
+
+    def __init__(self, sample: Callable[[], Transitions], lock: threading.Lock):
+        self.sample, self.lock = sample, lock
+        self.pool = ThreadPoolExecutor(1, thread_name_prefix="prefetch")
+        self.next: Future[Transitions] | None = None
+
+    def _locked(self) -> Transitions:
+        with self.lock:
+            return self.sample()
+
+    def take(self) -> Transitions:
+        batch = self.next.result() if self.next is not None else self._locked()
+        self.next = self.pool.submit(self._locked)
+        return batch
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
 
 
 class LearnerCore:
@@ -34,10 +130,14 @@ class LearnerCore:
     credit). One update samples one joint batch and hands it to every trainable team (the same
     indices for every agent, as in the paper)."""
 
-    def __init__(self, cfg: RunConfig, spec: EnvSpec, device: str = "cpu"):
+    def __init__(self, cfg: RunConfig, spec: EnvSpec, device: str | None = None):
         self.cfg = cfg
         self.spec = spec
-        self.device = torch.device(device)
+        lc = cfg.learner
+        self.device = torch.device(device) if device else learner_device(lc)
+        self.bf16 = lc.precision == "bf16" or (
+            lc.precision == "auto" and bf16_hardware(self.device)
+        )
         self.teams: list[Team] = resolve(cfg, spec)
         self.digest = digest(spec, self.teams)
         self.learners: list[TeamLearner] = [
@@ -53,6 +153,14 @@ class LearnerCore:
         # checkpoint was resumed without its replay, which then refills from scratch.
         self.base_inserted = 0
         self.base_sampled = 0
+        # learner.threads = 0: as many threads as pay now, measured while training.
+        self.tuner = ThreadTuner(torch_threads(lc)) if lc.threads == 0 else None
+        self.lock = threading.Lock()  # the replay, between a prefetching thread and add()
+        self.prefetcher: Prefetcher | None = None
+        if lc.prefetch:
+            self.prefetcher = Prefetcher(
+                lambda: self.replay.sample(cfg.algo.batch_size, self.rng), self.lock
+            )
 
     @property
     def sampled(self) -> int:
@@ -63,7 +171,8 @@ class LearnerCore:
         return [learner for learner in self.learners if learner.trainable]
 
     def add(self, t: Transitions) -> None:
-        self.replay.add(t)
+        with self.lock:
+            self.replay.add(t)
         self.inserted += len(t)
 
     def _since_base(self) -> tuple[int, int]:
@@ -92,10 +201,25 @@ class LearnerCore:
         return sampled / after if after > 0 else 0.0
 
     def update(self) -> dict[str, float]:
-        sample = self.replay.sample(self.cfg.algo.batch_size, self.rng)
-        metrics = joint_update(self.learners, sample, self.device)
+        if self.prefetcher is not None:
+            sample = self.prefetcher.take()
+        else:
+            sample = self.replay.sample(self.cfg.algo.batch_size, self.rng)
+        metrics = joint_update(self.learners, sample, self.device, self.bf16)
         self.updates += 1
+        if self.tuner is not None:
+            self.tuner.after_update()
         return metrics
+
+    @property
+    def threads(self) -> int:
+        return torch.get_num_threads()
+
+    def close(self) -> None:
+        """Stop the prefetching thread (an unfinished sample is dropped)."""
+        if self.prefetcher is not None:
+            self.prefetcher.close()
+            self.prefetcher = None
 
     def policy_arrays(self) -> dict[str, Params]:
         return {learner.team.name: learner.policy_arrays() for learner in self.trainable}
@@ -151,14 +275,22 @@ class LearnerCore:
 
 
 def joint_update(
-    learners: list[TeamLearner], sample: Transitions, device: torch.device | str = "cpu"
+    learners: list[TeamLearner],
+    sample: Transitions,
+    device: torch.device | str = "cpu",
+    bf16: bool = False,
 ) -> dict[str, float]:
     """One update of every trainable team on one sampled joint batch. Each critic's a' comes
     from the next actions of every team, asked before any team changes; the others' current
     actions (for "current" and "joint" actor losses) likewise, once, when first wanted."""
+    device = torch.device(device)
     for learner in learners:
         learner.prepare(sample)
-    batch = to_batch(sample, torch.device(device))
+    with autocast(device, bf16):
+        return _joint_update(learners, to_batch(sample, device))
+
+
+def _joint_update(learners: list[TeamLearner], batch: Batch) -> dict[str, float]:
     next_actions = list(batch.act)
     for learner in learners:
         for i, a in zip(learner.members, learner.next_actions(batch), strict=True):
@@ -216,6 +348,10 @@ def learn(
     """
     torch.set_num_threads(1)
     spec = env_spec(cfg.env)
+    # One thread and no prefetching thread here: their timing would decide the results, and
+    # this loop is deterministic.
+    one = dataclasses.replace(cfg.learner, prefetch=False, threads=1)
+    cfg = dataclasses.replace(cfg, learner=one)
     core = LearnerCore(cfg, spec)
     policy = JointPolicy(spec, core.teams, cfg.seed + 3)
     version, arrays = core.next_weights()
@@ -241,5 +377,6 @@ def learn(
                 out.episodes.extend(episodes)
     finally:
         rollout.venv.close()
+        core.close()
     out.wall_s = time.perf_counter() - start
     return out

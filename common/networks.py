@@ -12,6 +12,20 @@ from torch import nn
 from common.specs import EnvSpec
 
 
+class MLP(nn.Sequential):
+    """Layers in sequence, the output layer in fp32 even under autocast: bf16 keeps 8 bits of
+    mantissa, too coarse for Q values of tens (0.125 apart near 20) or for logits."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        layers = list(self)
+        for layer in layers[:-1]:
+            x = layer(x)
+        if torch.is_autocast_enabled(x.device.type):
+            with torch.autocast(x.device.type, enabled=False):
+                return layers[-1](x.float())
+        return layers[-1](x)
+
+
 def mlp(inputs: int, outputs: int, hidden: int, layer_norm: bool = False) -> nn.Sequential:
     """Two hidden ReLU layers, as in the MADDPG reference code; with `layer_norm`, each hidden
     layer's pre-activations are layer-normalised (Ba et al., 2016)."""
@@ -19,7 +33,7 @@ def mlp(inputs: int, outputs: int, hidden: int, layer_norm: bool = False) -> nn.
     def block(n_in: int) -> list[nn.Module]:
         return [nn.Linear(n_in, hidden), *([nn.LayerNorm(hidden)] if layer_norm else []), nn.ReLU()]
 
-    return nn.Sequential(*block(inputs), *block(hidden), nn.Linear(hidden, outputs))
+    return MLP(*block(inputs), *block(hidden), nn.Linear(hidden, outputs))
 
 
 class Normalised(nn.Module):

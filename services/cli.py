@@ -89,6 +89,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="also append each evaluation as a JSON line to this file")
     p.add_argument("--episodes", type=int, help="episodes (default: eval.episodes)")
     p.add_argument("--seed", type=int, help="first seed (default: eval.seed)")
+    p.add_argument(
+        "--allow-code",
+        action="store_true",
+        help="let a checkpoint's config import code (a 'module:factory' env, scripted teams)",
+    )
 
     p = sub.add_parser("monitor", help="live view of a run's topics, workers and learner")
     _add_bus(p)
@@ -120,6 +125,10 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # Before torch loads OpenMP: idle threads sleep instead of spinning, so a multi-threaded
+    # learner sharing its cores with workers slows down instead of collapsing (measured: 2
+    # updates/s spinning, 16 sleeping, on 2 busy cores).
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     a = parser().parse_args(argv)
     setup_logging(a.cmd, a.log_level)
     try:
@@ -182,12 +191,14 @@ def _dispatch(a: argparse.Namespace) -> int:
         return play.run_cli(config_mod.load(a.config, a.set), a.human, a.checkpoint, a.episodes)
     if a.cmd == "scale":
         from common import bus, wire
+        from services.runtime import load_secret
 
+        signer = wire.Signer(load_secret())
         session = bus.open_client(_link(a))
         try:
-            bus.control_publisher(session, bus.Keys(a.run).ctl("scale")).put(
-                wire.encode_json({"workers": a.workers})
-            )
+            key = bus.Keys(a.run).ctl("scale")
+            data = wire.encode_json({"workers": a.workers})
+            bus.put(bus.control_publisher(session, key), data, signer.tag(key, data))
         finally:
             session.close()
         print(f"asked run {a.run!r} for {a.workers} workers")
@@ -195,10 +206,35 @@ def _dispatch(a: argparse.Namespace) -> int:
     raise AssertionError(a.cmd)
 
 
+def code_in_checkpoint(state: dict[str, object]) -> list[str]:
+    """What a checkpoint's stored config would import: a 'module:factory' env, scripted teams'
+    functions. A checkpoint is data; running code named in one needs the user's consent."""
+    cfg = state.get("config")
+    if not isinstance(cfg, dict):
+        return []
+    found = []
+    env = cfg.get("env")
+    if isinstance(env, dict) and ":" in str(env.get("name", "")):
+        found.append(f"env.name = {env['name']!r}")
+    roster = cfg.get("roster")
+    for name, team in roster.items() if isinstance(roster, dict) else []:
+        if isinstance(team, dict) and team.get("function"):
+            found.append(f"roster.{name}.function = {team['function']!r}")
+    return found
+
+
 def _eval(a: argparse.Namespace) -> int:
     if a.checkpoint:
+        from common import checkpoint
         from common.evaluation import evaluate
         from common.learner import policy_from_checkpoint
+
+        code = code_in_checkpoint(checkpoint.load(Path(a.checkpoint)))
+        if code and not a.allow_code:
+            raise ConfigError(
+                f"{a.checkpoint} names code to import ({'; '.join(code)}): pass --allow-code "
+                "if you trust where the checkpoint came from"
+            )
 
         cfg, spec, policy = policy_from_checkpoint(Path(a.checkpoint))
         episodes = a.episodes or cfg.eval.episodes

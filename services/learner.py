@@ -18,32 +18,44 @@ import torch
 from common import bus, wire
 from common import config as config_mod
 from common.config import ConfigError, RunConfig
-from common.learner import LearnerCore
+from common.learner import LearnerCore, torch_threads
 from common.specs import env_spec
-from services.runtime import OncePerReason, StopFlag, incarnation, log
+from services.runtime import OncePerReason, StopFlag, incarnation, load_secret, log
 
 INBOX_MESSAGES = 4096  # bounded; a full inbox blocks the callback: back-pressure, not growth
 CREDIT_EVERY_S = 0.02
 CREDIT_HEARTBEAT_S = 1.0
+# The latest weights again, for a worker whose copy was dropped (DROP: see common/bus.py).
+WEIGHTS_HEARTBEAT_S = 2.0
+GONE_EXPIRE_S = 600.0  # a gone worker's books are kept this long, then forgotten
 PUBLIC_WORKER_FIELDS = (
-    "alive", "transitions", "last_seq", "gaps", "messages", "env_steps", "version", "lag", "limit",
+    "alive", "transitions", "last_seq", "gaps", "outage_gaps", "messages", "bytes", "env_steps",
+    "version", "lag", "limit", "silent",
 )  # fmt: skip
 
 
 @dataclass
 class WorkerInfo:
-    alive: bool = True
+    alive: bool = True  # has a liveliness token and is not silent
+    token: bool = True  # its liveliness token exists
+    silent: bool = False  # held unused credit without sending for learner.worker_timeout_s
     incarnation: str = ""
     epoch: int = 0  # bumped at each (re)join; the worker restarts its credit count with it
     transitions: int = 0  # received from this id, all incarnations
     credited: int = 0  # received in the current epoch
     limit: int = 0  # credit: transitions this epoch may reach
     last_seq: int = -1
-    gaps: int = 0  # messages missing in seq order
+    gaps: int = 0  # messages missing in seq order while it was alive throughout
+    outage_gaps: int = 0  # missing across a time it was gone or silent (link cut, stop)
     messages: int = 0
+    bytes: int = 0
     env_steps: int = 0
     lag: float = 0.0  # weight versions behind, last batch
     version: int = -1  # newest weight version stamped on its transitions
+    most: int = 0  # the most transitions one of its steps yields (it waits with less credit)
+    heard: float = 0.0  # monotonic time of its last message, or since it holds enough credit
+    gone_at: float = 0.0  # when it was last marked gone (for expiry)
+    outage: bool = False  # was gone or silent since its last message
 
     def public(self) -> dict[str, Any]:
         """What the status query shows of a worker."""
@@ -62,8 +74,12 @@ class Learner:
         self.incarnation = incarnation()
         self.workers: dict[str, WorkerInfo] = {}
         self.lock = threading.Lock()  # guards self.workers against the liveliness callback
-        self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(INBOX_MESSAGES)
+        self.inbox: queue.Queue[tuple[str, bytes, bytes | None]] = queue.Queue(INBOX_MESSAGES)
         self.rejected = OncePerReason("transition message")
+        self.refused_ids = OncePerReason("worker id")
+        self.signer = wire.Signer(load_secret())
+        self.non_finite = 0  # non-finite numbers in metrics, reported as null
+        self.last_weights = 0.0
         self.teams = self.core.teams
         # The last 100 training episodes' returns: per team (its agents' sum) and summed over
         # every agent (which means something in cooperative tasks only).
@@ -82,38 +98,86 @@ class Learner:
     # --- bus wiring -------------------------------------------------------------------------
     def connect(self) -> None:
         s, k = self.session, self.keys
-        self.weights_pub = bus.data_publisher(s, k.weights)
+        self.weights_pub = bus.broadcast_publisher(s, k.weights)
         self.credit_pub = bus.control_publisher(s, k.ctl("credit"))
         self.stop_pub = bus.control_publisher(s, k.ctl("stop"))
         self.metrics_pub = bus.metrics_publisher(s, k.metrics("learner"))
+        sign = self.signer.tag
         self.entities = [
-            bus.subscribe(s, k.all_transitions, lambda key, data: self.inbox.put((key, data))),
+            bus.subscribe_signed(
+                s, k.all_transitions, lambda key, data, tag: self.inbox.put((key, data, tag))
+            ),
             bus.watch_alive(s, k.alive_role("worker"), self.on_alive),
-            bus.serve(s, k.weights, lambda: self.weights_bytes or None),
-            bus.serve(s, k.status, lambda: wire.encode_json(self.status())),
+            bus.watch_alive(s, k.alive_role("learner"), self.on_learner),
+            bus.serve(s, k.weights, lambda: self.weights_bytes or None, sign),
+            bus.serve(s, k.status, lambda: wire.encode_json(self.status()), sign),
             bus.declare_token(s, k.alive("learner", self.incarnation)),
         ]
 
+    def on_learner(self, key: str, alive: bool) -> None:
+        other = key.rsplit("/", 1)[-1]
+        if alive and other != self.incarnation:
+            # Workers stay with the learner they joined; this one goes on, the other is refused.
+            log.warning("another learner %s joined run %r: workers ignore it", other, self.keys.run)
+
     def on_alive(self, key: str, alive: bool) -> None:
         worker = key.rsplit("/", 1)[-1]
+        if not wire.valid_name(worker):
+            self.refused_ids("bad_name", f"liveliness token {key[:120]}")
+            return
         with self.lock:
             info = self.workers.get(worker)
-            if alive and (info is None or not info.alive):
-                # A join, or a return after the lease expired: a new credit epoch either way.
-                info = info or WorkerInfo()
-                info.alive, info.epoch, info.credited, info.limit = True, info.epoch + 1, 0, 0
-                self.workers[worker] = info
-                log.info("worker %s joined (%d alive)", worker, self.n_alive())
-            elif not alive and info is not None and info.alive:
-                info.alive = False
-                log.info("worker %s left (%d alive)", worker, self.n_alive())
+            if alive and info is None and not self._make_room():
+                self.refused_ids("too_many_workers", f"{worker}: {len(self.workers)} known")
+                return
+            if alive:
+                info = info or WorkerInfo(alive=False)
+                info.token = True
+                if not info.alive:
+                    self._join(worker, info, "joined")
+            elif info is not None:
+                info.token = False
+                if info.alive:
+                    self._gone(info)
+                    log.info("worker %s left (%d alive)", worker, self.n_alive())
+
+    def _join(self, worker: str, info: WorkerInfo, how: str) -> None:
+        # A join, a return after the lease expired or after silence: a new credit epoch.
+        info.alive, info.silent, info.epoch = True, False, info.epoch + 1
+        info.credited = info.limit = 0
+        info.heard = time.monotonic()
+        self.workers[worker] = info
+        log.info("worker %s %s (%d alive)", worker, how, self.n_alive())
+
+    def _gone(self, info: WorkerInfo) -> None:
+        info.alive, info.outage, info.gone_at = False, True, time.monotonic()
+        info.limit = info.credited  # its unused credit goes back to the others
+
+    def _make_room(self) -> bool:
+        """Whether a new worker id may be booked: forget gone ones past GONE_EXPIRE_S, then the
+        longest-gone one if the table is full. Bounded, whatever a client declares."""
+        now = time.monotonic()
+        expired = [
+            n for n, w in self.workers.items()
+            if not w.alive and not w.token and now - w.gone_at > GONE_EXPIRE_S
+        ]  # fmt: skip
+        for name in expired:
+            del self.workers[name]
+        if len(self.workers) < self.cfg.learner.max_workers:
+            return True
+        gone = [(w.gone_at, n) for n, w in self.workers.items() if not w.alive and not w.token]
+        if not gone:
+            return False
+        del self.workers[min(gone)[1]]
+        return True
 
     def n_alive(self) -> int:
         return sum(w.alive for w in self.workers.values())
 
     # --- data in ------------------------------------------------------------------------------
-    def handle(self, key: str, data: bytes) -> None:
+    def handle(self, key: str, data: bytes, tag: bytes | None = None) -> None:
         try:
+            self.signer.check(key, data, tag)
             msg = wire.decode_transitions(data, self.spec)
         except wire.WireError as e:
             self.rejected(e.reason, f"{e.detail} (from {key})")
@@ -126,20 +190,41 @@ class Learner:
             self.rejected("bad_version", f"weight versions outside [0, {now_version}] from {key}")
             return
         with self.lock:
-            info = self.workers.setdefault(msg.worker, WorkerInfo(alive=False))
+            info = self.workers.get(msg.worker)
+            if info is None:
+                if not self._make_room():
+                    self.rejected("too_many_workers", f"{msg.worker}: {len(self.workers)} known")
+                    return
+                info = self.workers[msg.worker] = WorkerInfo(alive=False, token=False)
             if msg.incarnation != info.incarnation:
                 if info.incarnation:
                     log.info("worker %s restarted (new incarnation)", msg.worker)
-                info.incarnation, info.last_seq = msg.incarnation, -1
+                # The first message of an incarnation this learner sees sets the baseline: a
+                # resumed learner must not count what the worker sent its predecessor as gaps.
+                info.incarnation, info.last_seq = msg.incarnation, msg.seq - 1
             if msg.seq <= info.last_seq:
                 self.rejected("stale_seq", f"seq {msg.seq} after {info.last_seq} from {msg.worker}")
                 return
-            info.gaps += msg.seq - info.last_seq - 1
+            if msg.seq - info.last_seq - 1 > wire.MAX_SEQ_JUMP:
+                self.rejected("seq_jump", f"seq {msg.seq} after {info.last_seq} from {msg.worker}")
+                info.last_seq = msg.seq  # a new baseline: the next message is judged from here
+                return
+            missing = msg.seq - info.last_seq - 1
+            if info.outage or not info.alive:
+                info.outage_gaps += missing  # lost while it was cut off or stopped: explained
+            else:
+                info.gaps += missing
+            info.outage = not info.alive
+            if info.silent and info.token:
+                self._join(msg.worker, info, "is back")
             info.last_seq = msg.seq
+            info.heard = time.monotonic()
+            info.most = msg.most
             n = len(msg.transitions)
             info.transitions += n
             info.credited += n
             info.messages += 1
+            info.bytes += len(data)
             info.env_steps = msg.env_steps + n
             info.lag = float(now_version - msg.transitions.version.mean())
             info.version = int(msg.transitions.version.max())
@@ -153,18 +238,31 @@ class Learner:
     def drain(self, timeout: float) -> int:
         handled = 0
         try:
-            key, data = self.inbox.get(timeout=timeout) if timeout > 0 else self.inbox.get_nowait()
+            item = self.inbox.get(timeout=timeout) if timeout > 0 else self.inbox.get_nowait()
             while True:
-                self.handle(key, data)
+                try:
+                    self.handle(*item)
+                except Exception as e:  # nothing a client sends may stop the learner
+                    self.rejected("internal", f"{type(e).__name__}: {e} (from {item[0]})")
                 handled += 1
-                key, data = self.inbox.get_nowait()
+                item = self.inbox.get_nowait()
         except queue.Empty:
             return handled
 
     # --- flow control ---------------------------------------------------------------------
     def grant_credit(self, force: bool) -> None:
         """Share what the replay ratio allows among live workers (Reverb-style rate limiting)."""
+        now = time.monotonic()
+        timeout = self.cfg.learner.worker_timeout_s
         with self.lock:
+            for name, w in self.workers.items():
+                # Silent with credit it could use: stopped, partitioned or a token without a
+                # process. Its credit goes back to the others; its next message brings it back.
+                if w.alive and w.limit - w.credited >= max(1, w.most) and now - w.heard > timeout:
+                    w.silent = True
+                    self._gone(w)
+                    log.info("worker %s silent for %.1f s with credit: marked gone", name,
+                             now - w.heard)  # fmt: skip
             alive = [w for w in self.workers.values() if w.alive]
             outstanding = sum(max(0, w.limit - w.credited) for w in alive)
             free = self.core.insert_limit() - self.core.inserted - outstanding
@@ -172,11 +270,17 @@ class Learner:
             if alive and free >= len(alive):
                 share = free // len(alive)
                 for w in alive:
+                    if w.limit - w.credited < max(1, w.most):  # it was waiting: clock starts now
+                        w.heard = now
                     w.limit = max(w.limit, w.credited) + share
                 changed = True
             limits = {name: [w.epoch, w.limit] for name, w in self.workers.items() if w.alive}
         if changed or force:
-            self.credit_pub.put(wire.encode_json({"learner": self.incarnation, "workers": limits}))
+            grant = {"learner": self.incarnation, "workers": limits}
+            self.put(self.credit_pub, self.keys.ctl("credit"), wire.encode_json(grant))
+
+    def put(self, pub: Any, key: str, data: bytes) -> None:
+        bus.put(pub, data, self.signer.tag(key, data))
 
     # --- data out -------------------------------------------------------------------------
     def publish_weights(self) -> None:
@@ -186,7 +290,8 @@ class Learner:
             self.core.inserted,
         )  # fmt: skip
         self.weights_bytes = wire.encode_weights(msg)
-        self.weights_pub.put(self.weights_bytes)
+        self.put(self.weights_pub, self.keys.weights, self.weights_bytes)
+        self.last_weights = time.monotonic()
 
     def elapsed(self) -> float:
         return self.elapsed_before + time.monotonic() - self.started
@@ -225,7 +330,8 @@ class Learner:
                 for t in self.teams
             },
             "workers": workers,
-            "rejected": self.rejected.snapshot(),
+            "rejected": {**self.rejected.snapshot(), **self.refused_ids.snapshot()},
+            "non_finite_metrics": self.non_finite,
             "elapsed_s": round(self.elapsed(), 1),
             "env": self.spec.env,
             "spec": self.core.digest,
@@ -245,7 +351,10 @@ class Learner:
         record = {**{k: v for k, v in st.items() if k != "workers"}, "losses": losses}
         record["workers_alive"] = sum(w["alive"] for w in st["workers"].values())
         record["gaps"] = sum(w["gaps"] for w in st["workers"].values())
-        metrics_file.write(json.dumps(record) + "\n")
+        record, bad = wire.sanitize(record)  # a NaN loss is reported as null and counted
+        self.non_finite += bad
+        record["non_finite_metrics"] = self.non_finite
+        metrics_file.write(json.dumps(record, allow_nan=False) + "\n")
         metrics_file.flush()
         self.metrics_pub.put(wire.encode_json(record))
         self.loss_sums, self.loss_count = {}, 0
@@ -269,46 +378,55 @@ class Learner:
         return ""
 
     def run(self, stop: StopFlag) -> str:
-        lc = self.cfg.learner
         self.publish_weights()
-        last_credit = last_heartbeat = last_metrics = last_ckpt = time.monotonic()
         metrics_path = self.run_dir / "metrics.jsonl"
-        with metrics_path.open("a") as metrics_file:
-            while not stop:
-                reason = self.budget_reached()
-                if reason:
-                    self.done_reason = reason
-                    break
-                # Updates first when the ratio allows, a slice at a time so data keeps flowing.
-                did = 0
-                slice_end = time.monotonic() + 0.02
-                while self.core.ready() and time.monotonic() < slice_end:
-                    for k, v in self.core.update().items():
-                        self.loss_sums[k] = self.loss_sums.get(k, 0.0) + v
-                    self.loss_count += 1
-                    did += 1
-                    if self.core.updates % lc.publish_every == 0:
-                        self.publish_weights()
-                self.drain(0 if did else 0.01)
-                now = time.monotonic()
-                if now - last_credit >= CREDIT_EVERY_S or not did:
-                    force = now - last_heartbeat >= CREDIT_HEARTBEAT_S
-                    self.grant_credit(force)
-                    last_credit = now
-                    if force:
-                        last_heartbeat = now
-                if now - last_metrics >= lc.metrics_every_s:
-                    self.record_metrics(metrics_file)
-                    last_metrics = now
-                if lc.checkpoint_every_s and now - last_ckpt >= lc.checkpoint_every_s:
-                    self.checkpoint()
-                    last_ckpt = now
-            self.done_reason = self.done_reason or stop.reason or "stopped"
-            self.drain(0)
-            self.record_metrics(metrics_file)
-        self.checkpoint()
-        self.stop_pub.put(wire.encode_json({"reason": self.done_reason}))
+        try:
+            with metrics_path.open("a") as metrics_file:
+                self._loop(stop, metrics_file)
+        finally:  # every exit path, exceptions included, leaves the final checkpoint
+            self.checkpoint()
+        stop_msg = {"reason": self.done_reason, "learner": self.incarnation}
+        self.put(self.stop_pub, self.keys.ctl("stop"), wire.encode_json(stop_msg))
         return self.done_reason
+
+    def _loop(self, stop: StopFlag, metrics_file: Any) -> None:
+        lc = self.cfg.learner
+        last_credit = last_heartbeat = last_metrics = last_ckpt = time.monotonic()
+        while not stop:
+            reason = self.budget_reached()
+            if reason:
+                self.done_reason = reason
+                break
+            # Updates first when the ratio allows, a slice at a time so data keeps flowing.
+            did = 0
+            slice_end = time.monotonic() + 0.02
+            while self.core.ready() and time.monotonic() < slice_end:
+                for k, v in self.core.update().items():
+                    self.loss_sums[k] = self.loss_sums.get(k, 0.0) + v
+                self.loss_count += 1
+                did += 1
+                if self.core.updates % lc.publish_every == 0:
+                    self.publish_weights()
+            self.drain(0 if did else 0.01)
+            now = time.monotonic()
+            if now - last_credit >= CREDIT_EVERY_S or not did:
+                force = now - last_heartbeat >= CREDIT_HEARTBEAT_S
+                self.grant_credit(force)
+                last_credit = now
+                if force:
+                    last_heartbeat = now
+            if now - self.last_weights >= WEIGHTS_HEARTBEAT_S:
+                self.put(self.weights_pub, self.keys.weights, self.weights_bytes)
+                self.last_weights = now
+            if now - last_metrics >= lc.metrics_every_s:
+                self.record_metrics(metrics_file)
+                last_metrics = now
+            if lc.checkpoint_every_s and now - last_ckpt >= lc.checkpoint_every_s:
+                self.checkpoint()
+                last_ckpt = now
+        self.done_reason = self.done_reason or stop.reason or "stopped"
+        self.drain(0)
+        self.record_metrics(metrics_file)
 
 
 def run(
@@ -318,7 +436,7 @@ def run(
     run_dir: Path,
     resume: bool,
 ) -> int:
-    torch.set_num_threads(cfg.learner.threads)
+    torch.set_num_threads(torch_threads(cfg.learner))
     stop = StopFlag().install()
     run_dir.mkdir(parents=True, exist_ok=True)
     ckpt = run_dir / "checkpoint.pt"
@@ -330,11 +448,27 @@ def run(
     (run_dir / "config.json").write_text(json.dumps(config_mod.to_dict(cfg), indent=2))
     session = bus.open_client(link)
     try:
-        learner = Learner(cfg, bus.Keys(run_name), run_dir, session)
+        keys = bus.Keys(run_name)
+        others = bus.alive_now(session, keys.alive_role("learner"), timeout_s=1.0)
+        if others:  # two learners on one run would hand out two sets of versions and credit
+            raise ConfigError(
+                f"run {run_name!r} already has a learner ({others[0].rsplit('/', 1)[-1]}): "
+                "stop it first, or use another --run"
+            )
+        learner = Learner(cfg, keys, run_dir, session)
+        if not learner.signer.enabled:
+            log.warning(
+                "no run secret (%s or %s): weights and control are unsigned, so any client of "
+                "the router can forge them unless its access control forbids it",
+                wire.SECRET_ENV, wire.SECRET_FILE_ENV,
+            )  # fmt: skip
         if resume:
             if not ckpt.exists():
                 raise ConfigError(f"--resume: no checkpoint at {ckpt}")
-            extra = learner.core.load(ckpt)
+            try:
+                extra = learner.core.load(ckpt)
+            except (ValueError, OSError, KeyError) as e:  # e.g. a replay file of another run
+                raise ConfigError(f"--resume from {ckpt}: {e}") from None
             learner.elapsed_before = float(extra.get("elapsed_s", 0.0))
             log.info(
                 "resumed from %s: %d transitions, %d updates, version %d",
