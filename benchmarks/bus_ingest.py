@@ -102,7 +102,7 @@ def main() -> int:
         received = 0
         while received < expected:
             try:
-                key, data = inbox.get(timeout=30)
+                _, data = inbox.get(timeout=30)
             except queue.Empty:
                 break
             received += 1
