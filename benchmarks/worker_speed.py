@@ -32,16 +32,18 @@ from common.specs import env_spec, make_env  # noqa: E402
 
 
 def raw(cfg: config_mod.RunConfig, k: int, seconds: float) -> float:
+    """Only env.step: random actions drawn up front, so drawing them costs nothing here."""
     envs = [make_env(cfg.env) for _ in range(k)]
     spaces = {a: envs[0].action_space(a) for a in envs[0].possible_agents}
     for i, env in enumerate(envs):
         env.reset(seed=i)
-        for s in spaces.values():
-            s.seed(i)
+    for s in spaces.values():
+        s.seed(0)
+    pool = [{a: s.sample() for a, s in spaces.items()} for _ in range(997)]
     steps, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
         for env in envs:
-            _, _, term, trunc, _ = env.step({a: s.sample() for a, s in spaces.items()})
+            _, _, term, trunc, _ = env.step(pool[steps % len(pool)])
             if all(term[a] or trunc[a] for a in spaces):
                 env.reset()
             steps += 1

@@ -100,18 +100,26 @@ class TeamPolicy(ABC):
     def act(self, obs: Sequence[np.ndarray], explore: bool) -> list[np.ndarray]:
         """Stored-form actions [K, act_dim] for each member from its observations [K, obs_dim]."""
 
+    networks: torch.nn.ModuleList | None = None
+    """A trainable kind's acting networks, one per member: what `load` fills."""
+    env_steps = 0
+    """The run's global env step, as last set."""
+
     def shapes(self) -> list[dict[str, tuple[int, ...]]]:
         """The parameters `load` takes, per member (nothing for kinds that do not train)."""
-        return []
+        return [] if self.networks is None else shapes_of(list(self.networks))
 
     def load(self, params: Params) -> None:
-        raise TypeError(f"kind {self.team.kind} loads no weights")
+        if self.networks is None:
+            raise TypeError(f"kind {self.team.kind} loads no weights")
+        load_arrays(list(self.networks), params)
 
     def episodes_ended(self, envs: np.ndarray) -> None:  # noqa: B027 (a hook)
         """The envs (a boolean mask) whose episode just ended: per-episode noise restarts."""
 
-    def set_progress(self, env_steps: int) -> None:  # noqa: B027 (a hook)
+    def set_progress(self, env_steps: int) -> None:
         """The run's global env step, for exploration schedules."""
+        self.env_steps = env_steps
 
     def exploration(self) -> dict[str, float]:
         """The exploration schedule's current values, for metrics."""

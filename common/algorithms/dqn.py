@@ -35,9 +35,7 @@ from common.algorithms.base import (
     TeamLearner,
     TeamPolicy,
     arrays_of,
-    load_arrays,
     one_hot,
-    shapes_of,
     uniform_actions,
 )
 from common.algorithms.maddpg import lr_scale, optimizer_step, soft_update, stacked
@@ -268,16 +266,7 @@ class GreedyQ(TeamPolicy):
         # Acting needs no sharing: one network per member, loaded with its group's weights.
         self.q = nn.ModuleList(q_network(spec, i, self.cfg) for i in team.members)
         self.q.requires_grad_(False)
-        self.env_steps = 0
-
-    def shapes(self) -> list[dict[str, tuple[int, ...]]]:
-        return shapes_of(list(self.q))
-
-    def load(self, params: Params) -> None:
-        load_arrays(list(self.q), params)
-
-    def set_progress(self, env_steps: int) -> None:
-        self.env_steps = env_steps
+        self.networks = self.q
 
     def exploration(self) -> dict[str, float]:
         return {"epsilon": exploration.epsilon(self.cfg, self.env_steps)}

@@ -34,8 +34,6 @@ from common.algorithms.base import (
     TeamLearner,
     TeamPolicy,
     arrays_of,
-    load_arrays,
-    shapes_of,
     stored,
 )
 from common.config import AlgoConfig, ConfigError
@@ -413,20 +411,11 @@ class DeterministicActors(TeamPolicy):
         groups = [[i] for i in team.members]  # acting needs no sharing: one actor per member
         self.actors = make_actors(spec, algo.hidden, algo.box_head, groups, **arch)
         self.actors.requires_grad_(False)
+        self.networks = self.actors
         self.heads = as_actors(self.actors)  # the same modules, typed; weights load in place
         self.generator = torch.Generator()
         self.generator.manual_seed(seed)
         self.ou: list[exploration.OrnsteinUhlenbeck] = []
-        self.env_steps = 0
-
-    def shapes(self) -> list[dict[str, tuple[int, ...]]]:
-        return shapes_of(list(self.actors))
-
-    def load(self, params: Params) -> None:
-        load_arrays(list(self.actors), params)
-
-    def set_progress(self, env_steps: int) -> None:
-        self.env_steps = env_steps
 
     def episodes_ended(self, envs: np.ndarray) -> None:
         for process in self.ou:

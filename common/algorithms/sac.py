@@ -32,8 +32,6 @@ from common.algorithms.base import (
     TeamLearner,
     TeamPolicy,
     arrays_of,
-    load_arrays,
-    shapes_of,
 )
 from common.algorithms.maddpg import (
     critic_groups,
@@ -474,15 +472,10 @@ class StochasticActors(TeamPolicy):
             StochasticActor(a.obs_dim, a.act_dim, algo.hidden, a.discrete, algo.layer_norm)
             for a in self.agents
         ).requires_grad_(False)
+        self.networks = self.actors
         self.heads = as_stochastic(self.actors)  # the same modules, typed
         self.generator = torch.Generator()
         self.generator.manual_seed(seed)
-
-    def shapes(self) -> list[dict[str, tuple[int, ...]]]:
-        return shapes_of(list(self.actors))
-
-    def load(self, params: Params) -> None:
-        load_arrays(list(self.actors), params)
 
     def act(self, obs: Sequence[np.ndarray], explore: bool) -> list[np.ndarray]:
         """Stored actions [K, act_dim_i]: a sample of the policy, or without exploration its
