@@ -1,9 +1,14 @@
 """Zenoh: opening sessions from config, the key-expression layout, QoS per topic kind.
 
-The only module that imports zenoh. Data and weights travel reliable with BLOCK congestion
-control (the default, DROP, loses data silently); metrics are best-effort by nature but sent
-the same way since they are small. Same-host shared memory is off: that path can drop a
-message silently too (see deploy/zenoh/router.json5).
+The only module that imports zenoh. Transitions travel reliable with BLOCK congestion control
+(the default, DROP, loses data silently): a full learner slows its workers down, by design.
+What the learner broadcasts (weights, credit, stop, metrics) goes with DROP instead: with
+BLOCK one stopped or partitioned subscriber filled its queue in the router and then blocked
+the learner's puts, its status replies and every other worker's weights (measured: puts stuck
+for minutes, status unanswered; with DROP the worst put took 23 ms). Each of those messages
+is latest-wins and re-sent (weights every few seconds and on the queryable, credit every
+second), so one dropped for a stalled peer costs nothing. Same-host shared memory is off: that
+path can drop a message silently too (see deploy/zenoh/router.json5).
 """
 
 from __future__ import annotations
@@ -20,6 +25,9 @@ PREFIX = "marl"
 # A receiver paused longer than this (checkpoint, GC) gets its link closed by the router and
 # loses what was queued for it; zenoh's 5 s default is too short for a learner.
 BLOCK_WAIT_US = 60_000_000
+# Zenoh's own limit on one message (default 1 GiB): a little above the decoders' limit, so an
+# oversized message is refused by the link that carries it before anyone buffers it.
+MAX_MESSAGE_BYTES = 80 * 1024 * 1024
 
 
 class BusError(RuntimeError):
@@ -106,6 +114,7 @@ def router_config(listen: list[str], config_file: str | None = None) -> zenoh.Co
             cfg, "transport/link/tx/queue/congestion_control/block/wait_before_close", BLOCK_WAIT_US
         )
         _insert(cfg, "transport/shared_memory/enabled", False)
+        _insert(cfg, "transport/link/rx/max_message_size", MAX_MESSAGE_BYTES)
     return cfg
 
 
@@ -118,6 +127,7 @@ def client_config(connect: list[str], config_file: str | None = None) -> zenoh.C
         cfg, "transport/link/tx/queue/congestion_control/block/wait_before_close", BLOCK_WAIT_US
     )
     _insert(cfg, "transport/shared_memory/enabled", False)  # see deploy/zenoh/router.json5
+    _insert(cfg, "transport/link/rx/max_message_size", MAX_MESSAGE_BYTES)
     return cfg
 
 
@@ -177,11 +187,23 @@ def data_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     )
 
 
-def control_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
-    """Control: reliable, BLOCK, express (not batched) and at a higher priority than data."""
+def broadcast_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """Weights: reliable but DROP, so a stalled subscriber never blocks the learner (see the
+    module docstring); the latest weights are re-sent and served, so a drop is harmless."""
     return session.declare_publisher(
         key,
-        congestion_control=zenoh.CongestionControl.BLOCK,
+        congestion_control=zenoh.CongestionControl.DROP,
+        reliability=zenoh.Reliability.RELIABLE,
+        priority=zenoh.Priority.DATA,
+    )
+
+
+def control_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """Control: reliable, express (not batched), above data, and DROP like the weights: credit
+    is re-sent every second, and no stalled worker may block the learner's loop."""
+    return session.declare_publisher(
+        key,
+        congestion_control=zenoh.CongestionControl.DROP,
         reliability=zenoh.Reliability.RELIABLE,
         priority=zenoh.Priority.INTERACTIVE_HIGH,
         express=True,
@@ -189,16 +211,30 @@ def control_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
 
 
 def metrics_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """Metrics: best-effort by nature; DROP so a stopped monitor stalls no one."""
     return session.declare_publisher(
         key,
-        congestion_control=zenoh.CongestionControl.BLOCK,
+        congestion_control=zenoh.CongestionControl.DROP,
         reliability=zenoh.Reliability.RELIABLE,
         encoding=zenoh.Encoding.APPLICATION_JSON,
     )
 
 
+def put(publisher: zenoh.Publisher, data: bytes, tag: bytes | None = None) -> None:
+    """Put with an optional signature (wire.Signer) as the attachment."""
+    if tag is None:
+        publisher.put(data)
+    else:
+        publisher.put(data, attachment=tag)
+
+
 def payload(sample: Any) -> bytes:
     return bytes(sample.payload.to_bytes())
+
+
+def attachment(sample: Any) -> bytes | None:
+    att = sample.attachment
+    return None if att is None else bytes(att.to_bytes())
 
 
 def subscribe(session: zenoh.Session, key: str, fn: Callable[[str, bytes], None]) -> Any:
@@ -206,24 +242,48 @@ def subscribe(session: zenoh.Session, key: str, fn: Callable[[str, bytes], None]
     return session.declare_subscriber(key, lambda s: fn(str(s.key_expr), payload(s)))
 
 
-def serve(session: zenoh.Session, key: str, fn: Callable[[], bytes | None]) -> Any:
-    """A queryable answering every get with fn()'s bytes (nothing when it returns None)."""
+def subscribe_signed(
+    session: zenoh.Session, key: str, fn: Callable[[str, bytes, bytes | None], None]
+) -> Any:
+    """Callback subscriber: fn(key, payload, attachment) (the signature, if any)."""
+    return session.declare_subscriber(key, lambda s: fn(str(s.key_expr), payload(s), attachment(s)))
+
+
+def serve(
+    session: zenoh.Session,
+    key: str,
+    fn: Callable[[], bytes | None],
+    sign: Callable[[str, bytes], bytes | None] | None = None,
+) -> Any:
+    """A queryable answering every get with fn()'s bytes (nothing when it returns None),
+    signed by `sign(key, data)` when given."""
 
     def on_query(query: Any) -> None:
         data = fn()
         if data is not None:
-            query.reply(key, data)
+            tag = sign(key, data) if sign else None
+            if tag is None:
+                query.reply(key, data)
+            else:
+                query.reply(key, data, attachment=tag)
 
     return session.declare_queryable(key, on_query)
 
 
-def query(session: zenoh.Session, key: str, timeout_s: float = 2.0) -> list[tuple[str, bytes]]:
-    """Every ok reply to a get on `key` within the timeout."""
+def query_signed(
+    session: zenoh.Session, key: str, timeout_s: float = 2.0
+) -> list[tuple[str, bytes, bytes | None]]:
+    """Every ok reply to a get on `key` within the timeout, with its attachment."""
     out = []
     for reply in session.get(key, timeout=timeout_s):
         if reply.ok is not None:
-            out.append((str(reply.ok.key_expr), payload(reply.ok)))
+            out.append((str(reply.ok.key_expr), payload(reply.ok), attachment(reply.ok)))
     return out
+
+
+def query(session: zenoh.Session, key: str, timeout_s: float = 2.0) -> list[tuple[str, bytes]]:
+    """Every ok reply to a get on `key` within the timeout."""
+    return [(k, data) for k, data, _ in query_signed(session, key, timeout_s)]
 
 
 def declare_token(session: zenoh.Session, key: str) -> Any:

@@ -62,6 +62,10 @@ class AlgoConfig:
     temperature: float = 1.0
     """Temperature of sampled (soft) actions: Gumbel-softmax, or for the sigmoid head its
     two-class analogue, the relaxed Bernoulli sigmoid((logits + logistic noise) / T)."""
+    discrete_relaxation: str = "soft"
+    """Categorical actions in maddpg/ddpg/matd3 losses: "soft", Gumbel-softmax samples inside
+    the simplex (the paper's code); "straight_through", their one-hot in the forward pass with
+    the soft sample's gradient, like the one-hot actions replay stores."""
     gumbel_in_loss: bool = True
     """Sampled actions in the actor loss and critic target (the paper's code); False: the
     deterministic actions evaluation acts with, the noise only for exploration."""
@@ -282,6 +286,7 @@ _CHOICES = {
     "algo.exploration": ("", "relaxed", "ou", "gaussian", "epsilon"),
     "algo.epsilon_decay": ("linear", "exponential"),
     "algo.critic_input": ("all", "own"),
+    "algo.discrete_relaxation": ("soft", "straight_through"),
     "learner.precision": ("auto", "fp32", "bf16"),
     "learner.device": ("auto", "cpu", "cuda"),
     "algo.box_head": ("sigmoid", "softmax"),

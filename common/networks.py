@@ -110,11 +110,13 @@ class Actor(Normalised):
         layer_norm: bool = False,
         obs_norm: bool = False,
         segments: tuple[int, ...] = (),
+        hard: bool = False,
     ):
         super().__init__(obs_dim, obs_norm)
         if head not in ("softmax", "sigmoid"):
             raise ValueError(f"unknown action head {head!r}")
         self.head = head
+        self.hard = hard
         # A MultiDiscrete action is one categorical per component: a softmax over each segment.
         self.segments = segments if len(segments) > 1 else ()
         self.net = mlp(obs_dim, act_dim, hidden, layer_norm)
@@ -132,7 +134,8 @@ class Actor(Normalised):
         action: softmax(logits) or sigmoid(logits)."""
         if self.head == "sigmoid":
             return relaxed_bernoulli(logits, temperature, generator)
-        return soft_action(logits, temperature, generator, self.segments)
+        soft = soft_action(logits, temperature, generator, self.segments)
+        return straight_through(soft, self.segments) if self.hard else soft
 
 
 class Critic(Normalised):
@@ -205,15 +208,18 @@ def make_actors(
     hidden: int,
     box_head: str = "softmax",
     groups: list[list[int]] | None = None,
+    straight: bool = False,
     **arch: bool,
 ) -> nn.ModuleList:
     """One actor per agent (or per group, listed for each member); Box agents get `box_head`,
-    discrete ones are categorical. `arch`: Actor's layer_norm and obs_norm."""
+    discrete ones are categorical (straight-through with `straight`). `arch`: Actor's
+    layer_norm and obs_norm."""
 
     def build(i: int) -> nn.Module:
         a = spec.agents[i]
         head = "softmax" if a.discrete else box_head
-        return Actor(a.obs_dim, a.act_dim, hidden, head, segments=a.segments, **arch)
+        hard = a.discrete and straight
+        return Actor(a.obs_dim, a.act_dim, hidden, head, segments=a.segments, hard=hard, **arch)
 
     return shared_modules(groups or agent_groups(spec, False), build)
 
@@ -269,6 +275,17 @@ def soft_action(
     if temperature is None:
         return torch.softmax(logits, dim=-1)
     return gumbel_softmax(logits, temperature, generator)
+
+
+def straight_through(soft: torch.Tensor, segments: tuple[int, ...] = ()) -> torch.Tensor:
+    """The one-hot of each segment's largest entry in the forward pass, the soft sample's
+    gradient in the backward one (straight-through Gumbel-softmax, Jang et al., 2017): a critic
+    trained on the one-hot actions replay holds is then asked about one-hot actions only."""
+    parts = torch.split(soft, list(segments) or [soft.shape[-1]], dim=-1)
+    hard = torch.cat(
+        [torch.nn.functional.one_hot(p.argmax(-1), p.shape[-1]).to(soft.dtype) for p in parts], -1
+    )
+    return hard + soft - soft.detach()
 
 
 def relaxed_bernoulli(

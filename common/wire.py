@@ -7,7 +7,10 @@ read them. A bad message raises WireError with a short `reason` the receiver cou
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import json
+import math
 import re
 from dataclasses import dataclass, field
 from typing import Any
@@ -21,6 +24,11 @@ from common.specs import EnvSpec
 SCHEMA = 2
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MAX_TRANSITIONS = 65_536  # per message
+# Decoding allocates a Python object per msgpack object: 4 MiB of nested empty arrays became
+# 280 MB. A legitimate message holds a few objects per agent and per finished episode, so the
+# count is bounded before anything is decoded (a header walk, no allocation).
+MAX_OBJECTS = 1 << 17
+MAX_SEQ_JUMP = 4096  # a live worker never skips more; a bigger jump is a forgery or a bug
 _NAME = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 
 
@@ -45,6 +53,8 @@ class TransitionMsg:
     transitions: Transitions
     episodes: list[tuple[int, tuple[float, ...]]] = field(default_factory=list)
     """Finished episodes: (length, return of each agent in spec order)."""
+    most: int = 0
+    """The most transitions one worker step yields: a worker holding less credit waits."""
 
 
 @dataclass
@@ -61,9 +71,65 @@ def _pack(obj: dict[str, Any]) -> bytes:
     return msgpack.packb(obj, use_bin_type=True)
 
 
-def _unpack(data: bytes, kind: str) -> dict[str, Any]:
-    if len(data) > MAX_MESSAGE_BYTES:
-        raise WireError("too_large", f"{len(data)} bytes > {MAX_MESSAGE_BYTES}")
+# msgpack header byte -> (fixed extra bytes, bytes of a length prefix, kind of length)
+# kind: "" scalar, "skip" the length counts payload bytes, "array" items, "map" pairs.
+def _header_table() -> list[tuple[int, int, str]]:
+    t: list[tuple[int, int, str]] = [(0, 0, "")] * 256
+    for b in range(0x80, 0x90):
+        t[b] = (b & 0x0F, 0, "map")
+    for b in range(0x90, 0xA0):
+        t[b] = (b & 0x0F, 0, "array")
+    for b in range(0xA0, 0xC0):
+        t[b] = (b & 0x1F, 0, "skip")
+    fixed = {0xCA: 4, 0xCB: 8, 0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8, 0xD0: 1, 0xD1: 2, 0xD2: 4,
+             0xD3: 8, 0xD4: 2, 0xD5: 3, 0xD6: 5, 0xD7: 9, 0xD8: 17}  # fmt: skip
+    for b, n in fixed.items():
+        t[b] = (n, 0, "skip")
+    prefixed = {0xC4: (1, "skip"), 0xC5: (2, "skip"), 0xC6: (4, "skip"), 0xC7: (2, "skip"),
+                0xC8: (3, "skip"), 0xC9: (5, "skip"), 0xD9: (1, "skip"), 0xDA: (2, "skip"),
+                0xDB: (4, "skip"), 0xDC: (2, "array"), 0xDD: (4, "array"), 0xDE: (2, "map"),
+                0xDF: (4, "map")}  # fmt: skip
+    for b, (n, kind) in prefixed.items():
+        t[b] = (-1, n, kind)
+    t[0xC1] = (-2, 0, "")  # never used by msgpack
+    return t
+
+
+_HEADERS = _header_table()
+
+
+def count_objects(data: bytes, limit: int = MAX_OBJECTS) -> int:
+    """How many msgpack objects `data` holds, walking headers only; WireError past `limit`."""
+    pos, pending, count, end = 0, 1, 0, len(data)
+    while pending:
+        if pos >= end:
+            raise WireError("not_msgpack", "truncated")
+        b = data[pos]
+        extra, prefix, kind = _HEADERS[b]
+        pos += 1
+        if extra == -2:
+            raise WireError("not_msgpack", "byte 0xc1")
+        if extra == -1:  # a length prefix; ext types (0xc7-0xc9) carry a type byte after it
+            size = prefix - 1 if b in (0xC7, 0xC8, 0xC9) else prefix
+            extra = int.from_bytes(data[pos : pos + size], "big")
+            pos += prefix
+        pending -= 1
+        count += 1
+        if count > limit:
+            raise WireError("too_large", f"more than {limit} msgpack objects")
+        if kind == "skip":
+            pos += extra
+        elif kind == "array":
+            pending += extra
+        elif kind == "map":
+            pending += 2 * extra
+    return count
+
+
+def _unpack(data: bytes, kind: str, max_bytes: int = MAX_MESSAGE_BYTES) -> dict[str, Any]:
+    if len(data) > max_bytes:
+        raise WireError("too_large", f"{len(data)} bytes > {max_bytes}")
+    count_objects(data)
     try:
         obj = msgpack.unpackb(
             data,
@@ -138,6 +204,7 @@ def encode_transitions(m: TransitionMsg) -> bytes:
         "n": len(t),
         "agents": agents,
         "episodes": [[int(n), [float(r) for r in rets]] for n, rets in m.episodes],
+        "most": m.most,
     }
     for f in FIELDS:
         value = getattr(t, f.name)
@@ -160,8 +227,32 @@ def _field(raw: Any, f: Field, key: str, shape: tuple[int, ...]) -> np.ndarray:
     return arr.astype(np.dtype(f.dtype).newbyteorder("="), copy=False)
 
 
+def max_transitions_bytes(spec: EnvSpec) -> int:
+    """The largest transitions message this spec allows: MAX_TRANSITIONS of them, plus room
+    for the episodes and the envelope. Checked before anything is decoded."""
+    per = 0
+    for f in FIELDS:
+        item = np.dtype(f.dtype).itemsize
+        if f.per_agent:
+            per += sum(int(np.prod(f.shape(1, a))) * item for a in spec.agents)
+        else:
+            per += int(np.prod(f.shape(1, None))) * item
+    episode = 16 + 9 * spec.n_agents
+    return min(MAX_MESSAGE_BYTES, MAX_TRANSITIONS * (per + episode) + (1 << 16))
+
+
 def decode_transitions(data: bytes, spec: EnvSpec) -> TransitionMsg:
-    obj = _unpack(data, "transitions")
+    """Decode and check a transitions message; any defect is a WireError with a reason."""
+    try:
+        return _decode_transitions(data, spec)
+    except WireError:
+        raise
+    except Exception as e:  # a shape or type no check above foresaw: refused, never a crash
+        raise WireError("bad_value", f"{type(e).__name__}: {str(e)[:100]}") from None
+
+
+def _decode_transitions(data: bytes, spec: EnvSpec) -> TransitionMsg:
+    obj = _unpack(data, "transitions", max_transitions_bytes(spec))
     worker = _get(obj, "worker", str)
     incarnation = _get(obj, "incarnation", str)
     if not valid_name(worker) or not valid_name(incarnation):
@@ -194,7 +285,10 @@ def decode_transitions(data: bytes, spec: EnvSpec) -> TransitionMsg:
     if t.steps.min(initial=1) < 1:
         raise WireError("bad_value", "steps must be >= 1")
     episodes = []
-    for e in _get(obj, "episodes", list):
+    raw_episodes = _get(obj, "episodes", list)
+    if len(raw_episodes) > n:  # every episode ends on a transition of this message
+        raise WireError("bad_value", f"{len(raw_episodes)} episodes in {n} transitions")
+    for e in raw_episodes:
         if not (isinstance(e, list) and len(e) == 2 and _is_number(e[0], int)):
             raise WireError("bad_value", "episodes must be [[length, [return per agent]], ...]")
         rets = e[1]
@@ -207,8 +301,11 @@ def decode_transitions(data: bytes, spec: EnvSpec) -> TransitionMsg:
         if not all(np.isfinite(r) and abs(r) <= MAX_ABS_RETURN for r in rets):
             raise WireError("bad_value", "episode returns must be finite and of sane size")
         episodes.append((int(e[0]), tuple(float(r) for r in rets)))
+    most = _uint(obj, "most") if "most" in obj else 0
+    if most > MAX_TRANSITIONS:
+        raise WireError("bad_value", f"most = {most}")
     return TransitionMsg(
-        worker, incarnation, _uint(obj, "seq"), _uint(obj, "env_steps"), t, episodes
+        worker, incarnation, _uint(obj, "seq"), _uint(obj, "env_steps"), t, episodes, most
     )
 
 
@@ -241,6 +338,15 @@ Shapes = dict[str, list[dict[str, tuple[int, ...]]]]
 def decode_weights(data: bytes, spec: str, shapes: Shapes) -> WeightsMsg:
     """Decode weights; `spec` is the receiver's run digest (env spec and roster), `shapes` what
     its policies hold, team by team and parameter by parameter."""
+    try:
+        return _decode_weights(data, spec, shapes)
+    except WireError:
+        raise
+    except Exception as e:  # never a crash on a shape no check foresaw
+        raise WireError("bad_value", f"{type(e).__name__}: {str(e)[:100]}") from None
+
+
+def _decode_weights(data: bytes, spec: str, shapes: Shapes) -> WeightsMsg:
     obj = _unpack(data, "weights")
     digest = _get(obj, "spec", str)
     if digest != spec:
@@ -268,12 +374,41 @@ def decode_weights(data: bytes, spec: str, shapes: Shapes) -> WeightsMsg:
                 params[k] = _array(entry[1], f"{where}.{k}", "<f4", shape, True)
             out[name].append(params)
     learner = _get(obj, "learner", str)
+    if not valid_name(learner):
+        raise WireError("bad_value", "learner must match [A-Za-z0-9_.-]{1,64}")
     steps = _uint(obj, "steps") if "steps" in obj else 0
     return WeightsMsg(_uint(obj, "version"), _uint(obj, "updates"), digest, learner, out, steps)
 
 
+def sanitize(obj: Any) -> tuple[Any, int]:
+    """`obj` with every non-finite float (and numpy scalar) replaced by None, and how many were:
+    JSON has no NaN, and a NaN loss must be counted, not crash the process that reports it."""
+    bad = 0
+
+    def clean(v: Any) -> Any:
+        nonlocal bad
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, list | tuple):
+            return [clean(x) for x in v]
+        if isinstance(v, np.generic):
+            v = v.item()
+        if isinstance(v, float) and not math.isfinite(v):
+            bad += 1
+            return None
+        return v
+
+    return clean(obj), bad
+
+
 def encode_json(obj: dict[str, Any]) -> bytes:
-    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+    """Compact JSON; non-finite numbers become null (count them first with sanitize)."""
+    return json.dumps(sanitize(obj)[0], separators=(",", ":"), allow_nan=False).encode()
+
+
+# Control messages are small: a credit grant names each live worker (~30 bytes each).
+MAX_CTL_BYTES = 1 << 16
+MAX_CREDIT_BYTES = 1 << 18
 
 
 def decode_json(data: bytes, max_bytes: int = 1 << 20) -> dict[str, Any]:
@@ -281,7 +416,7 @@ def decode_json(data: bytes, max_bytes: int = 1 << 20) -> dict[str, Any]:
         raise WireError("too_large", f"{len(data)} bytes > {max_bytes}")
     try:
         obj = json.loads(data)
-    except (ValueError, UnicodeDecodeError) as e:
+    except (ValueError, UnicodeDecodeError, RecursionError) as e:
         raise WireError("not_json", str(e)[:120]) from None
     if not isinstance(obj, dict):
         raise WireError("bad_type", "JSON message is not an object")
@@ -295,3 +430,124 @@ def peek_version(data: bytes) -> int | None:
         return _uint(obj, "version")
     except WireError:
         return None
+
+
+# --- control messages: every field checked, as for data --------------------------------------
+
+
+def _learner_id(obj: dict[str, Any]) -> str:
+    learner = _get(obj, "learner", str)
+    if not valid_name(learner):
+        raise WireError("bad_value", "learner must match [A-Za-z0-9_.-]{1,64}")
+    return learner
+
+
+def decode_credit(data: bytes, worker: str) -> tuple[str, tuple[int, int] | None]:
+    """(learner, (epoch, limit) for `worker` or None when it is not named)."""
+    obj = decode_json(data, MAX_CREDIT_BYTES)
+    learner = _learner_id(obj)
+    workers = _get(obj, "workers", dict)
+    mine = workers.get(worker)
+    if mine is None:
+        return learner, None
+    if not (isinstance(mine, list) and len(mine) == 2 and all(_is_number(x, int) for x in mine)):
+        raise WireError("bad_type", f"workers.{worker} must be [epoch, limit]")
+    epoch, limit = int(mine[0]), int(mine[1])
+    if not (0 <= epoch < 1 << 62 and 0 <= limit < 1 << 62):
+        raise WireError("bad_value", f"workers.{worker} = {mine}")
+    return learner, (epoch, limit)
+
+
+def decode_stop(data: bytes) -> tuple[str, str]:
+    """(learner, reason) of a ctl/stop message."""
+    obj = decode_json(data, MAX_CTL_BYTES)
+    reason = _get(obj, "reason", str)
+    return _learner_id(obj), reason[:200]
+
+
+def decode_scale(data: bytes) -> int:
+    obj = decode_json(data, MAX_CTL_BYTES)
+    n = _get(obj, "workers", int)
+    if not 0 <= n <= 256:
+        raise WireError("bad_value", f"workers = {n}, expected 0..256")
+    return int(n)
+
+
+# What a status reply must hold, with the types its readers (monitor, marl up) rely on.
+_STATUS_FIELDS: dict[str, Any] = {
+    "run": str, "state": str, "version": int, "updates": int, "transitions": int,
+    "replay_size": int, "samples_per_insert": (int, float),
+    "target_samples_per_insert": (int, float), "updates_per_s": (int, float),
+    "transitions_per_s": (int, float), "episodes": int, "workers": dict, "rejected": dict,
+    "elapsed_s": (int, float), "env": str, "learner": str,
+}  # fmt: skip
+_STATUS_WORKER: dict[str, Any] = {
+    "alive": bool,
+    "transitions": int,
+    "last_seq": int,
+    "gaps": int,
+    "lag": (int, float),
+}
+
+
+def decode_status(data: bytes) -> dict[str, Any]:
+    """A learner status reply, checked field by field: a rogue reply is a WireError."""
+    obj = decode_json(data, 1 << 22)
+    for key, typ in _STATUS_FIELDS.items():
+        _get(obj, key, typ)
+    for name, w in obj["workers"].items():
+        if not isinstance(w, dict):
+            raise WireError("bad_type", f"workers.{name} is not an object")
+        for key, typ in _STATUS_WORKER.items():
+            _get(w, key, typ)
+    if not all(_is_number(v, int) for v in obj["rejected"].values()):
+        raise WireError("bad_type", "rejected counts must be integers")
+    for key in ("return_recent", "teams"):
+        if key in obj and not isinstance(obj[key], dict):
+            raise WireError("bad_type", f"{key} is not an object")
+    recent = [*obj.get("return_recent", {}).values(), obj.get("return_recent_total")]
+    if not all(r is None or _is_number(r, int | float) for r in recent):
+        raise WireError("bad_type", "returns must be numbers or null")
+    for name, team in obj.get("teams", {}).items():
+        if not (isinstance(team, dict) and isinstance(team.get("kind"), str)
+                and isinstance(team.get("agents"), list)):  # fmt: skip
+            raise WireError("bad_type", f"teams.{name} must hold kind and agents")
+    return obj
+
+
+# --- signing: weights and control come from the run's learner -----------------------------------
+
+SECRET_ENV = "MARL_RUN_SECRET"
+SECRET_FILE_ENV = "MARL_RUN_SECRET_FILE"
+TAG_BYTES = 32
+
+
+class Signer:
+    """HMAC-SHA256 over key and payload with the run secret, sent as the Zenoh attachment.
+
+    Every process of a run holds the secret (the launcher makes one per run; by hand, pass
+    MARL_RUN_SECRET or MARL_RUN_SECRET_FILE). The key is in the tag so a credit message
+    cannot be replayed as a stop. Without a secret nothing is signed or checked: then only the
+    router's access control (deploy/zenoh) stands between a client and the run."""
+
+    def __init__(self, secret: bytes | None):
+        self.secret = secret
+
+    @property
+    def enabled(self) -> bool:
+        return self.secret is not None
+
+    def tag(self, key: str, payload: bytes) -> bytes | None:
+        if self.secret is None:
+            return None
+        return hmac.new(self.secret, key.encode() + b"\0" + payload, hashlib.sha256).digest()
+
+    def check(self, key: str, payload: bytes, tag: bytes | None) -> None:
+        """WireError("bad_signature") unless `tag` signs key and payload (no-op unsigned)."""
+        if self.secret is None:
+            return
+        if tag is None:
+            raise WireError("bad_signature", f"unsigned message on {key}")
+        want = self.tag(key, payload)
+        if want is None or not hmac.compare_digest(want, tag):
+            raise WireError("bad_signature", f"wrong signature on {key}")

@@ -389,3 +389,21 @@ def test_joint_others_carry_the_gradient_to_every_actor() -> None:
         assert all((g is not None) == speaker_moved for g in grads(algo.actors[0]))
         assert all(g is None for g in grads(algo.critics))
         assert np.isfinite(update(algo, random_transitions(64))["listener/actor_loss"])
+
+
+def test_straight_through_is_one_hot_forward_and_soft_backward() -> None:
+    from common.networks import straight_through
+
+    leaf = torch.tensor([[2.0, 0.0, -1.0, 0.5, 0.1]], requires_grad=True)
+    soft = torch.cat([torch.softmax(leaf[:, :3], -1), torch.softmax(leaf[:, 3:], -1)], -1)
+    hard = straight_through(soft, (3, 2))
+    assert hard.tolist() == [[1.0, 0.0, 0.0, 1.0, 0.0]]
+    weights = torch.arange(5.0)
+    (g_hard,) = torch.autograd.grad((hard * weights).sum(), leaf, retain_graph=True)
+    (g_soft,) = torch.autograd.grad((soft * weights).sum(), leaf)
+    assert torch.allclose(g_hard, g_soft) and g_hard.abs().sum() > 0
+    spec = env_spec(config.EnvConfig(name="simple_v3", options={"continuous_actions": False}))
+    algo = maddpg(spec, hidden=8, discrete_relaxation="straight_through")
+    actions = algo.current_actions(to_batch(random_transitions(16, spec=spec), algo.device))[0]
+    assert torch.allclose(actions, actions.round(), atol=1e-6)  # one-hot, up to rounding
+    assert torch.allclose(actions.sum(-1), torch.ones(16))

@@ -203,7 +203,8 @@ class MADDPG(TeamLearner):
         self.seen = {i: critic_inputs(spec, i, centralized, group_of[i]) for i in self.members}
         arch = {"layer_norm": cfg.layer_norm, "obs_norm": cfg.obs_norm}
         # Listed per member, in member order; a group's members hold the same module.
-        self.actors = make_actors(spec, cfg.hidden, cfg.box_head, self.groups, **arch)
+        straight = cfg.discrete_relaxation == "straight_through"
+        self.actors = make_actors(spec, cfg.hidden, cfg.box_head, self.groups, straight, **arch)
         self.actors.to(self.device)
         # critics[j][p]: member p's j-th critic; MATD3 keeps two per agent, the others one.
         n_critics = 2 if cfg.name == "matd3" else 1
@@ -409,7 +410,8 @@ class DeterministicActors(TeamPolicy):
                               "gaussian noise; epsilon-greedy is dqn's")  # fmt: skip
         arch = {"layer_norm": algo.layer_norm, "obs_norm": algo.obs_norm}
         groups = [[i] for i in team.members]  # acting needs no sharing: one actor per member
-        self.actors = make_actors(spec, algo.hidden, algo.box_head, groups, **arch)
+        straight = algo.discrete_relaxation == "straight_through"
+        self.actors = make_actors(spec, algo.hidden, algo.box_head, groups, straight, **arch)
         self.actors.requires_grad_(False)
         self.networks = self.actors
         self.heads = as_actors(self.actors)  # the same modules, typed; weights load in place
