@@ -95,13 +95,15 @@ def main() -> int:
     ap.add_argument("--eval-every", type=float, default=15.0, help="seconds between evaluations")
     ap.add_argument("--out", help="results folder (default benchmarks/out/<config>-s<seed>)")
     ap.add_argument("--set", action="append", default=[], help="config override (repeatable)")
+    ap.add_argument("--report", action="store_true",
+                    help="do not train: evaluate and write up the run in --out")  # fmt: skip
     a = ap.parse_args()
 
     name = Path(a.config).stem
     out = Path(a.out or ROOT / "benchmarks" / "out" / f"{name}-s{a.seed}")
     run_dir = out / "run"
-    if run_dir.exists():
-        print(f"{run_dir} exists: pass another --out", file=sys.stderr)
+    if run_dir.exists() and not a.report:
+        print(f"{run_dir} exists: pass another --out (or --report to write it up)", file=sys.stderr)
         return 2
     overrides = [f"seed={a.seed}", f"learner.max_seconds={a.minutes * 60}",
                  f"eval.every_s={a.eval_every}", "learner.max_env_steps=0", *a.set]  # fmt: skip
@@ -111,12 +113,16 @@ def main() -> int:
            "--every", "15"]  # fmt: skip
     for o in overrides:
         cmd += ["--set", o]
-    print("$", " ".join(cmd), flush=True)
     started = time.time()
-    code = subprocess.call(cmd, cwd=ROOT)
-    if code != 0:
-        print(f"marl up exited with {code}", file=sys.stderr)
-        return code
+    if a.report:  # the run started when its first evaluation's wall clock says
+        first = read_jsonl(run_dir / "eval.jsonl")[0]
+        started = first["time"] - first["wall_s"]
+    else:
+        print("$", " ".join(cmd), flush=True)
+        code = subprocess.call(cmd, cwd=ROOT)
+        if code != 0:
+            print(f"marl up exited with {code}", file=sys.stderr)
+            return code
 
     metrics = read_jsonl(run_dir / "metrics.jsonl")
     last = metrics[-1]
