@@ -72,6 +72,10 @@ def plot(curves: dict[str, list[dict[str, Any]]], env: str, title: str, path: Pa
     for j, (name, y) in enumerate(levels_for(env).items()):
         ax.axhline(y, linestyle="--", color=f"C{len(curves) + j}", label=f"{name} {y}")
     ax.set_ylabel("episode return, summed over agents")
+    random = levels_for(env).get("random")
+    lowest = min(c["return"] for curve in curves.values() for c in curve)
+    if random is not None and lowest < 1.5 * random:  # untrained first points squash the rest
+        ax.set_ylim(bottom=1.5 * random)
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
