@@ -44,28 +44,31 @@ class ThreadTuner:
     """Chooses the learner's torch threads from what is free now, by measuring: more threads
     pay on idle cores and lose badly on busy ones (2 threads ran 15 updates/s where 1 ran 20
     with the cores shared). Every `every_s` it times `probe` updates with the other choice
-    and keeps whichever ran faster."""
+    and keeps whichever ran faster. Only the time inside updates counts, not the waits for
+    data between them."""
 
     def __init__(self, most: int, every_s: float = 30.0, probe: int = 10):
         self.choices = sorted({1, most})
         self.current = self.choices[-1]
         self.every_s, self.probe = every_s, probe
         self.rates: dict[int, float] = {}
-        self.started = time.perf_counter()
+        self.busy = 0.0  # seconds inside updates in this window
         self.count = 0
         self.trying: int | None = None  # the choice being probed
         self.last_probe = time.perf_counter()
         torch.set_num_threads(self.current)
 
-    def after_update(self) -> None:
+    def after_update(self, seconds: float) -> None:
+        """One update took `seconds`."""
         if len(self.choices) == 1:
             return
         self.count += 1
-        now = time.perf_counter()
+        self.busy += seconds
         if self.count < self.probe:
             return
+        now = time.perf_counter()
         measured = self.trying if self.trying is not None else self.current
-        self.rates[measured] = self.count / (now - self.started)
+        self.rates[measured] = self.count / max(self.busy, 1e-9)
         if self.trying is not None:  # a probe ended: keep the faster
             self.current = max(self.rates, key=lambda c: self.rates[c])
             self.trying = None
@@ -73,7 +76,7 @@ class ThreadTuner:
         elif now - self.last_probe >= self.every_s or len(self.rates) < len(self.choices):
             self.trying = next(c for c in self.choices if c != self.current)
         torch.set_num_threads(self.trying if self.trying is not None else self.current)
-        self.count, self.started = 0, time.perf_counter()
+        self.count, self.busy = 0, 0.0
 
 
 def learner_device(lc: LearnerConfig) -> torch.device:
@@ -201,6 +204,7 @@ class LearnerCore:
         return sampled / after if after > 0 else 0.0
 
     def update(self) -> dict[str, float]:
+        started = time.perf_counter()
         if self.prefetcher is not None:
             sample = self.prefetcher.take()
         else:
@@ -208,7 +212,7 @@ class LearnerCore:
         metrics = joint_update(self.learners, sample, self.device, self.bf16)
         self.updates += 1
         if self.tuner is not None:
-            self.tuner.after_update()
+            self.tuner.after_update(time.perf_counter() - started)
         return metrics
 
     @property

@@ -74,15 +74,16 @@ def test_thread_tuner_keeps_the_faster_choice(monkeypatch: pytest.MonkeyPatch) -
 
     def run(n: int) -> None:
         for _ in range(n):
-            clock["t"] += cost[torch.get_num_threads()]
-            tuner.after_update()
+            seconds = cost[torch.get_num_threads()]
+            clock["t"] += seconds + 1.0  # waits for data between updates do not count
+            tuner.after_update(seconds)
 
     run(4)  # a window with 2 threads, then a probe with 1
     assert tuner.trying == 1
     run(4)
     assert tuner.current == 1 and tuner.trying is None and torch.get_num_threads() == 1
     cost.update({1: 0.3, 2: 0.1})  # the cores freed up
-    run(4 * 20)  # windows on 1 thread until the next probe finds 2 faster
+    run(4 * 3)  # windows on 1 thread until the next probe finds 2 faster
     assert tuner.current == 2
     torch.set_num_threads(1)
 
