@@ -114,7 +114,7 @@ def router_config(listen: list[str], config_file: str | None = None) -> zenoh.Co
             cfg, "transport/link/tx/queue/congestion_control/block/wait_before_close", BLOCK_WAIT_US
         )
         _insert(cfg, "transport/shared_memory/enabled", False)
-        _insert(cfg, "transport/link/rx/max_message_size", MAX_MESSAGE_BYTES)
+    _insert(cfg, "transport/link/rx/max_message_size", MAX_MESSAGE_BYTES)  # also over a file's
     return cfg
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -15,7 +16,9 @@ from typing import IO, Any
 
 from common import bus, wire
 from common.evaluation import summary
-from services.runtime import PARENT_ENV, StopFlag, log
+from services.runtime import PARENT_ENV, OncePerReason, StopFlag, load_secret, log
+
+SECRET_FILE = "run.secret"  # in the run dir, mode 0600: what a hand-started process needs
 
 
 def free_port() -> int:
@@ -24,8 +27,23 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def run_secret(run_dir: Path) -> tuple[bytes, Path | None]:
+    """The run secret every child signs and checks with: the caller's (MARL_RUN_SECRET or
+    MARL_RUN_SECRET_FILE) if set, else the run dir's run.secret, made on first use."""
+    given = load_secret()
+    if given is not None:
+        return given, None
+    path = run_dir / SECRET_FILE
+    if not path.exists():
+        run_dir.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(secrets.token_hex(32) + "\n")
+    return path.read_bytes().strip(), path
+
+
 class Child:
-    def __init__(self, name: str, args: list[str], log_dir: Path):
+    def __init__(self, name: str, args: list[str], log_dir: Path, env: dict[str, str]):
         self.name = name
         self.log_path = log_dir / f"{name}.log"
         self.log_file: IO[bytes] = self.log_path.open("ab")
@@ -38,7 +56,7 @@ class Child:
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
             start_new_session=True,
-            env={**os.environ, "PYTHONUNBUFFERED": "1", PARENT_ENV: str(os.getpid())},
+            env={**os.environ, **env, "PYTHONUNBUFFERED": "1", PARENT_ENV: str(os.getpid())},
         )
 
     def alive(self) -> bool:
@@ -75,7 +93,9 @@ class Launcher:
         envs: int | None,
         evaluator: bool,
         resume: bool,
+        env: dict[str, str] | None = None,
     ):
+        self.env = env or {}
         self.config_args = config_args
         self.run_name = run_name
         self.run_dir = run_dir
@@ -93,17 +113,22 @@ class Launcher:
         return ["--connect", self.endpoint, "--run", self.run_name]
 
     def start_router(self) -> None:
-        self.others["router"] = Child("router", ["router", "--listen", self.endpoint], self.log_dir)
+        self.others["router"] = Child(
+            "router", ["router", "--listen", self.endpoint], self.log_dir, self.env
+        )
 
     def start_learner(self) -> None:
         args = ["learner", *self.config_args, *self.common(), "--run-dir", str(self.run_dir)]
         if self.resume:
             args.append("--resume")
-        self.others["learner"] = Child("learner", args, self.log_dir)
+        self.others["learner"] = Child("learner", args, self.log_dir, self.env)
         if self.evaluator:
             out = ["--out", str(self.run_dir / "eval.jsonl")]
             self.others["evaluator"] = Child(
-                "evaluator", ["eval", *self.config_args, *self.common(), *out], self.log_dir
+                "evaluator",
+                ["eval", *self.config_args, *self.common(), *out],
+                self.log_dir,
+                self.env,
             )
 
     def scale(self, n: int) -> None:
@@ -114,7 +139,7 @@ class Launcher:
             args = ["worker", *self.config_args, *self.common(), "--id", name]
             if self.envs:
                 args += ["--envs", str(self.envs)]
-            self.workers.append(Child(name, args, self.log_dir))
+            self.workers.append(Child(name, args, self.log_dir, self.env))
             log.info("started worker %s (pid %d)", name, self.workers[-1].proc.pid)
         while len(self.workers) > n:
             w = self.workers.pop()
@@ -170,7 +195,8 @@ def progress_line(st: dict[str, Any], ev: dict[str, Any] | None) -> str:
     if st["rejected"]:
         line += f"  rejected {sum(st['rejected'].values())}"
     if ev:
-        line += f"  | eval {summary(ev)}"
+        with contextlib.suppress(KeyError, TypeError, ValueError, AttributeError):
+            line += f"  | eval {summary(ev)}"
     return line
 
 
@@ -187,12 +213,16 @@ def run(
 ) -> int:
     stop = StopFlag().install()
     endpoint = listen or f"tcp/127.0.0.1:{free_port()}"
-    launcher = Launcher(config_args, run_name, run_dir, endpoint, envs, evaluator, resume)
+    secret, secret_path = run_secret(run_dir)
+    env = {wire.SECRET_ENV: secret.decode()}
+    signer = wire.Signer(secret)
+    launcher = Launcher(config_args, run_name, run_dir, endpoint, envs, evaluator, resume, env)
     print(
         f"run {run_name!r} in {run_dir}; router {endpoint}; logs in {launcher.log_dir}", flush=True
     )
+    with_secret = f"{wire.SECRET_FILE_ENV}={secret_path} " if secret_path else ""
     print(f"  watch: marl monitor --connect {endpoint} --run {run_name}", flush=True)
-    print(f"  scale: marl scale N --connect {endpoint} --run {run_name}", flush=True)
+    print(f"  scale: {with_secret}marl scale N --connect {endpoint} --run {run_name}", flush=True)
     codes: dict[str, int] = {}
     session = None
     try:
@@ -201,21 +231,21 @@ def run(
         keys = bus.Keys(run_name)
         latest: dict[str, Any] = {}
 
-        def on_scale(_key: str, data: bytes) -> None:
-            try:
-                n = int(wire.decode_json(data)["workers"])
-                if not 0 <= n <= 256:
-                    raise ValueError(n)
-                latest["scale"] = n
-            except (wire.WireError, KeyError, TypeError, ValueError) as e:
-                log.warning("ignored scale request %r: %s", data[:80], e)
+        refused = OncePerReason("scale request")
+
+        def on_scale(key: str, data: bytes, tag: bytes | None) -> None:
+            try:  # an operator's, signed with the run secret like everything else in the run
+                signer.check(key, data, tag)
+                latest["scale"] = wire.decode_scale(data)
+            except wire.WireError as e:
+                refused(e.reason, e.detail)
 
         def on_eval(_key: str, data: bytes) -> None:
             with contextlib.suppress(wire.WireError):
                 latest["eval"] = wire.decode_json(data)
 
         entities = [
-            bus.subscribe(session, keys.ctl("scale"), on_scale),
+            bus.subscribe_signed(session, keys.ctl("scale"), on_scale),
             bus.subscribe(session, keys.metrics("eval"), on_eval),
         ]
         launcher.start_learner()
@@ -234,8 +264,15 @@ def run(
                 launcher.workers.remove(w)
             if time.monotonic() >= next_print:
                 next_print += every_s
-                for _, data in bus.query(session, keys.status, timeout_s=1.0):
-                    print(progress_line(wire.decode_json(data), latest.get("eval")), flush=True)
+                for key, data, tag in bus.query_signed(session, keys.status, timeout_s=1.0):
+                    try:
+                        signer.check(key, data, tag)
+                        line = progress_line(wire.decode_status(data), latest.get("eval"))
+                    except wire.WireError as e:
+                        refused(e.reason, f"status reply: {e.detail}")
+                        continue
+                    print(line, flush=True)
+                    break
         del entities
     finally:
         if session is not None:

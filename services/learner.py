@@ -79,6 +79,7 @@ class Learner:
         self.refused_ids = OncePerReason("worker id")
         self.signer = wire.Signer(load_secret())
         self.non_finite = 0  # non-finite numbers in metrics, reported as null
+        self.messages_in = 0  # transitions messages taken from the inbox, good or bad
         self.last_weights = 0.0
         self.teams = self.core.teams
         # The last 100 training episodes' returns: per team (its agents' sum) and summed over
@@ -131,7 +132,7 @@ class Learner:
                 self.refused_ids("too_many_workers", f"{worker}: {len(self.workers)} known")
                 return
             if alive:
-                info = info or WorkerInfo(alive=False)
+                info = info or WorkerInfo(alive=False, heard=time.monotonic())
                 info.token = True
                 if not info.alive:
                     self._join(worker, info, "joined")
@@ -159,13 +160,17 @@ class Learner:
         now = time.monotonic()
         expired = [
             n for n, w in self.workers.items()
-            if not w.alive and not w.token and now - w.gone_at > GONE_EXPIRE_S
+            if not w.alive and not w.token and now - max(w.gone_at, w.heard) > GONE_EXPIRE_S
         ]  # fmt: skip
         for name in expired:
             del self.workers[name]
         if len(self.workers) < self.cfg.learner.max_workers:
             return True
-        gone = [(w.gone_at, n) for n, w in self.workers.items() if not w.alive and not w.token]
+        gone = [
+            (max(w.gone_at, w.heard), n)
+            for n, w in self.workers.items()
+            if not w.alive and not w.token
+        ]
         if not gone:
             return False
         del self.workers[min(gone)[1]]
@@ -195,7 +200,8 @@ class Learner:
                 if not self._make_room():
                     self.rejected("too_many_workers", f"{msg.worker}: {len(self.workers)} known")
                     return
-                info = self.workers[msg.worker] = WorkerInfo(alive=False, token=False)
+                info = WorkerInfo(alive=False, token=False, heard=time.monotonic())
+                self.workers[msg.worker] = info
             if msg.incarnation != info.incarnation:
                 if info.incarnation:
                     log.info("worker %s restarted (new incarnation)", msg.worker)
@@ -240,6 +246,7 @@ class Learner:
         try:
             item = self.inbox.get(timeout=timeout) if timeout > 0 else self.inbox.get_nowait()
             while True:
+                self.messages_in += 1
                 try:
                     self.handle(*item)
                 except Exception as e:  # nothing a client sends may stop the learner
@@ -332,6 +339,7 @@ class Learner:
             "workers": workers,
             "rejected": {**self.rejected.snapshot(), **self.refused_ids.snapshot()},
             "non_finite_metrics": self.non_finite,
+            "messages_in": self.messages_in,
             "elapsed_s": round(self.elapsed(), 1),
             "env": self.spec.env,
             "spec": self.core.digest,

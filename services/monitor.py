@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
 import sys
 import threading
@@ -13,11 +12,24 @@ from typing import Any
 from common import bus, wire
 from common.evaluation import summary
 from services.launcher import returns_text
-from services.runtime import StopFlag
+from services.runtime import OncePerReason, StopFlag
+
+MAX_METRICS_SOURCES = 1024  # metrics keys remembered; more are counted, not kept
+
+
+def _transitions_totals(status: dict[str, Any] | None) -> tuple[int, int]:
+    if not status:
+        return 0, 0
+    ws = status["workers"].values()
+    return sum(int(w.get("messages", 0)) for w in ws), sum(int(w.get("bytes", 0)) for w in ws)
 
 
 class Watch:
-    """Counts messages and bytes per topic kind and keeps the latest metrics of each component."""
+    """Counts messages and bytes per topic kind and keeps the latest metrics of each component.
+
+    It does not subscribe to transitions: workers publish them with BLOCK, so a stopped monitor
+    subscribed to them would stall every worker. Their rate comes from the learner's status
+    (each worker's messages and bytes) instead."""
 
     def __init__(self, session: Any, keys: bus.Keys):
         self.session = session
@@ -26,8 +38,14 @@ class Watch:
         self.counts: dict[str, list[int]] = defaultdict(lambda: [0, 0])
         self.metrics: dict[str, dict[str, Any]] = {}
         self.weights_version: int | None = None
+        self.refused = OncePerReason("monitor input")
         self.window_start = time.monotonic()
-        self.entities = [bus.subscribe(session, keys.everything, self.on_sample)]
+        self.entities = [
+            bus.subscribe(session, keys.all_metrics, self.on_sample),
+            bus.subscribe(session, keys.weights, self.on_sample),
+            bus.subscribe(session, keys.ctl("**"), self.on_sample),
+        ]
+        self.last_totals = _transitions_totals(self.status())
 
     def on_sample(self, key: str, data: bytes) -> None:
         topic = self.keys.topic_of(key)
@@ -36,27 +54,47 @@ class Watch:
             c[0] += 1
             c[1] += len(data)
         if topic == "metrics":
-            with contextlib.suppress(wire.WireError):
-                self.metrics[key.split("/metrics/", 1)[1]] = wire.decode_json(data)
+            source = key.split("/metrics/", 1)[-1]
+            try:
+                obj = wire.decode_json(data)
+            except wire.WireError as e:
+                self.refused(e.reason, f"{e.detail} on {key[:120]}")
+                return
+            with self.lock:
+                if source in self.metrics or len(self.metrics) < MAX_METRICS_SOURCES:
+                    self.metrics[source] = obj
+                else:
+                    self.refused("too_many_sources", key[:120])
         elif topic == "weights":
             self.weights_version = wire.peek_version(data)
+
+    def status(self) -> dict[str, Any] | None:
+        """The learner's status: the first reply that is a well-formed status (a rogue reply
+        on the queryable is refused and counted, not shown)."""
+        for _, data in bus.query(self.session, self.keys.status, timeout_s=2.0):
+            try:
+                return wire.decode_status(data)
+            except wire.WireError as e:
+                self.refused(e.reason, f"status reply: {e.detail}")
+        return None
 
     def snapshot(self) -> dict[str, Any]:
         now = time.monotonic()
         with self.lock:
             dt = max(now - self.window_start, 1e-9)
-            topics = {
-                t: {"msgs_per_s": round(c[0] / dt, 1), "bytes_per_s": round(c[1] / dt)}
-                for t, c in sorted(self.counts.items())
-            }
+            counts = dict(self.counts)
             self.counts.clear()
             self.window_start = now
-        status = None
-        for _, data in bus.query(self.session, self.keys.status, timeout_s=2.0):
-            try:
-                status = wire.decode_json(data)
-            except wire.WireError:
-                status = None
+        status = self.status()
+        totals = _transitions_totals(status)
+        if status:
+            msgs, nbytes = (max(0, a - b) for a, b in zip(totals, self.last_totals, strict=True))
+            counts["transitions"] = [msgs, nbytes]
+            self.last_totals = totals
+        topics = {
+            t: {"msgs_per_s": round(c[0] / dt, 1), "bytes_per_s": round(c[1] / dt)}
+            for t, c in sorted(counts.items())
+        }
         alive: dict[str, list[str]] = defaultdict(list)
         for key in bus.alive_now(self.session, self.keys.all_alive):
             parts = key.split("/")
@@ -69,6 +107,7 @@ class Watch:
             "weights_version": self.weights_version,
             "status": status,
             "metrics": dict(self.metrics),
+            "refused": self.refused.snapshot(),
         }
 
 
@@ -81,6 +120,13 @@ def _fmt_bytes(n: float) -> str:
 
 
 def render(snap: dict[str, Any]) -> str:
+    try:
+        return _render(snap)
+    except (KeyError, TypeError, ValueError, AttributeError) as e:  # odd metrics from a client
+        return f"run {snap['run']}: unreadable snapshot ({type(e).__name__}: {e})"
+
+
+def _render(snap: dict[str, Any]) -> str:
     st = snap["status"] or {}
     lines = [f"run {snap['run']}   {time.strftime('%H:%M:%S')}"]
     if not st:
@@ -109,7 +155,10 @@ def render(snap: dict[str, Any]) -> str:
             )
     ev = snap["metrics"].get("eval")
     if ev:
-        lines.append(f"eval v{ev['version']}: {summary(ev)}")
+        try:
+            lines.append(f"eval v{ev['version']}: {summary(ev)}")
+        except (KeyError, TypeError, ValueError, AttributeError):
+            lines.append("eval: an unreadable record")
     lines.append("topics:")
     for topic, t in snap["topics"].items():
         lines.append(

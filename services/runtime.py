@@ -60,6 +60,29 @@ class StopFlag:
         return self.event.wait(timeout)
 
 
+def load_secret() -> bytes | None:
+    """The run secret signing weights and control (common.wire.Signer): MARL_RUN_SECRET, or
+    the file MARL_RUN_SECRET_FILE names; None when neither is set. An unreadable or empty file
+    is a one-line ConfigError."""
+    from common.config import ConfigError
+    from common.wire import SECRET_ENV, SECRET_FILE_ENV
+
+    value = os.environ.get(SECRET_ENV, "")
+    if value:
+        return value.encode()
+    path = os.environ.get(SECRET_FILE_ENV, "")
+    if not path:
+        return None
+    try:
+        with open(path, "rb") as f:
+            text = f.read().strip()
+    except OSError as e:
+        raise ConfigError(f"{SECRET_FILE_ENV}={path}: {e.strerror}") from None
+    if not text:
+        raise ConfigError(f"{SECRET_FILE_ENV}={path}: the file is empty")
+    return text
+
+
 def incarnation() -> str:
     """Changes each time a process starts: tells a restarted peer from the one before."""
     return f"{int(time.time())}-{uuid.uuid4().hex[:8]}"

@@ -21,37 +21,91 @@ from common.replay import Transitions, concat
 from common.rollout import JointPolicy, Rollout, VectorEnv, env_seeds
 from common.roster import Team, digest, resolve
 from common.specs import EnvSpec, env_spec
-from services.runtime import OncePerReason, StopFlag, incarnation, log
+from services.runtime import OncePerReason, StopFlag, incarnation, load_secret, log
 
 WAIT_LOG_S = 5.0
+
+
+class Received:
+    """What came in on one topic: accepted (or otherwise harmless) by outcome, refused by
+    reason, the first refusal of each reason logged. Reported in the worker's metrics."""
+
+    def __init__(self, what: str):
+        self.refused = OncePerReason(what)
+        self.lock = threading.Lock()
+        self.outcomes: dict[str, int] = {}
+
+    def count(self, outcome: str) -> None:
+        with self.lock:
+            self.outcomes[outcome] = self.outcomes.get(outcome, 0) + 1
+
+    def snapshot(self) -> dict[str, int]:
+        with self.lock:
+            return {**self.outcomes, **self.refused.snapshot()}
+
+
+class Trust:
+    """Which learner this process follows: the one whose weights it loaded. Another learner's
+    weights are taken only once that one's liveliness token is gone (a restart), never while it
+    lives (a second learner, or a forger). With a run secret every message must be signed."""
+
+    def __init__(self, signer: wire.Signer):
+        self.signer = signer
+        self.lock = threading.Lock()
+        self.learner = ""  # incarnation of the learner whose weights we hold
+        self.live: set[str] = set()  # learner tokens seen alive
+
+    def on_alive(self, key: str, alive: bool) -> None:
+        learner = key.rsplit("/", 1)[-1]
+        with self.lock:
+            (self.live.add if alive else self.live.discard)(learner)
+
+    def may_switch_to(self, learner: str) -> bool:
+        with self.lock:
+            return learner == self.learner or not self.learner or self.learner not in self.live
+
+    def follows(self, learner: str) -> bool:
+        """Whether control from `learner` counts: the learner we follow, or before any weights
+        a learner whose token is alive."""
+        with self.lock:
+            return learner == self.learner if self.learner else learner in self.live
 
 
 class WeightsInbox:
     """Holds the newest weights message seen (subscription or query), decoded on take()."""
 
-    def __init__(self, spec: EnvSpec, policy: JointPolicy):
+    def __init__(self, spec: EnvSpec, policy: JointPolicy, trust: Trust):
         self.digest = digest(spec, policy.teams)
         self.shapes = policy.shapes()
+        self.trust = trust
         self.lock = threading.Lock()
-        self.latest: bytes | None = None
+        self.latest: tuple[str, bytes, bytes | None] | None = None
         self.arrived = threading.Event()
-        self.refused = OncePerReason("weights message")
+        self.received = Received("weights message")
+        self.refused = self.received.refused
         self.mismatch = ""
-        self.learner = ""  # incarnation of the learner whose weights we hold
 
-    def offer(self, _key: str, data: bytes) -> None:
+    @property
+    def learner(self) -> str:
+        return self.trust.learner
+
+    def offer(self, key: str, data: bytes, tag: bytes | None = None) -> None:
         with self.lock:
-            self.latest = data
+            if self.latest is not None:
+                self.received.count("superseded")  # latest wins; never decoded
+            self.latest = (key, data, tag)
         self.arrived.set()
 
     def take(self, current: int) -> wire.WeightsMsg | None:
         """The newest weights if they are news: a higher version, or a new learner."""
         with self.lock:
-            data, self.latest = self.latest, None
+            item, self.latest = self.latest, None
             self.arrived.clear()
-        if data is None:
+        if item is None:
             return None
+        key, data, tag = item
         try:
+            self.trust.signer.check(key, data, tag)
             msg = wire.decode_weights(data, self.digest, self.shapes)
         except wire.WireError as e:
             if e.reason == "spec_mismatch":
@@ -59,32 +113,47 @@ class WeightsInbox:
             self.refused(e.reason, e.detail)
             return None
         if msg.learner == self.learner and msg.version <= current:
+            self.received.count("duplicate")  # the periodic re-send of what we hold
             return None
-        self.learner = msg.learner
+        if not self.trust.may_switch_to(msg.learner):
+            self.refused("other_learner", f"weights of {msg.learner} while {self.learner} lives")
+            return None
+        if msg.learner != self.learner and self.learner:
+            log.info("learner %s replaces %s (gone)", msg.learner, self.learner)
+        self.received.count("accepted")
+        with self.trust.lock:
+            self.trust.learner = msg.learner
         return msg
 
 
 class Credit:
     """This worker's credit from the learner: how many transitions it may have sent."""
 
-    def __init__(self, worker: str):
+    def __init__(self, worker: str, trust: Trust):
         self.worker = worker
+        self.trust = trust
         self.cond = threading.Condition()
         self.epoch: tuple[str, int] = ("", 0)
         self.limit = 0
         self.sent = 0  # in the current epoch
-        self.refused = OncePerReason("credit message")
+        self.received = Received("credit message")
+        self.refused = self.received.refused
 
-    def offer(self, _key: str, data: bytes) -> None:
+    def offer(self, key: str, data: bytes, tag: bytes | None = None) -> None:
         try:
-            obj = wire.decode_json(data)
-            learner, mine = str(obj["learner"]), obj["workers"].get(self.worker)
-            if mine is None:
-                return
-            epoch, limit = (learner, int(mine[0])), int(mine[1])
-        except (wire.WireError, KeyError, TypeError, ValueError, AttributeError, IndexError) as e:
-            self.refused("malformed", str(e))
+            self.trust.signer.check(key, data, tag)
+            learner, mine = wire.decode_credit(data, self.worker)
+        except wire.WireError as e:
+            self.refused(e.reason, e.detail)
             return
+        if learner != self.trust.learner:  # only the learner whose weights we act with
+            self.refused("other_learner", f"credit from {learner}")
+            return
+        if mine is None:
+            self.received.count("not_named")
+            return
+        self.received.count("accepted")
+        epoch, limit = (learner, mine[0]), mine[1]
         with self.cond:
             if epoch != self.epoch:  # a new learner, or it saw us (re)join: count afresh
                 self.epoch, self.sent = epoch, 0
@@ -132,6 +201,38 @@ def load_weights(policy: JointPolicy, msg: wire.WeightsMsg) -> None:
     policy.set_progress(msg.steps)
 
 
+class StopInbox:
+    """ctl/stop, checked: signed (with a secret) and from the learner this process follows."""
+
+    def __init__(self, stop: StopFlag, trust: Trust):
+        self.stop = stop
+        self.trust = trust
+        self.received = Received("stop message")
+
+    def offer(self, key: str, data: bytes, tag: bytes | None = None) -> None:
+        try:
+            self.trust.signer.check(key, data, tag)
+            learner, reason = wire.decode_stop(data)
+        except wire.WireError as e:
+            self.received.refused(e.reason, e.detail)
+            return
+        if not self.trust.follows(learner):
+            self.received.refused("other_learner", f"stop from {learner}")
+            return
+        self.received.count("accepted")
+        self.stop.set(f"learner stopped: {reason}")
+
+
+def listen(session: Any, keys: bus.Keys, trust: Trust, weights: WeightsInbox,
+           stop_inbox: StopInbox) -> list[Any]:  # fmt: skip
+    """What workers and the evaluator read: weights, ctl/stop and the learners' tokens."""
+    return [
+        bus.watch_alive(session, keys.alive_role("learner"), trust.on_alive),
+        bus.subscribe_signed(session, keys.weights, weights.offer),
+        bus.subscribe_signed(session, keys.ctl("stop"), stop_inbox.offer),
+    ]
+
+
 def run(
     cfg: RunConfig,
     link: bus.Link,
@@ -146,17 +247,20 @@ def run(
     keys = bus.Keys(run_name)
     policy = acting_policy(cfg, worker_seed(cfg, worker))
     spec = policy.spec
-    weights = WeightsInbox(spec, policy)
-    credit = Credit(worker)
+    trust = Trust(wire.Signer(load_secret()))
+    weights = WeightsInbox(spec, policy, trust)
+    credit = Credit(worker, trust)
+    stop_inbox = StopInbox(stop, trust)
     session = bus.open_client(link)
     me = incarnation()
     try:
         entities = [
-            bus.subscribe(session, keys.weights, weights.offer),
-            bus.subscribe(session, keys.ctl("credit"), credit.offer),
-            bus.subscribe(session, keys.ctl("stop"), lambda _k, d: stop.set("learner stopped")),
+            *listen(session, keys, trust, weights, stop_inbox),
+            bus.subscribe_signed(session, keys.ctl("credit"), credit.offer),
             bus.declare_token(session, keys.alive("worker", worker)),
         ]
+        received = {"weights": weights.received, "credit": credit.received,
+                    "stop": stop_inbox.received}  # fmt: skip
         pub = bus.data_publisher(session, keys.transitions(worker))
         metrics_pub = bus.metrics_publisher(session, keys.metrics(f"worker/{worker}"))
         log.info(
@@ -168,7 +272,7 @@ def run(
         venv = VectorEnv(cfg.env, spec, env_seeds(cfg.seed, worker, envs))
         rollout = Rollout(venv, policy, cfg.algo.n_step, cfg.algo.gamma)
         try:
-            _loop(cfg, worker, me, rollout, weights, credit, pub, metrics_pub, stop)
+            _loop(cfg, worker, me, rollout, weights, credit, pub, metrics_pub, stop, received)
         finally:
             venv.close()
         del entities
@@ -187,8 +291,8 @@ def _await_weights(
     last_log = time.monotonic()
     while not stop:
         if time.monotonic() >= next_query:
-            for key, data in bus.query(session, keys.weights, timeout_s=1.0):
-                weights.offer(key, data)
+            for key, data, tag in bus.query_signed(session, keys.weights, timeout_s=1.0):
+                weights.offer(key, data, tag)
             next_query = time.monotonic() + 1.0
         weights.arrived.wait(0.2)
         msg = weights.take(policy.version)
@@ -218,8 +322,11 @@ def _loop(
     pub: Any,
     metrics_pub: Any,
     stop: StopFlag,
+    received: dict[str, Received],
 ) -> None:
     k = rollout.most  # one step yields at most this many transitions
+    signer = weights.trust.signer
+    key = str(pub.key_expr)
     batch_n = cfg.worker.batch_transitions
     pending: list[Transitions] = []
     pending_n = 0
@@ -235,12 +342,40 @@ def _loop(
         if not pending_n:
             return
         msg = wire.TransitionMsg(
-            worker, me, seq, rollout.steps - pending_n, concat(pending), episodes
+            worker, me, seq, rollout.steps - pending_n, concat(pending), episodes, k
         )
-        pub.put(wire.encode_transitions(msg))
+        data = wire.encode_transitions(msg)
+        bus.put(pub, data, signer.tag(key, data))
         credit.spend(pending_n)
         seq += 1
         pending, pending_n, episodes = [], 0, []
+
+    def report() -> None:
+        """Metrics every worker.metrics_every_s, waiting for credit or not."""
+        nonlocal last_report, steps_at_report
+        now = time.monotonic()
+        if now - last_report < cfg.worker.metrics_every_s:
+            return
+        rate = (rollout.steps - steps_at_report) / (now - last_report)
+        rets = {name: round(float(np.mean(r)), 3) if r else None for name, r in recent.items()}
+        log.info(
+            "%d steps (%.0f/s), weights v%d, return(100) %s",
+            rollout.steps,
+            rate,
+            rollout.policy.version,
+            "  ".join(f"{name} {r}" for name, r in rets.items()),
+        )
+        record = {
+            "steps": rollout.steps,
+            "steps_per_s": round(rate, 1),
+            "version": rollout.policy.version,
+            "seq": seq,
+            "return_recent": rets,
+            "exploration": rollout.policy.exploration(),
+            "received": {name: r.snapshot() for name, r in received.items()},
+        }
+        metrics_pub.put(wire.encode_json(record))
+        last_report, steps_at_report = now, rollout.steps
 
     while not stop:
         msg = weights.take(rollout.policy.version)  # swap weights only between steps
@@ -250,6 +385,11 @@ def _loop(
             flush()  # send what credit covers, then wait for more
             since = last_log = time.monotonic()
             while not stop and not credit.wait(k, 0.5):
+                # A restarted learner's credit counts only once its weights are loaded.
+                msg = weights.take(rollout.policy.version)
+                if msg is not None:
+                    load_weights(rollout.policy, msg)
+                report()
                 if time.monotonic() - last_log > 2 * WAIT_LOG_S:
                     log.info("no credit from the learner for %.0f s: waiting (is it running?)",
                              time.monotonic() - since)  # fmt: skip
@@ -264,27 +404,7 @@ def _loop(
                 recent[team.name].append(sum(e.agent_returns[i] for i in team.members))
         if pending_n >= batch_n:
             flush()
-        now = time.monotonic()
-        if now - last_report >= 10.0:
-            rate = (rollout.steps - steps_at_report) / (now - last_report)
-            rets = {name: round(float(np.mean(r)), 3) if r else None for name, r in recent.items()}
-            log.info(
-                "%d steps (%.0f/s), weights v%d, return(100) %s",
-                rollout.steps,
-                rate,
-                rollout.policy.version,
-                "  ".join(f"{name} {r}" for name, r in rets.items()),
-            )
-            report = {
-                "steps": rollout.steps,
-                "steps_per_s": round(rate, 1),
-                "version": rollout.policy.version,
-                "seq": seq,
-                "return_recent": rets,
-                "exploration": rollout.policy.exploration(),
-            }
-            metrics_pub.put(wire.encode_json(report))
-            last_report, steps_at_report = now, rollout.steps
+        report()
     flush()
 
 
@@ -300,13 +420,13 @@ def run_evaluator(
     keys = bus.Keys(run_name)
     policy = acting_policy(cfg, cfg.seed)
     spec = policy.spec
-    weights = WeightsInbox(spec, policy)
+    trust = Trust(wire.Signer(load_secret()))
+    weights = WeightsInbox(spec, policy, trust)
     session = bus.open_client(link)
     started = time.monotonic()
     try:
         entities = [
-            bus.subscribe(session, keys.weights, weights.offer),
-            bus.subscribe(session, keys.ctl("stop"), lambda _k, d: stop.set("learner stopped")),
+            *listen(session, keys, trust, weights, StopInbox(stop, trust)),
             bus.declare_token(session, keys.alive("evaluator", incarnation())),
         ]
         pub = bus.metrics_publisher(session, keys.metrics("eval"))

@@ -101,3 +101,21 @@ def test_worker_for_another_env_refuses_the_weights(procs, router, client, endpo
     assert w.wait(60) == 1
     assert "trains another env spec" in w.output()
     assert "Traceback" not in w.output()
+
+
+def test_checkpoint_code_needs_allow_code(tmp_path: Path) -> None:
+    """A checkpoint is data: one whose stored config names code to import is refused unless
+    the user passes --allow-code (the checkpoint is read first, nothing imported)."""
+    import torch
+
+    ckpt = tmp_path / "evil.pt"
+    torch.save({"format": 2, "config": {"env": {"name": "torch.hub:load"}}}, ckpt)
+    out = marl("eval", "--checkpoint", str(ckpt))
+    assert_clean_error(out, "names code to import (env.name = 'torch.hub:load'): pass --allow-code")
+    scripted = tmp_path / "scripted.pt"
+    torch.save({"format": 2, "config": {"roster": {"a": {"function": "os:system"}}}}, scripted)
+    assert_clean_error(marl("eval", "--checkpoint", str(scripted)), "roster.a.function")
+    # A truncated checkpoint is one line too.
+    torch.save({"format": 2, "config": {}, "x": torch.zeros(10_000)}, ckpt)
+    ckpt.write_bytes(ckpt.read_bytes()[:20_000])
+    assert_clean_error(marl("eval", "--checkpoint", str(ckpt)), "not a readable checkpoint")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -165,9 +166,13 @@ def test_up_runs_scales_and_finishes(small_config, tmp_path, endpoint) -> None:
     try:
         session = bus.open_client(bus.Link((endpoint,), wait_s=30))
         workers_where(session, lambda s: len(s["workers"]) == 2, "two workers")
+        # `marl up` made the run's secret; an operator signs with it (run.secret, mode 0600).
+        secret = run_dir / "run.secret"
+        assert secret.stat().st_mode & 0o077 == 0
         scale = subprocess.run(
             [sys.executable, "-m", "services.cli", "scale", "3", "--connect", endpoint],
             cwd=ROOT, capture_output=True, text=True, timeout=60,
+            env={**os.environ, "MARL_RUN_SECRET_FILE": str(secret)},
         )  # fmt: skip
         assert scale.returncode == 0, scale.stderr
         st = workers_where(session, lambda s: sum(w["alive"] for w in s["workers"].values()) == 3,
@@ -178,8 +183,6 @@ def test_up_runs_scales_and_finishes(small_config, tmp_path, endpoint) -> None:
         if session is not None:
             session.close()
         if up.poll() is None:
-            import os
-
             os.killpg(up.pid, signal.SIGKILL)
             up.wait()
     assert up.returncode == 0, out

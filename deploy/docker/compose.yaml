@@ -13,7 +13,8 @@
 #
 # Variables (shell or deploy/docker/.env): MARL_RUN (run name, default "default"),
 # MARL_CONFIG (run config inside the image, default configs/simple_speaker_listener.toml),
-# MARL_ENVS (envs per worker, default 8), MARL_PORT (published router port, default 7447).
+# MARL_ENVS (envs per worker, default 8), MARL_PORT (published router port, default 7447),
+# MARL_RUN_SECRET (required: the run secret every process signs with).
 # The run configs are mounted from ../../configs, so an edit there needs only a restart.
 # With credentials and access control: add -f compose.auth.yaml (see that file).
 
@@ -25,6 +26,10 @@ x-marl: &marl
     context: ../..
     dockerfile: deploy/docker/Dockerfile
   init: true          # a tiny init as PID 1: signals reach marl, zombies are reaped
+  environment:
+    # The run secret signing weights and control (docs/robustness.md): required, e.g.
+    #   echo "MARL_RUN_SECRET=$(openssl rand -hex 32)" > .env
+    MARL_RUN_SECRET: ${MARL_RUN_SECRET:?set MARL_RUN_SECRET (see deploy/README.md)}
   stop_grace_period: 30s
   restart: unless-stopped
 

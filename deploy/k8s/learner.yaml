@@ -50,6 +50,11 @@ spec:
           env:
             - name: MARL_RUN        # run name: keys marl/<run>/..., files in runs/<run>
               value: default
+            - name: MARL_RUN_SECRET   # signs weights and control (docs/robustness.md)
+              valueFrom:
+                secretKeyRef:
+                  name: marl-run        # kubectl create secret generic marl-run \
+                  key: secret           #   --from-literal=secret=$(openssl rand -hex 32)
           # `marl learner` refuses a run dir that holds a checkpoint unless --resume is
           # given, and --resume needs one: pick by what is on the volume.
           command: ["/bin/sh", "-c"]

@@ -33,6 +33,11 @@ spec:
           env:
             - name: MARL_RUN        # must match the learner's
               value: default
+            - name: MARL_RUN_SECRET   # signs weights and control (docs/robustness.md)
+              valueFrom:
+                secretKeyRef:
+                  name: marl-run        # kubectl create secret generic marl-run \
+                  key: secret           #   --from-literal=secret=$(openssl rand -hex 32)
           args:
             - worker
             - --config

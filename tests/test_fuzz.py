@@ -1,0 +1,193 @@
+"""Fuzz: 10 000 generated messages on every topic a process reads. No process dies, and every
+message is counted under a reason (the learner's status `rejected` and workers' accepted
+messages; a worker's `received` counts in its metrics)."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import random
+import threading
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+
+from common import bus, wire
+from common import config as config_mod
+from common.specs import env_spec
+from services.runtime import OncePerReason
+from tests.conftest import wait_for
+from tests.test_chaos import SECRET, WorkerMetrics, learner_args, until, worker_args
+from tests.test_losses import random_transitions
+
+N = 10_000
+
+
+def mutate(rng: random.Random, data: bytes) -> bytes:
+    """One of: a flipped byte, a cut, a splice, random bytes, a random msgpack or JSON value."""
+    choice = rng.randrange(7)
+    b = bytearray(data)
+    if choice == 0 and b:
+        for _ in range(rng.randint(1, 4)):
+            b[rng.randrange(len(b))] = rng.randrange(256)
+        return bytes(b)
+    if choice == 1:
+        return bytes(b[: rng.randrange(len(b) + 1)])
+    if choice == 2 and b:
+        i = rng.randrange(len(b))
+        return bytes(b[:i] + rng.randbytes(rng.randint(1, 16)) + b[i:])
+    if choice == 3:
+        return rng.randbytes(rng.randint(0, 64))
+    if choice == 4:
+        return msgpack.packb(random_value(rng, 3))
+    if choice == 5:
+        return json.dumps(random_value(rng, 3, json_only=True)).encode()
+    return data
+
+
+def random_value(rng: random.Random, depth: int, json_only: bool = False) -> Any:
+    kinds = ["int", "float", "str", "none", "list", "dict"] + ([] if json_only else ["bytes"])
+    kind = rng.choice(kinds if depth else kinds[:4])
+    if kind == "int":
+        return rng.choice([0, -1, 1, 2**62, -(2**63), rng.randint(-1000, 1000)])
+    if kind == "float":
+        return rng.choice(
+            [0.0, 1e308, -1e308, 0.5, float("nan")] if not json_only else [0.5, 1e308]
+        )
+    if kind == "str":
+        return rng.choice(["", "schema", "kind", "weights", "transitions", "x" * 70, "w0"])
+    if kind == "bytes":
+        return rng.randbytes(rng.randint(0, 32))
+    if kind == "list":
+        return [random_value(rng, depth - 1, json_only) for _ in range(rng.randint(0, 4))]
+    if kind == "dict":
+        return {
+            rng.choice(
+                ["schema", "kind", "n", "seq", "learner", "workers", "reason", "a"]
+            ): random_value(rng, depth - 1, json_only)
+            for _ in range(rng.randint(0, 4))
+        }
+    return None
+
+
+@pytest.fixture
+def secret(monkeypatch: pytest.MonkeyPatch) -> wire.Signer:
+    monkeypatch.setenv(wire.SECRET_ENV, SECRET)
+    return wire.Signer(SECRET.encode())
+
+
+def test_fuzz_every_topic(procs, router, client, endpoint, small_config, tmp_path: Path,
+                          secret: wire.Signer) -> None:  # fmt: skip
+    learner = procs("learner", learner_args(small_config, endpoint, tmp_path / "run"))
+    w0 = procs("w0", worker_args(small_config, endpoint, "w0"))
+    metrics = WorkerMetrics(client)
+    st = until(client, lambda s: s["updates"] > 10, "training")
+    rng = random.Random(0)
+    keys = bus.Keys("default")
+    spec = env_spec(config_mod.load(small_config).env)
+
+    def send(key: str, template: bytes, publisher: Any) -> None:
+        for i in range(N):
+            data = mutate(rng, template)
+            # Most are signed (so the decoders behind the signature are exercised), some not.
+            tag = secret.tag(key, data) if i % 10 else rng.choice([None, rng.randbytes(32)])
+            bus.put(publisher, data, tag)
+
+    # Transitions, to the learner.
+    good = wire.encode_transitions(
+        wire.TransitionMsg(
+            "fuzz", "i1", 0, 0, random_transitions(3, spec=spec), [(25, (-1.0,) * spec.n_agents)]
+        )
+    )
+    send(keys.transitions("fuzz"), good, bus.data_publisher(client, keys.transitions("fuzz")))
+    # Weights, credit and stop, to the worker, as from a learner that is not the run's.
+    weights = wire.encode_weights(
+        wire.WeightsMsg(
+            10**9, 0, st["spec"], "not-the-learner", {"all": [{"w": np.zeros(3, np.float32)}]}
+        )
+    )
+    send(keys.weights, weights, bus.data_publisher(client, keys.weights))  # BLOCK: all arrive
+    credit = wire.encode_json({"learner": "not-the-learner", "workers": {"w0": [1, 10**6]}})
+    send(keys.ctl("credit"), credit, bus.data_publisher(client, keys.ctl("credit")))
+    stop = wire.encode_json({"reason": "fuzz", "learner": "not-the-learner"})
+    send(keys.ctl("stop"), stop, bus.data_publisher(client, keys.ctl("stop")))
+    # Liveliness: odd worker names.
+    tokens = [bus.declare_token(client, keys.alive("worker", name))
+              for name in ["a" * 65, "ok-1", "x.y", "-", "_" * 64]]  # fmt: skip
+
+    seen: dict[str, Any] = {}
+
+    def learner_counted() -> dict[str, Any] | None:
+        replies = bus.query(client, keys.status)  # may be slow while the flood drains
+        if not replies:
+            return None
+        s = wire.decode_status(replies[0][1])
+        # Every message taken in is accepted (a worker's `messages`) or refused by reason;
+        # `bad_name` is the one liveliness token refused below, not a message.
+        accepted = sum(w["messages"] for w in s["workers"].values())
+        counted = sum(s["rejected"].values()) - s["rejected"].get("bad_name", 0) + accepted
+        seen.update(rejected=s["rejected"], accepted=accepted, counted=counted,
+                    messages_in=s["messages_in"])  # fmt: skip
+        fuzz_done = s["messages_in"] - s["workers"]["w0"]["messages"] >= N
+        return s if fuzz_done and counted == s["messages_in"] else None
+
+    try:
+        st = wait_for(learner_counted, 60, "the learner to count every fuzz message")
+    except AssertionError:
+        raise AssertionError(f"counted {seen}") from None
+    assert st["rejected"].get("internal", 0) == 0, st["rejected"]
+    assert st["rejected"].get("bad_name", 0) == 1  # the 65-character name
+
+    def worker_counted() -> bool:
+        return all(
+            sum(metrics.received("w0", t).values()) >= N for t in ("weights", "credit", "stop")
+        )
+
+    try:
+        wait_for(worker_counted, 90, "the worker to count every fuzz message")
+    except AssertionError:
+        raise AssertionError(f"counted {metrics.latest.get('w0', {}).get('received')}") from None
+    for topic in ("weights", "credit", "stop"):
+        assert "internal" not in metrics.received("w0", topic)
+    assert learner.popen.poll() is None and w0.popen.poll() is None
+    before = st["updates"]
+    until(client, lambda s: s["updates"] > before + 20, "training after the fuzz", 60)
+    for t in tokens:
+        t.undeclare()
+
+
+def test_fuzz_decoders_in_process() -> None:
+    """Status replies (monitor, marl up), ctl/scale (marl up), metrics (monitor), and the wire
+    decoders themselves: only WireError, never another exception."""
+    from services.monitor import Watch, render
+
+    rng = random.Random(1)
+    spec = env_spec(config_mod.from_dict({}).env)
+    good_status = json.dumps({"run": "r", "state": "training", "version": 1, "updates": 1,
+        "transitions": 1, "replay_size": 1, "samples_per_insert": 1.0,
+        "target_samples_per_insert": 1.0, "updates_per_s": 1.0, "transitions_per_s": 1.0,
+        "episodes": 0, "workers": {"w": {"alive": True, "transitions": 1, "last_seq": 0,
+        "gaps": 0, "lag": 0.0}}, "rejected": {}, "elapsed_s": 1.0, "env": "e",
+        "learner": "l"}).encode()  # fmt: skip
+    good_t = wire.encode_transitions(
+        wire.TransitionMsg("w", "i", 0, 0, random_transitions(2, spec=spec))
+    )
+    watch = Watch.__new__(Watch)  # its message handler alone, without a session
+    watch.keys, watch.lock = bus.Keys("r"), threading.Lock()
+    watch.counts, watch.metrics, watch.weights_version = defaultdict(lambda: [0, 0]), {}, None
+    watch.refused = OncePerReason("monitor input")
+    for _ in range(N):
+        for fn, template in [
+            (wire.decode_status, good_status),
+            (wire.decode_scale, b'{"workers": 3}'),
+            (lambda d: wire.decode_transitions(d, spec), good_t),
+        ]:
+            with contextlib.suppress(wire.WireError):
+                fn(mutate(rng, template))
+        watch.on_sample("marl/r/metrics/eval", mutate(rng, b'{"version": 1, "return": -3.0}'))
+    snap = {"run": "r", "status": None, "metrics": watch.metrics, "topics": {}, "alive": {}}
+    assert render(snap)
