@@ -23,7 +23,8 @@ def transition_msgs(draw: st.DrawFn) -> wire.TransitionMsg:
     t = random_transitions(n, SPEC, seed)
     t.version[:] = np.random.default_rng(seed).integers(0, 10**6, n)
     returns = st.tuples(floats.map(float), floats.map(float))
-    episodes = draw(st.lists(st.tuples(st.integers(1, 25), returns), max_size=5))
+    # a message holds at most one finished episode per transition
+    episodes = draw(st.lists(st.tuples(st.integers(1, 25), returns), max_size=min(5, n)))
     worker = draw(st.from_regex(r"[A-Za-z0-9_.\-]{1,64}", fullmatch=True))
     return wire.TransitionMsg(
         worker, "inc-1", draw(st.integers(0, 2**40)), draw(st.integers(0, 2**40)), t, episodes
@@ -171,5 +172,6 @@ def test_json_codec() -> None:
         with pytest.raises(WireError) as e:
             wire.decode_json(bad)
         assert e.value.reason == reason
-    with pytest.raises(ValueError):
-        wire.encode_json({"x": float("nan")})  # never put NaN on the wire
+    # never NaN on the wire (JSON has none): non-finite numbers go as null
+    assert wire.decode_json(wire.encode_json({"x": float("nan"), "y": [float("inf"), 1.0]})) == {
+        "x": None, "y": [None, 1.0]}  # fmt: skip
