@@ -215,10 +215,6 @@ class LearnerCore:
             self.tuner.after_update(time.perf_counter() - started)
         return metrics
 
-    @property
-    def threads(self) -> int:
-        return torch.get_num_threads()
-
     def close(self) -> None:
         """Stop the prefetching thread (an unfinished sample is dropped)."""
         if self.prefetcher is not None:
