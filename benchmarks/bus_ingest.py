@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import os
 import queue
-import socket
 import subprocess
 import sys
 import time
@@ -28,6 +27,7 @@ from common import bus, wire  # noqa: E402
 from common import config as config_mod  # noqa: E402
 from common.replay import JointReplay  # noqa: E402
 from common.specs import env_spec  # noqa: E402
+from services.launcher import free_port  # noqa: E402
 
 PUBLISHER = """
 import sys, time
@@ -52,12 +52,6 @@ for s in range({messages}):
     pub.put(data)
 session.close()
 """
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def main() -> int:

@@ -23,7 +23,6 @@ import os
 import random
 import secrets
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -34,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from common import bus, wire  # noqa: E402
+from services.launcher import free_port  # noqa: E402
 
 CONFIG = """
 seed = 0
@@ -56,12 +56,6 @@ worker_timeout_s = 3.0
 envs = 2
 batch_transitions = 50
 """
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class Run:
