@@ -273,9 +273,11 @@ def serve(
 def query_signed(
     session: zenoh.Session, key: str, timeout_s: float = 2.0
 ) -> list[tuple[str, bytes, bytes | None]]:
-    """Every ok reply to a get on `key` within the timeout, with its attachment."""
+    """Every ok reply to a get on `key` within the timeout, with its attachment. Without
+    consolidation: by default a get keeps one reply per key, so a rogue replier hid the real
+    status (or weights) in 12 of 20 gets measured here."""
     out = []
-    for reply in session.get(key, timeout=timeout_s):
+    for reply in session.get(key, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE):
         if reply.ok is not None:
             out.append((str(reply.ok.key_expr), payload(reply.ok), attachment(reply.ok)))
     return out

@@ -71,12 +71,15 @@ class Watch:
     def status(self) -> dict[str, Any] | None:
         """The learner's status: the first reply that is a well-formed status (a rogue reply
         on the queryable is refused and counted, not shown)."""
+        good = None
         for _, data in bus.query(self.session, self.keys.status, timeout_s=2.0):
             try:
-                return wire.decode_status(data)
-            except wire.WireError as e:
+                status = wire.decode_status(data)
+            except wire.WireError as e:  # every bad reply is counted, whatever came first
                 self.refused(e.reason, f"status reply: {e.detail}")
-        return None
+                continue
+            good = good or status
+        return good
 
     def snapshot(self) -> dict[str, Any]:
         now = time.monotonic()
