@@ -279,17 +279,23 @@ def test_poison_is_refused_and_counted(procs, router, client, endpoint, small_co
 
     # 3 bytes on ctl/stop, a forged stop, forged weights with the learner's id and a huge
     # version, a forged credit grant: all unsigned; the workers go on.
-    bus.control_publisher(client, keys.ctl("stop")).put(b"abc")
-    bus.control_publisher(client, keys.ctl("stop")).put(
-        wire.encode_json({"reason": "forged", "learner": st["learner"]}))  # fmt: skip
     forged = wire.encode_weights(
         wire.WeightsMsg(
             10**12, 0, st["spec"], st["learner"], {"all": [{"w": np.zeros(1, np.float32)}]}
         )
     )
-    bus.broadcast_publisher(client, keys.weights).put(forged)
-    bus.control_publisher(client, keys.ctl("credit")).put(
-        wire.encode_json({"learner": st["learner"], "workers": {"w0": [99, 10**9]}}))  # fmt: skip
+    stop_pub = bus.control_publisher(client, keys.ctl("stop"))
+    credit_pub = bus.control_publisher(client, keys.ctl("credit"))
+    weights_pub = bus.broadcast_publisher(client, keys.weights)
+
+    def forge() -> None:  # control goes best-effort (DROP): send again until it is counted
+        stop_pub.put(b"abc")
+        stop_pub.put(wire.encode_json({"reason": "forged", "learner": st["learner"]}))
+        weights_pub.put(forged)
+        grant = {"learner": st["learner"], "workers": {"w0": [99, 10**9]}}
+        credit_pub.put(wire.encode_json(grant))
+
+    forge()
 
     # Transitions: a huge finite return, absurd actions, a negative episode length, a seq jump,
     # 3.9 MiB of nested empty arrays, one unsigned message.
@@ -330,10 +336,13 @@ def test_poison_is_refused_and_counted(procs, router, client, endpoint, small_co
     assert '"bad_type"' in out.stdout or '"missing_field"' in out.stdout
 
     # The worker refused each forgery, counted by reason, and kept training within its bound.
-    wait_for(lambda: metrics.received("w0", "stop").get("bad_signature", 0) >= 2
-             and metrics.received("w0", "credit").get("bad_signature", 0) >= 1
-             and metrics.received("w0", "weights").get("bad_signature", 0) >= 1,
-             10, "the worker's refusals in its metrics")  # fmt: skip
+    def refused() -> bool:
+        forge()
+        return (metrics.received("w0", "stop").get("bad_signature", 0) >= 2
+                and metrics.received("w0", "credit").get("bad_signature", 0) >= 1
+                and metrics.received("w0", "weights").get("bad_signature", 0) >= 1)  # fmt: skip
+
+    wait_for(refused, 30, "the worker's refusals in its metrics", every=0.5)
     before = status(client)
     assert before is not None
     st = until(client, lambda s: s["updates"] > before["updates"] + 50, "training goes on")
