@@ -20,10 +20,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from common import config as config_mod  # noqa: E402
-from common.evaluation import evaluate  # noqa: E402
-from common.learner import LearnerCore, learn  # noqa: E402
-from common.rollout import Policy  # noqa: E402
+from marl_zenoh import config as config_mod  # noqa: E402
+from marl_zenoh.evaluation import evaluate  # noqa: E402
+from marl_zenoh.learner import LearnerCore, learn  # noqa: E402
+from marl_zenoh.rollout import Policy  # noqa: E402
 
 
 def main() -> int:

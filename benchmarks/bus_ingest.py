@@ -23,17 +23,17 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from common import bus, wire  # noqa: E402
-from common import config as config_mod  # noqa: E402
-from common.replay import JointReplay  # noqa: E402
-from common.specs import env_spec  # noqa: E402
-from services.launcher import free_port  # noqa: E402
+from marl_zenoh import bus, wire  # noqa: E402
+from marl_zenoh import config as config_mod  # noqa: E402
+from marl_zenoh.replay import JointReplay  # noqa: E402
+from marl_zenoh.services.launcher import free_port  # noqa: E402
+from marl_zenoh.specs import env_spec  # noqa: E402
 
 PUBLISHER = """
 import sys, time
 sys.path.insert(0, {root!r})
-from common import bus, wire, config as config_mod
-from common.specs import env_spec
+from marl_zenoh import bus, wire, config as config_mod
+from marl_zenoh.specs import env_spec
 from tests.builders import random_transitions
 cfg = config_mod.load({config!r})
 spec = env_spec(cfg.env)
@@ -65,7 +65,8 @@ def main() -> int:
     n = cfg.worker.batch_transitions
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    router = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--listen",
+    router = subprocess.Popen([sys.executable, "-m", "marl_zenoh.services.cli",
+                               "router", "--listen",
                                endpoint], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL)  # fmt: skip
     pubs: list[subprocess.Popen[str]] = []

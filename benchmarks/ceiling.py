@@ -28,8 +28,8 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from common.config import EnvConfig  # noqa: E402
-from common.specs import make_env  # noqa: E402
+from marl_zenoh.config import EnvConfig  # noqa: E402
+from marl_zenoh.specs import make_env  # noqa: E402
 
 CYCLES = 25
 

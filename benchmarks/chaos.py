@@ -32,8 +32,8 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from common import bus, wire  # noqa: E402
-from services.launcher import free_port  # noqa: E402
+from marl_zenoh import bus, wire  # noqa: E402
+from marl_zenoh.services.launcher import free_port  # noqa: E402
 
 CONFIG = """
 seed = 0
@@ -73,7 +73,7 @@ class Run:
     def start(self, name: str, args: list[str]) -> None:
         log = (self.out / "logs" / f"{name}.log").open("ab")
         self.procs[name] = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", *args], cwd=ROOT, env=self.env,
+            [sys.executable, "-m", "marl_zenoh.services.cli", *args], cwd=ROOT, env=self.env,
             stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             start_new_session=True,
         )  # fmt: skip

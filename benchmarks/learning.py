@@ -23,9 +23,9 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from common import config as config_mod  # noqa: E402
-from common.evaluation import evaluate  # noqa: E402
-from common.learner import policy_from_checkpoint  # noqa: E402
+from marl_zenoh import config as config_mod  # noqa: E402
+from marl_zenoh.evaluation import evaluate  # noqa: E402
+from marl_zenoh.learner import policy_from_checkpoint  # noqa: E402
 
 # Summed-return levels (measured over 1000 episodes; simple_v3 here on the evaluation seeds).
 LEVELS: dict[str, dict[str, float]] = {
@@ -112,7 +112,7 @@ def main() -> int:
     overrides = [f"seed={a.seed}", f"learner.max_seconds={a.minutes * 60}",
                  f"eval.every_s={a.eval_every}", "learner.max_env_steps=0", *a.set]  # fmt: skip
     cfg = config_mod.load(a.config, overrides)
-    cmd = [sys.executable, "-m", "services.cli", "up", "--config", a.config, "--workers",
+    cmd = [sys.executable, "-m", "marl_zenoh.services.cli", "up", "--config", a.config, "--workers",
            str(a.workers), "--eval", "--run", f"bench-{name}-s{a.seed}", "--run-dir", str(run_dir),
            "--every", "15"]  # fmt: skip
     for o in overrides:

@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from chaos import CONFIG, Run, free_port  # noqa: E402
 
-from common import bus, wire  # noqa: E402
+from marl_zenoh import bus, wire  # noqa: E402
 
 
 def rss_mb(pid: int) -> float | None:

@@ -19,8 +19,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from common.learner import policy_from_checkpoint  # noqa: E402
-from common.rollout import VectorEnv, env_actions  # noqa: E402
+from marl_zenoh.learner import policy_from_checkpoint  # noqa: E402
+from marl_zenoh.rollout import VectorEnv, env_actions  # noqa: E402
 
 
 def main() -> int:

@@ -28,9 +28,9 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as `marl` sets it, before
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from common import config as config_mod  # noqa: E402
-from common.learner import LearnerCore, torch_threads  # noqa: E402
-from common.specs import env_spec  # noqa: E402
+from marl_zenoh import config as config_mod  # noqa: E402
+from marl_zenoh.learner import LearnerCore, torch_threads  # noqa: E402
+from marl_zenoh.specs import env_spec  # noqa: E402
 from tests.builders import random_transitions  # noqa: E402
 
 BASELINE = ["learner.precision=fp32", "learner.threads=1", "learner.prefetch=false"]

@@ -23,12 +23,12 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from common import config as config_mod  # noqa: E402
-from common import wire  # noqa: E402
-from common.replay import concat  # noqa: E402
-from common.rollout import JointPolicy, Rollout, VectorEnv, env_seeds  # noqa: E402
-from common.roster import resolve  # noqa: E402
-from common.specs import env_spec, make_env  # noqa: E402
+from marl_zenoh import config as config_mod  # noqa: E402
+from marl_zenoh import wire  # noqa: E402
+from marl_zenoh.replay import concat  # noqa: E402
+from marl_zenoh.rollout import JointPolicy, Rollout, VectorEnv, env_seeds  # noqa: E402
+from marl_zenoh.roster import resolve  # noqa: E402
+from marl_zenoh.specs import env_spec, make_env  # noqa: E402
 
 
 def raw(cfg: config_mod.RunConfig, k: int, seconds: float) -> float:

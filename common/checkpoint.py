@@ -17,10 +17,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from common import config as config_mod
-from common.config import ConfigError, RunConfig
-from common.roster import DEFAULT_TEAM, Team, resolve
-from common.specs import AgentSpec, EnvSpec
+from marl_zenoh import config as config_mod
+from marl_zenoh.config import ConfigError, RunConfig
+from marl_zenoh.roster import DEFAULT_TEAM, Team, resolve
+from marl_zenoh.specs import AgentSpec, EnvSpec
 
 FORMAT = 2
 
@@ -121,7 +121,7 @@ def frozen_actor(
 ) -> Callable[[np.ndarray], np.ndarray]:
     """Agent `source`'s policy from a checkpoint, acting without noise for `agent`, who must
     observe and act alike; a one-line ConfigError otherwise."""
-    from common.algorithms.kinds import policy_for
+    from marl_zenoh.algorithms.kinds import policy_for
 
     path = Path(checkpoint)
     state = load(path)

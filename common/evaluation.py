@@ -13,9 +13,9 @@ from typing import Any
 
 import numpy as np
 
-from common.config import EnvConfig
-from common.rollout import Episode, JointPolicy, VectorEnv
-from common.specs import EnvSpec
+from marl_zenoh.config import EnvConfig
+from marl_zenoh.rollout import Episode, JointPolicy, VectorEnv
+from marl_zenoh.specs import EnvSpec
 
 
 def _dist(a: Any, b: Any) -> float:

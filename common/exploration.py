@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from common.config import AlgoConfig
+from marl_zenoh.config import AlgoConfig
 
 
 def linear(start: float, final: float, steps: int, t: int) -> float:

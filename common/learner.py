@@ -21,15 +21,15 @@ from typing import Any
 import numpy as np
 import torch
 
-from common import checkpoint
-from common import config as config_mod
-from common.algorithms.base import Batch, Params, TeamLearner, to_batch
-from common.algorithms.kinds import learner_for
-from common.config import ConfigError, LearnerConfig, RunConfig
-from common.replay import JointReplay, Transitions
-from common.rollout import Episode, JointPolicy, Rollout, VectorEnv, env_seeds, team_seed
-from common.roster import Team, digest, resolve
-from common.specs import EnvSpec, env_spec
+from marl_zenoh import checkpoint
+from marl_zenoh import config as config_mod
+from marl_zenoh.algorithms.base import Batch, Params, TeamLearner, to_batch
+from marl_zenoh.algorithms.kinds import learner_for
+from marl_zenoh.config import ConfigError, LearnerConfig, RunConfig
+from marl_zenoh.replay import JointReplay, Transitions
+from marl_zenoh.rollout import Episode, JointPolicy, Rollout, VectorEnv, env_seeds, team_seed
+from marl_zenoh.roster import Team, digest, resolve
+from marl_zenoh.specs import EnvSpec, env_spec
 
 
 def torch_threads(lc: LearnerConfig) -> int:

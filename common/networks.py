@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from common.specs import EnvSpec
+from marl_zenoh.specs import EnvSpec
 
 
 class MLP(nn.Sequential):

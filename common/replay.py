@@ -16,7 +16,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from common.specs import AgentSpec, EnvSpec
+from marl_zenoh.specs import AgentSpec, EnvSpec
 
 
 class Transitions(NamedTuple):

@@ -9,12 +9,12 @@ from typing import Any
 
 import numpy as np
 
-from common.algorithms.base import Params, TeamPolicy
-from common.algorithms.kinds import policy_for
-from common.config import EnvConfig
-from common.replay import Transitions, concat, select
-from common.roster import Team
-from common.specs import EnvSpec, flatten_obs, make_env
+from marl_zenoh.algorithms.base import Params, TeamPolicy
+from marl_zenoh.algorithms.kinds import policy_for
+from marl_zenoh.config import EnvConfig
+from marl_zenoh.replay import Transitions, concat, select
+from marl_zenoh.roster import Team
+from marl_zenoh.specs import EnvSpec, flatten_obs, make_env
 
 
 def team_seed(seed: int, index: int) -> int:

@@ -11,8 +11,8 @@ import hashlib
 import json
 from dataclasses import dataclass
 
-from common.config import FIXED_KINDS, AlgoConfig, ConfigError, RunConfig, TeamConfig, team_algo
-from common.specs import AgentSpec, EnvSpec
+from marl_zenoh.config import FIXED_KINDS, AlgoConfig, ConfigError, RunConfig, TeamConfig, team_algo
+from marl_zenoh.specs import AgentSpec, EnvSpec
 
 DEFAULT_TEAM = "all"
 

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from common.config import ConfigError, EnvConfig
+from marl_zenoh.config import ConfigError, EnvConfig
 
 _MPE_NAME = re.compile(r"^simple(_[a-z]+)*_v\d+$")
 

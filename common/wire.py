@@ -18,8 +18,8 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from common.replay import FIELDS, Field, Transitions
-from common.specs import EnvSpec
+from marl_zenoh.replay import FIELDS, Field, Transitions
+from marl_zenoh.specs import EnvSpec
 
 SCHEMA = 2
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024

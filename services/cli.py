@@ -9,10 +9,10 @@ import socket
 import sys
 from pathlib import Path
 
-from common import config as config_mod
-from common.bus import BusError, Link
-from common.config import ConfigError
-from services.runtime import setup_logging
+from marl_zenoh import config as config_mod
+from marl_zenoh.bus import BusError, Link
+from marl_zenoh.config import ConfigError
+from marl_zenoh.services.runtime import setup_logging
 
 DEFAULT_RUN = "default"
 
@@ -142,19 +142,19 @@ def main(argv: list[str] | None = None) -> int:
 
 def _dispatch(a: argparse.Namespace) -> int:
     if a.cmd == "router":
-        from services import router
+        from marl_zenoh.services import router
 
         if not a.listen and not a.config:
             a.listen = ["tcp/127.0.0.1:7447"]
         return router.run(a.listen, a.config)
     if a.cmd == "learner":
-        from services import learner
+        from marl_zenoh.services import learner
 
         cfg = config_mod.load(a.config, a.set)
         run_dir = Path(a.run_dir or f"runs/{a.run}")
         return learner.run(cfg, _link(a), a.run, run_dir, a.resume)
     if a.cmd == "worker":
-        from services import worker
+        from marl_zenoh.services import worker
 
         cfg = config_mod.load(a.config, a.set)
         envs = a.envs if a.envs is not None else cfg.worker.envs
@@ -165,15 +165,15 @@ def _dispatch(a: argparse.Namespace) -> int:
     if a.cmd == "eval":
         return _eval(a)
     if a.cmd == "monitor":
-        from services import monitor
+        from marl_zenoh.services import monitor
 
         return monitor.run(_link(a), a.run, a.once, a.json, a.window)
     if a.cmd == "up":
-        from services import launcher
+        from marl_zenoh.services import launcher
 
         if a.workers < 0:
             raise ConfigError(f"--workers must be >= 0, got {a.workers}")
-        from services.worker import acting_policy
+        from marl_zenoh.services.worker import acting_policy
 
         acting_policy(config_mod.load(a.config, a.set), 0)  # fail here, not in every child
         run_dir = Path(a.run_dir or f"runs/{a.run}")
@@ -186,12 +186,12 @@ def _dispatch(a: argparse.Namespace) -> int:
             _config_args(a), a.workers, a.envs, a.run, run_dir, a.listen, a.eval, a.resume, a.every
         )
     if a.cmd == "play":
-        from services import play
+        from marl_zenoh.services import play
 
         return play.run_cli(config_mod.load(a.config, a.set), a.human, a.checkpoint, a.episodes)
     if a.cmd == "scale":
-        from common import bus, wire
-        from services.runtime import load_secret
+        from marl_zenoh import bus, wire
+        from marl_zenoh.services.runtime import load_secret
 
         signer = wire.Signer(load_secret())
         session = bus.open_client(_link(a))
@@ -225,9 +225,9 @@ def code_in_checkpoint(state: dict[str, object]) -> list[str]:
 
 def _eval(a: argparse.Namespace) -> int:
     if a.checkpoint:
-        from common import checkpoint
-        from common.evaluation import evaluate
-        from common.learner import policy_from_checkpoint
+        from marl_zenoh import checkpoint
+        from marl_zenoh.evaluation import evaluate
+        from marl_zenoh.learner import policy_from_checkpoint
 
         code = code_in_checkpoint(checkpoint.load(Path(a.checkpoint)))
         if code and not a.allow_code:
@@ -244,7 +244,7 @@ def _eval(a: argparse.Namespace) -> int:
         return 0
     if not a.connect or not a.config:
         raise ConfigError("eval needs --checkpoint, or --config and --connect for a live run")
-    from services import worker
+    from marl_zenoh.services import worker
 
     cfg = config_mod.load(a.config, a.set)
     out = Path(a.out) if a.out else None

@@ -14,9 +14,9 @@ import time
 from pathlib import Path
 from typing import IO, Any
 
-from common import bus, wire
-from common.evaluation import summary
-from services.runtime import PARENT_ENV, OncePerReason, StopFlag, load_secret, log
+from marl_zenoh import bus, wire
+from marl_zenoh.evaluation import summary
+from marl_zenoh.services.runtime import PARENT_ENV, OncePerReason, StopFlag, load_secret, log
 
 SECRET_FILE = "run.secret"  # in the run dir, mode 0600: what a hand-started process needs
 
@@ -47,7 +47,7 @@ class Child:
         self.name = name
         self.log_path = log_dir / f"{name}.log"
         self.log_file: IO[bytes] = self.log_path.open("ab")
-        cmd = [sys.executable, "-m", "services.cli", *args]
+        cmd = [sys.executable, "-m", "marl_zenoh.services.cli", *args]
         # Own process group: a terminal's Ctrl-C reaches only the launcher, which then stops the
         # children in order (learner first, so it checkpoints and tells workers to stop).
         self.proc = subprocess.Popen(

@@ -15,12 +15,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from common import bus, wire
-from common import config as config_mod
-from common.config import ConfigError, RunConfig
-from common.learner import LearnerCore, torch_threads
-from common.specs import env_spec
-from services.runtime import OncePerReason, StopFlag, incarnation, load_secret, log
+from marl_zenoh import bus, wire
+from marl_zenoh import config as config_mod
+from marl_zenoh.config import ConfigError, RunConfig
+from marl_zenoh.learner import LearnerCore, torch_threads
+from marl_zenoh.services.runtime import OncePerReason, StopFlag, incarnation, load_secret, log
+from marl_zenoh.specs import env_spec
 
 INBOX_MESSAGES = 4096  # bounded; a full inbox blocks the callback: back-pressure, not growth
 CREDIT_EVERY_S = 0.02

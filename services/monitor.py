@@ -9,10 +9,10 @@ import time
 from collections import defaultdict
 from typing import Any
 
-from common import bus, wire
-from common.evaluation import summary
-from services.launcher import returns_text
-from services.runtime import OncePerReason, StopFlag
+from marl_zenoh import bus, wire
+from marl_zenoh.evaluation import summary
+from marl_zenoh.services.launcher import returns_text
+from marl_zenoh.services.runtime import OncePerReason, StopFlag
 
 MAX_METRICS_SOURCES = 1024  # metrics keys remembered; more are counted, not kept
 

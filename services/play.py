@@ -15,13 +15,13 @@ from typing import Any
 
 import numpy as np
 
-from common import checkpoint as ckpt
-from common.algorithms.fixed import HumanPolicy
-from common.config import ConfigError, RunConfig, TeamConfig
-from common.rollout import JointPolicy
-from common.roster import Team, resolve
-from common.specs import EnvSpec, env_spec, flatten_obs, make_env
-from services.runtime import StopFlag
+from marl_zenoh import checkpoint as ckpt
+from marl_zenoh.algorithms.fixed import HumanPolicy
+from marl_zenoh.config import ConfigError, RunConfig, TeamConfig
+from marl_zenoh.rollout import JointPolicy
+from marl_zenoh.roster import Team, resolve
+from marl_zenoh.services.runtime import StopFlag
+from marl_zenoh.specs import EnvSpec, env_spec, flatten_obs, make_env
 
 KEYS = {"left": "K_LEFT", "right": "K_RIGHT", "up": "K_UP", "down": "K_DOWN"}
 

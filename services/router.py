@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from common import bus
-from services.runtime import StopFlag, log
+from marl_zenoh import bus
+from marl_zenoh.services.runtime import StopFlag, log
 
 
 def run(listen: list[str], config_file: str | None) -> int:

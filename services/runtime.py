@@ -61,11 +61,11 @@ class StopFlag:
 
 
 def load_secret() -> bytes | None:
-    """The run secret signing weights and control (common.wire.Signer): MARL_RUN_SECRET, or
+    """The run secret signing weights and control (marl_zenoh.wire.Signer): MARL_RUN_SECRET, or
     the file MARL_RUN_SECRET_FILE names; None when neither is set. An unreadable or empty file
     is a one-line ConfigError."""
-    from common.config import ConfigError
-    from common.wire import SECRET_ENV, SECRET_FILE_ENV
+    from marl_zenoh.config import ConfigError
+    from marl_zenoh.wire import SECRET_ENV, SECRET_FILE_ENV
 
     value = os.environ.get(SECRET_ENV, "")
     if value:

@@ -14,14 +14,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from common import bus, wire
-from common.config import ConfigError, RunConfig
-from common.evaluation import evaluate, summary
-from common.replay import Transitions, concat
-from common.rollout import JointPolicy, Rollout, VectorEnv, env_seeds
-from common.roster import Team, digest, resolve
-from common.specs import EnvSpec, env_spec
-from services.runtime import OncePerReason, StopFlag, incarnation, load_secret, log
+from marl_zenoh import bus, wire
+from marl_zenoh.config import ConfigError, RunConfig
+from marl_zenoh.evaluation import evaluate, summary
+from marl_zenoh.replay import Transitions, concat
+from marl_zenoh.rollout import JointPolicy, Rollout, VectorEnv, env_seeds
+from marl_zenoh.roster import Team, digest, resolve
+from marl_zenoh.services.runtime import OncePerReason, StopFlag, incarnation, load_secret, log
+from marl_zenoh.specs import EnvSpec, env_spec
 
 WAIT_LOG_S = 5.0
 

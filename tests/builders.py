@@ -1,4 +1,4 @@
-"""Test builders derived from the transition schema (common.replay.FIELDS) and the roster."""
+"""Test builders derived from the transition schema (marl_zenoh.replay.FIELDS) and the roster."""
 
 from __future__ import annotations
 
@@ -6,12 +6,12 @@ from typing import Any
 
 import numpy as np
 
-from common import config
-from common.algorithms.maddpg import MADDPG
-from common.learner import joint_update
-from common.replay import Field, Transitions, build
-from common.roster import Team, resolve
-from common.specs import AgentSpec, EnvSpec
+from marl_zenoh import config
+from marl_zenoh.algorithms.maddpg import MADDPG
+from marl_zenoh.learner import joint_update
+from marl_zenoh.replay import Field, Transitions, build
+from marl_zenoh.roster import Team, resolve
+from marl_zenoh.specs import AgentSpec, EnvSpec
 
 
 def random_transitions(n: int, spec: EnvSpec, seed: int = 0) -> Transitions:

@@ -71,7 +71,7 @@ class Proc:
         self.log = log_dir / f"{name}.log"
         self._file = self.log.open("wb")
         self.popen = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", *args],
+            [sys.executable, "-m", "marl_zenoh.services.cli", *args],
             cwd=ROOT,
             stdout=self._file,
             stderr=subprocess.STDOUT,
@@ -137,7 +137,7 @@ def router(procs: Callable[[str, list[str]], Proc], endpoint: str) -> Proc:
 
 @pytest.fixture
 def client(router: Proc, endpoint: str) -> Iterator[Any]:
-    from common import bus
+    from marl_zenoh import bus
 
     session = bus.open_client(bus.Link((endpoint,), wait_s=10))
     yield session
@@ -145,7 +145,7 @@ def client(router: Proc, endpoint: str) -> Iterator[Any]:
 
 
 def status(session: Any, run: str = "default") -> dict[str, Any] | None:
-    from common import bus
+    from marl_zenoh import bus
 
     for _, data in bus.query(session, bus.Keys(run).status, timeout_s=1.0):
         return dict(json.loads(data))

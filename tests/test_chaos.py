@@ -21,9 +21,9 @@ import numpy as np
 import pytest
 import torch
 
-from common import bus, wire
-from common import config as config_mod
-from common.specs import env_spec
+from marl_zenoh import bus, wire
+from marl_zenoh import config as config_mod
+from marl_zenoh.specs import env_spec
 from tests.conftest import ROOT, free_port, status, wait_for
 from tests.test_losses import random_transitions
 
@@ -157,7 +157,7 @@ def test_partitioned_worker_costs_only_its_share(procs, netns, small_config, tmp
     session = bus.open_client(bus.Link((endpoint,), wait_s=10))
     log = (tmp_path / "cut.log").open("wb")
     inside = subprocess.Popen(
-        ["ip", "netns", "exec", ns, sys.executable, "-m", "services.cli",
+        ["ip", "netns", "exec", ns, sys.executable, "-m", "marl_zenoh.services.cli",
          *worker_args(small_config, endpoint, "cut")],
         cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
         env={**os.environ, "PYTHONUNBUFFERED": "1"}, start_new_session=True,
@@ -327,7 +327,8 @@ def test_poison_is_refused_and_counted(procs, router, client, endpoint, small_co
     # A rogue reply on the status queryable: the monitor shows the real one.
     rogue = client.declare_queryable(keys.status, lambda q: q.reply(keys.status, b'{"state": 1}'))
     out = subprocess.run(
-        [sys.executable, "-m", "services.cli", "monitor", "--connect", endpoint, "--once",
+        [sys.executable, "-m", "marl_zenoh.services.cli",
+         "monitor", "--connect", endpoint, "--once",
          "--json", "--window", "0.5"],
         cwd=ROOT, capture_output=True, text=True, timeout=60,
     )  # fmt: skip
@@ -355,8 +356,8 @@ def test_poison_is_refused_and_counted(procs, router, client, endpoint, small_co
 def test_learner_checkpoints_on_a_crash_and_reports_nan(tmp_path, small_config) -> None:
     """A learner whose update raises still writes its final checkpoint; NaN metrics are
     reported as null and counted, never a crash (wire.encode_json has no NaN)."""
-    from services.learner import Learner
-    from services.runtime import StopFlag
+    from marl_zenoh.services.learner import Learner
+    from marl_zenoh.services.runtime import StopFlag
 
     class Pub:
         def __init__(self) -> None:

@@ -12,7 +12,7 @@ from tests.conftest import ROOT, free_port, status, wait_for
 
 
 def marl(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=ROOT,
+    return subprocess.run([sys.executable, "-m", "marl_zenoh.services.cli", *args], cwd=ROOT,
                           capture_output=True, text=True, timeout=timeout)  # fmt: skip
 
 

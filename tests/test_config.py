@@ -2,15 +2,15 @@ from pathlib import Path
 
 import pytest
 
-from common import config
-from common.config import ConfigError
+from marl_zenoh import config
+from marl_zenoh.config import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize("path", sorted((ROOT / "configs").glob("*.toml")), ids=lambda p: p.name)
 def test_shipped_configs_load_and_name_real_envs(path: Path) -> None:
-    from common.specs import env_spec
+    from marl_zenoh.specs import env_spec
 
     cfg = config.load(path)
     assert env_spec(cfg.env).n_agents >= 1
@@ -75,7 +75,7 @@ def test_bad_override_syntax() -> None:
 
 
 def test_unknown_env_is_a_clear_error() -> None:
-    from common.specs import env_spec
+    from marl_zenoh.specs import env_spec
 
     with pytest.raises(ConfigError, match="unknown env 'cartpole'"):
         env_spec(config.from_dict({"env": {"name": "cartpole"}}).env)

@@ -24,7 +24,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common import bus
+from marl_zenoh import bus
 
 ROOT = Path(__file__).resolve().parents[1]
 ZENOH_DIR = ROOT / "deploy" / "zenoh"

@@ -17,16 +17,16 @@ import numpy as np
 import pytest
 import torch
 
-from common import config
-from common.algorithms.base import Batch, to_batch, uniform_actions
-from common.algorithms.dqn import DQN, GreedyQ, td_target
-from common.algorithms.kinds import learner_for, policy_for
-from common.config import ConfigError
-from common.evaluation import evaluate
-from common.learner import joint_update, learn
-from common.replay import Field, Transitions, build
-from common.roster import Team, resolve
-from common.specs import AgentSpec, EnvSpec
+from marl_zenoh import config
+from marl_zenoh.algorithms.base import Batch, to_batch, uniform_actions
+from marl_zenoh.algorithms.dqn import DQN, GreedyQ, td_target
+from marl_zenoh.algorithms.kinds import learner_for, policy_for
+from marl_zenoh.config import ConfigError
+from marl_zenoh.evaluation import evaluate
+from marl_zenoh.learner import joint_update, learn
+from marl_zenoh.replay import Field, Transitions, build
+from marl_zenoh.roster import Team, resolve
+from marl_zenoh.specs import AgentSpec, EnvSpec
 
 RANDOM, ORACLE = -36.5, -6.2
 

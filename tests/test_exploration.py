@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common import config, exploration
-from common.algorithms.maddpg import DeterministicActors
-from common.rollout import JointPolicy, Rollout, VectorEnv
-from common.specs import env_spec
+from marl_zenoh import config, exploration
+from marl_zenoh.algorithms.maddpg import DeterministicActors
+from marl_zenoh.rollout import JointPolicy, Rollout, VectorEnv
+from marl_zenoh.specs import env_spec
 from tests.builders import teams
 
 SIMPLE = config.from_dict({"env": {"name": "simple_v3"}})

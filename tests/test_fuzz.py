@@ -16,10 +16,10 @@ import msgpack
 import numpy as np
 import pytest
 
-from common import bus, wire
-from common import config as config_mod
-from common.specs import env_spec
-from services.runtime import OncePerReason
+from marl_zenoh import bus, wire
+from marl_zenoh import config as config_mod
+from marl_zenoh.services.runtime import OncePerReason
+from marl_zenoh.specs import env_spec
 from tests.conftest import wait_for
 from tests.test_chaos import SECRET, WorkerMetrics, learner_args, until, worker_args
 from tests.test_losses import random_transitions
@@ -163,7 +163,7 @@ def test_fuzz_every_topic(procs, router, client, endpoint, small_config, tmp_pat
 def test_fuzz_decoders_in_process() -> None:
     """Status replies (monitor, marl up), ctl/scale (marl up), metrics (monitor), and the wire
     decoders themselves: only WireError, never another exception."""
-    from services.monitor import Watch, render
+    from marl_zenoh.services.monitor import Watch, render
 
     rng = random.Random(1)
     spec = env_spec(config_mod.from_dict({}).env)

@@ -13,9 +13,9 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from common import bus, wire
-from common import config as config_mod
-from common.specs import env_spec
+from marl_zenoh import bus, wire
+from marl_zenoh import config as config_mod
+from marl_zenoh.specs import env_spec
 from tests.conftest import ROOT, status, wait_for
 from tests.test_losses import random_transitions
 
@@ -140,7 +140,8 @@ def test_monitor_once_json(procs, router, client, endpoint, small_config, tmp_pa
     procs("w0", worker_args(small_config, endpoint, "w0"))
     workers_where(client, lambda s: s["updates"] > 0, "training to start")
     out = subprocess.run(
-        [sys.executable, "-m", "services.cli", "monitor", "--connect", endpoint, "--once",
+        [sys.executable, "-m", "marl_zenoh.services.cli",
+         "monitor", "--connect", endpoint, "--once",
          "--json", "--window", "1.5"],
         cwd=ROOT, capture_output=True, text=True, timeout=60,
     )  # fmt: skip
@@ -157,7 +158,7 @@ def test_monitor_once_json(procs, router, client, endpoint, small_config, tmp_pa
 
 def test_up_runs_scales_and_finishes(small_config, tmp_path, endpoint) -> None:
     run_dir = tmp_path / "run"
-    cmd = [sys.executable, "-m", "services.cli", "up", "--config", str(small_config),
+    cmd = [sys.executable, "-m", "marl_zenoh.services.cli", "up", "--config", str(small_config),
            "--workers", "2", "--run-dir", str(run_dir), "--listen", endpoint, "--every", "1",
            "--set", "learner.max_env_steps=60000"]  # fmt: skip
     up = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
@@ -170,7 +171,7 @@ def test_up_runs_scales_and_finishes(small_config, tmp_path, endpoint) -> None:
         secret = run_dir / "run.secret"
         assert secret.stat().st_mode & 0o077 == 0
         scale = subprocess.run(
-            [sys.executable, "-m", "services.cli", "scale", "3", "--connect", endpoint],
+            [sys.executable, "-m", "marl_zenoh.services.cli", "scale", "3", "--connect", endpoint],
             cwd=ROOT, capture_output=True, text=True, timeout=60,
             env={**os.environ, "MARL_RUN_SECRET_FILE": str(secret)},
         )  # fmt: skip
@@ -189,7 +190,7 @@ def test_up_runs_scales_and_finishes(small_config, tmp_path, endpoint) -> None:
     assert "step budget of 60000 transitions reached" in (run_dir / "logs/learner.log").read_text()
     assert "steps" in out and "updates" in out and "done; final checkpoint" in out
     ev = subprocess.run(
-        [sys.executable, "-m", "services.cli", "eval", "--episodes", "5",
+        [sys.executable, "-m", "marl_zenoh.services.cli", "eval", "--episodes", "5",
          "--checkpoint", str(run_dir / "checkpoint.pt")],
         cwd=ROOT, capture_output=True, text=True, timeout=60,
     )  # fmt: skip

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from common import config
-from common.config import ConfigError
-from common.learner import LearnerCore, ThreadTuner, learner_device
-from common.networks import Critic
-from common.specs import env_spec
+from marl_zenoh import config
+from marl_zenoh.config import ConfigError
+from marl_zenoh.learner import LearnerCore, ThreadTuner, learner_device
+from marl_zenoh.networks import Critic
+from marl_zenoh.specs import env_spec
 from tests.builders import random_transitions
 
 SL = {"env": {"name": "simple_speaker_listener_v4"}, "algo": {"hidden": 16, "batch_size": 64}}
@@ -68,7 +68,7 @@ def test_prefetching_never_reads_a_row_being_written() -> None:
 
 def test_thread_tuner_keeps_the_faster_choice(monkeypatch: pytest.MonkeyPatch) -> None:
     clock = {"t": 0.0}
-    monkeypatch.setattr("common.learner.time.perf_counter", lambda: clock["t"])
+    monkeypatch.setattr("marl_zenoh.learner.time.perf_counter", lambda: clock["t"])
     tuner = ThreadTuner(2, every_s=5.0, probe=4)
     cost = {1: 0.1, 2: 0.3}  # one thread runs faster: the cores are busy
 

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from common import config
-from common.algorithms.base import to_batch
-from common.algorithms.maddpg import (
+from marl_zenoh import config
+from marl_zenoh.algorithms.base import to_batch
+from marl_zenoh.algorithms.maddpg import (
     MADDPG,
     DeterministicActors,
     actor_loss,
@@ -18,9 +18,9 @@ from common.algorithms.maddpg import (
     group_actions,
     soft_update,
 )
-from common.networks import Actor, as_actors, gumbel_softmax, make_actors, relaxed_bernoulli
-from common.replay import Transitions
-from common.specs import AgentSpec, EnvSpec, env_spec
+from marl_zenoh.networks import Actor, as_actors, gumbel_softmax, make_actors, relaxed_bernoulli
+from marl_zenoh.replay import Transitions
+from marl_zenoh.specs import AgentSpec, EnvSpec, env_spec
 from tests import builders
 from tests.builders import maddpg, update
 
@@ -199,7 +199,7 @@ def test_state_dict_round_trip_restores_the_learner() -> None:
 
 
 def test_learning_rate_schedule_is_a_function_of_the_update_count() -> None:
-    from common.algorithms.maddpg import lr_scale
+    from marl_zenoh.algorithms.maddpg import lr_scale
 
     cfg = config.AlgoConfig(lr_final_fraction=0.1, lr_decay_updates=100)
     assert [lr_scale(cfg, u) for u in (0, 50, 100, 1000)] == pytest.approx([1.0, 0.55, 0.1, 0.1])
@@ -261,7 +261,7 @@ def shared(name: str = "maddpg", **kw: object) -> MADDPG:
 
 
 def test_teams_share_one_actor_and_one_critic() -> None:
-    from common.networks import agent_groups
+    from marl_zenoh.networks import agent_groups
 
     assert agent_groups(TEAM, False) == [[0], [1], [2], [3]]
     assert agent_groups(TEAM, True) == [[0], [1, 2, 3]]
@@ -335,7 +335,7 @@ def test_current_others_replace_the_batch_actions_in_the_actor_loss() -> None:
 
 
 def test_running_moments_match_the_whole_data() -> None:
-    from common.networks import RunningMoments
+    from marl_zenoh.networks import RunningMoments
 
     x = np.random.default_rng(0).normal(3.0, 2.0, size=(1000, 4))
     x[:, 3] = 7.0  # a constant input: std at the floor, so it maps to 0
@@ -392,7 +392,7 @@ def test_joint_others_carry_the_gradient_to_every_actor() -> None:
 
 
 def test_straight_through_is_one_hot_forward_and_soft_backward() -> None:
-    from common.networks import straight_through
+    from marl_zenoh.networks import straight_through
 
     leaf = torch.tensor([[2.0, 0.0, -1.0, 0.5, 0.1]], requires_grad=True)
     soft = torch.cat([torch.softmax(leaf[:, :3], -1), torch.softmax(leaf[:, 3:], -1)], -1)

@@ -14,7 +14,7 @@ from typing import Any
 import pytest
 import torch
 
-from common import bus
+from marl_zenoh import bus
 from tests.conftest import ROOT, status, wait_for
 
 # Tiny budgets: every config trains for a few thousand transitions on 2 cores.
@@ -29,7 +29,8 @@ CONFIGS = sorted((ROOT / "configs").glob("*.toml"))
 
 def up(config: Path, run_dir: Path, endpoint: str, *extra: str) -> subprocess.Popen[str]:
     sets = [a for s in SMALL for a in ("--set", s)]
-    cmd = [sys.executable, "-m", "services.cli", "up", "--config", str(config), "--workers",
+    cmd = [sys.executable, "-m", "marl_zenoh.services.cli",
+           "up", "--config", str(config), "--workers",
            "1", "--run-dir", str(run_dir), "--listen", endpoint, "--every", "1", *sets,
            *extra]  # fmt: skip
     return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,

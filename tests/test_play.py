@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import config
-from common.config import ConfigError
-from common.learner import LearnerCore
-from common.specs import env_spec
+from marl_zenoh import config
+from marl_zenoh.config import ConfigError
+from marl_zenoh.learner import LearnerCore
+from marl_zenoh.specs import env_spec
 from tests.conftest import ROOT
 
 SIMPLE = {"env": {"name": "simple_v3"}, "algo": {"hidden": 8}, "eval": {"seed": 3}}
@@ -29,7 +29,7 @@ def test_held_arrow_keys_drive_the_agent() -> None:
     """Holding right moves the agent right; then holding up (right released) moves it up."""
     import pygame
 
-    from services import play
+    from marl_zenoh.services import play
 
     pos: list[np.ndarray] = []
 
@@ -49,7 +49,7 @@ def test_held_arrow_keys_drive_the_agent() -> None:
 
 
 def test_the_others_act_from_their_kinds_or_a_checkpoint(tmp_path: Path) -> None:
-    from services import play
+    from marl_zenoh.services import play
 
     cfg = config.from_dict({**SIMPLE, "env": {"name": "simple_speaker_listener_v4"}})
     path = tmp_path / "c.pt"
@@ -70,7 +70,7 @@ def test_marl_play_prints_each_episodes_team_returns(tmp_path: Path) -> None:
                    '[roster.good]\nagents = "agent_*"\nkind = "maddpg"\n')  # fmt: skip
     env = {**os.environ, "SDL_VIDEODRIVER": "dummy", "SDL_AUDIODRIVER": "dummy"}
     out = subprocess.run(
-        [sys.executable, "-m", "services.cli", "play", "--config", str(cfg), "--human",
+        [sys.executable, "-m", "marl_zenoh.services.cli", "play", "--config", str(cfg), "--human",
          "agent_1", "--episodes", "2"],
         cwd=ROOT, capture_output=True, text=True, timeout=120, env=env,
     )  # fmt: skip

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from common.replay import JointReplay, concat
-from common.specs import AgentSpec, EnvSpec
+from marl_zenoh.replay import JointReplay, concat
+from marl_zenoh.specs import AgentSpec, EnvSpec
 from tests.test_losses import random_transitions
 
 SPEC = EnvSpec("test", 25, (AgentSpec("a", 3, 3, False), AgentSpec("b", 11, 5, False)))

@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from common import config
-from common.algorithms.base import arrays_of, stored
-from common.config import ConfigError
-from common.evaluation import evaluate
-from common.learner import LearnerCore, learn, policy_from_checkpoint
-from common.replay import Transitions, concat
-from common.rollout import JointPolicy, Rollout, VectorEnv, env_seeds
-from common.specs import EnvSpec, env_spec, make_env
+from marl_zenoh import config
+from marl_zenoh.algorithms.base import arrays_of, stored
+from marl_zenoh.config import ConfigError
+from marl_zenoh.evaluation import evaluate
+from marl_zenoh.learner import LearnerCore, learn, policy_from_checkpoint
+from marl_zenoh.replay import Transitions, concat
+from marl_zenoh.rollout import JointPolicy, Rollout, VectorEnv, env_seeds
+from marl_zenoh.specs import EnvSpec, env_spec, make_env
 from tests.builders import teams
 
 

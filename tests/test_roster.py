@@ -9,15 +9,15 @@ import numpy as np
 import pytest
 import torch
 
-from common import config
-from common.algorithms.base import to_batch
-from common.algorithms.maddpg import MADDPG, actor_loss
-from common.config import ConfigError
-from common.evaluation import evaluate
-from common.learner import LearnerCore, joint_update, learn, policy_from_checkpoint
-from common.rollout import JointPolicy
-from common.roster import digest, resolve
-from common.specs import env_spec
+from marl_zenoh import config
+from marl_zenoh.algorithms.base import to_batch
+from marl_zenoh.algorithms.maddpg import MADDPG, actor_loss
+from marl_zenoh.config import ConfigError
+from marl_zenoh.evaluation import evaluate
+from marl_zenoh.learner import LearnerCore, joint_update, learn, policy_from_checkpoint
+from marl_zenoh.rollout import JointPolicy
+from marl_zenoh.roster import digest, resolve
+from marl_zenoh.specs import env_spec
 from tests.builders import random_transitions
 
 ADVERSARY = {"env": {"name": "simple_adversary_v3"}, "algo": {"hidden": 16, "batch_size": 32}}
@@ -85,7 +85,7 @@ def test_bad_team_tables_are_config_errors(team: dict, message: str) -> None:
 
 
 def test_scripted_function_that_does_not_import() -> None:
-    from common.algorithms.kinds import policy_for
+    from marl_zenoh.algorithms.kinds import policy_for
 
     for path, message in (("tests.nowhere:f", "cannot import 'tests.nowhere:f'"),
                           ("tests.scripts:missing", "cannot import"),

@@ -15,9 +15,9 @@ import pytest
 import torch
 from torch.distributions import AffineTransform, Normal, TanhTransform, TransformedDistribution
 
-from common import config
-from common.algorithms.base import Batch, to_batch
-from common.algorithms.sac import (
+from marl_zenoh import config
+from marl_zenoh.algorithms.base import Batch, to_batch
+from marl_zenoh.algorithms.sac import (
     SAC,
     StochasticActors,
     actor_loss,
@@ -28,12 +28,12 @@ from common.algorithms.sac import (
     squashed_gaussian,
     squashed_log_prob,
 )
-from common.config import ConfigError
-from common.evaluation import evaluate
-from common.learner import joint_update, learn
-from common.replay import Transitions
-from common.roster import Team
-from common.specs import AgentSpec, EnvSpec
+from marl_zenoh.config import ConfigError
+from marl_zenoh.evaluation import evaluate
+from marl_zenoh.learner import joint_update, learn
+from marl_zenoh.replay import Transitions
+from marl_zenoh.roster import Team
+from marl_zenoh.specs import AgentSpec, EnvSpec
 
 BOX = EnvSpec("test", 25, (AgentSpec("speaker", 3, 3, False), AgentSpec("listener", 11, 5, False)))
 DISCRETE = EnvSpec(

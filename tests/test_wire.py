@@ -6,10 +6,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common import wire
-from common.replay import empty
-from common.specs import AgentSpec, EnvSpec
-from common.wire import WireError
+from marl_zenoh import wire
+from marl_zenoh.replay import empty
+from marl_zenoh.specs import AgentSpec, EnvSpec
+from marl_zenoh.wire import WireError
 from tests.builders import random_transitions
 
 SPEC = EnvSpec("test", 25, (AgentSpec("a", 3, 3, False), AgentSpec("b", 11, 5, True)))

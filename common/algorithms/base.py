@@ -17,9 +17,9 @@ from typing import Any, ClassVar, NamedTuple
 import numpy as np
 import torch
 
-from common.replay import Transitions
-from common.roster import Team
-from common.specs import AgentSpec, EnvSpec
+from marl_zenoh.replay import Transitions
+from marl_zenoh.roster import Team
+from marl_zenoh.specs import AgentSpec, EnvSpec
 
 
 class Batch(NamedTuple):

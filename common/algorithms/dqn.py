@@ -27,8 +27,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from common import exploration
-from common.algorithms.base import (
+from marl_zenoh import exploration
+from marl_zenoh.algorithms.base import (
     Batch,
     CurrentActions,
     Params,
@@ -38,12 +38,12 @@ from common.algorithms.base import (
     one_hot,
     uniform_actions,
 )
-from common.algorithms.maddpg import lr_scale, optimizer_step, soft_update, stacked
-from common.config import AlgoConfig, ConfigError
-from common.networks import agent_groups, mlp
-from common.replay import Transitions
-from common.roster import Team
-from common.specs import EnvSpec
+from marl_zenoh.algorithms.maddpg import lr_scale, optimizer_step, soft_update, stacked
+from marl_zenoh.config import AlgoConfig, ConfigError
+from marl_zenoh.networks import agent_groups, mlp
+from marl_zenoh.replay import Transitions
+from marl_zenoh.roster import Team
+from marl_zenoh.specs import EnvSpec
 
 
 def check_supported(spec: EnvSpec, team: Team) -> None:

@@ -11,10 +11,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from common.algorithms.base import Batch, TeamLearner, TeamPolicy, uniform_actions
-from common.config import ConfigError
-from common.roster import Team
-from common.specs import EnvSpec
+from marl_zenoh.algorithms.base import Batch, TeamLearner, TeamPolicy, uniform_actions
+from marl_zenoh.config import ConfigError
+from marl_zenoh.roster import Team
+from marl_zenoh.specs import EnvSpec
 
 
 class RandomPolicy(TeamPolicy):
@@ -74,7 +74,7 @@ class FrozenPolicy(TeamPolicy):
 
     def __init__(self, spec: EnvSpec, team: Team, seed: int):
         super().__init__(spec, team, seed)
-        from common.checkpoint import frozen_actor  # the checkpoint module builds policies
+        from marl_zenoh.checkpoint import frozen_actor  # the checkpoint module builds policies
 
         where = f"roster.{team.name}"
         self.players = [

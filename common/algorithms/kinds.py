@@ -4,25 +4,25 @@ from __future__ import annotations
 
 import torch
 
-from common.algorithms.base import TeamLearner, TeamPolicy
-from common.roster import Team
-from common.specs import EnvSpec
+from marl_zenoh.algorithms.base import TeamLearner, TeamPolicy
+from marl_zenoh.roster import Team
+from marl_zenoh.specs import EnvSpec
 
 
 def _classes(kind: str) -> tuple[type[TeamPolicy], type[TeamLearner]]:
     if kind in ("maddpg", "ddpg", "matd3"):
-        from common.algorithms.maddpg import MADDPG, DeterministicActors
+        from marl_zenoh.algorithms.maddpg import MADDPG, DeterministicActors
 
         return DeterministicActors, MADDPG
     if kind == "dqn":
-        from common.algorithms.dqn import DQN, GreedyQ
+        from marl_zenoh.algorithms.dqn import DQN, GreedyQ
 
         return GreedyQ, DQN
     if kind == "sac":
-        from common.algorithms.sac import SAC, StochasticActors
+        from marl_zenoh.algorithms.sac import SAC, StochasticActors
 
         return StochasticActors, SAC
-    from common.algorithms.fixed import FixedLearner, policy_class
+    from marl_zenoh.algorithms.fixed import FixedLearner, policy_class
 
     return policy_class(kind), FixedLearner
 

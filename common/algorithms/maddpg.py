@@ -26,8 +26,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from common import exploration
-from common.algorithms.base import (
+from marl_zenoh import exploration
+from marl_zenoh.algorithms.base import (
     Batch,
     CurrentActions,
     Params,
@@ -36,8 +36,8 @@ from common.algorithms.base import (
     arrays_of,
     stored,
 )
-from common.config import AlgoConfig, ConfigError
-from common.networks import (
+from marl_zenoh.config import AlgoConfig, ConfigError
+from marl_zenoh.networks import (
     Actor,
     Normalised,
     RunningMoments,
@@ -47,9 +47,9 @@ from common.networks import (
     make_actors,
     make_critics,
 )
-from common.replay import Transitions
-from common.roster import Team
-from common.specs import EnvSpec
+from marl_zenoh.replay import Transitions
+from marl_zenoh.roster import Team
+from marl_zenoh.specs import EnvSpec
 
 
 def stacked(per_agent: Sequence[torch.Tensor], members: Sequence[int]) -> torch.Tensor:

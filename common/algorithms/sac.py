@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from common.algorithms.base import (
+from marl_zenoh.algorithms.base import (
     Batch,
     CurrentActions,
     Params,
@@ -33,7 +33,7 @@ from common.algorithms.base import (
     TeamPolicy,
     arrays_of,
 )
-from common.algorithms.maddpg import (
+from marl_zenoh.algorithms.maddpg import (
     critic_groups,
     critic_loss,
     critic_view,
@@ -42,11 +42,11 @@ from common.algorithms.maddpg import (
     soft_update,
     stacked,
 )
-from common.config import ConfigError
-from common.exploration import categorical_entropy_target
-from common.networks import agent_groups, critic_inputs, make_critics, mlp, shared_modules
-from common.roster import Team
-from common.specs import EnvSpec
+from marl_zenoh.config import ConfigError
+from marl_zenoh.exploration import categorical_entropy_target
+from marl_zenoh.networks import agent_groups, critic_inputs, make_critics, mlp, shared_modules
+from marl_zenoh.roster import Team
+from marl_zenoh.specs import EnvSpec
 
 # Bounds on the Gaussian's log-std: wide enough for near-uniform and near-deterministic
 # policies, narrow enough that exp() and the log-density stay well conditioned.
