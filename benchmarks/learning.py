@@ -3,8 +3,9 @@ actors evaluated without noise on fixed seeds.
 
     python benchmarks/learning.py --config configs/simple_speaker_listener.toml --minutes 30
 
-Prints progress while it trains, writes the learning curve (CSV and PNG) and a JSON summary
-under --out, and ends with one line:
+Prints progress while it trains, writes the learning curve (CSV and PNG), a GIF of the final
+policy playing the episode on the first evaluation seed (curve.gif) and a JSON summary under
+--out, and ends with one line:
     RESULT return=<x> reach=<y> distance=<z> steps=<n> wall_s=<t>
 Returns are summed over agents, 25-step episodes, 100 episodes on seeds eval.seed + i.
 """
@@ -24,8 +25,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from marl_zenoh import config as config_mod  # noqa: E402
+from marl_zenoh.config import ConfigError  # noqa: E402
 from marl_zenoh.evaluation import evaluate  # noqa: E402
 from marl_zenoh.learner import policy_from_checkpoint  # noqa: E402
+from marl_zenoh.render import render_episode  # noqa: E402
 
 # Summed-return levels (measured over 1000 episodes; simple_v3 here on the evaluation seeds).
 LEVELS: dict[str, dict[str, float]] = {
@@ -152,6 +155,11 @@ def main() -> int:
         writer.writerows(curve)
     title = f"{cfg.env.name}, seed {a.seed}, {a.workers} workers, {a.minutes:g} min"
     plot({"evaluation (no noise, 100 seeds)": curve}, cfg.env.name, title, out / "curve.png")
+    try:  # the final policy at work, beside its curve: the episode on the first eval seed
+        frames = render_episode(cfg, spec, policy, out / "curve.gif", seed=cfg.eval.seed)
+        print(f"wrote {out / 'curve.gif'} ({frames} frames)")
+    except ConfigError as e:  # an env that cannot draw: the numbers still stand
+        print(f"no GIF: {e}")
     best = max(curve, key=lambda c: c["return"])
     to_20 = next((c["wall_s"] for c in curve if c["return"] >= -20), None)
     summary = {

@@ -157,6 +157,11 @@ def evaluate(
         "teams": {
             t.name: float(per_agent[:, list(t.members)].sum(axis=1).mean()) for t in policy.teams
         },
+        # Spreads over the episodes beside the means above (population std, as return_std).
+        "agents_std": {a.name: float(per_agent[:, i].std()) for i, a in enumerate(spec.agents)},
+        "teams_std": {
+            t.name: float(per_agent[:, list(t.members)].sum(axis=1).std()) for t in policy.teams
+        },
     }
     for key in done[0].measures:
         result[key] = float(np.mean([e.measures[key] for e in done]))
@@ -172,3 +177,23 @@ def summary(result: dict[str, Any]) -> str:
     skip = {"return", "return_std", "episodes", "agents", "teams", "time", "wall_s"}
     parts += [f"{k} {v:.3f}" for k, v in result.items() if k not in skip and isinstance(v, float)]
     return "  ".join(parts)
+
+
+def table(result: dict[str, Any]) -> str:
+    """A short human-readable table of an evaluation: mean and std of the return per agent,
+    per team and summed over every agent, then the task measures (means over the episodes)."""
+    agents, teams = result.get("agents", {}), result.get("teams", {})
+    agents_std, teams_std = result.get("agents_std", {}), result.get("teams_std", {})
+    rows = [("agent " + n, r, agents_std.get(n)) for n, r in agents.items()]
+    rows += [("team " + n, r, teams_std.get(n)) for n, r in teams.items()]
+    rows.append(("sum of all agents", result["return"], result.get("return_std")))
+    width = max(len(name) for name, _, _ in rows)
+    lines = [f"{'return':<{width}}  {'mean':>9}  {'std':>8}"]
+    for name, mean, std in rows:
+        spread = "" if std is None else f"{std:8.2f}"
+        lines.append(f"{name:<{width}}  {mean:9.2f}  {spread:>8}")
+    skip = {"return", "return_std", "episodes", "time", "wall_s", "version", "updates", "seed"}
+    measures = [(k, v) for k, v in result.items() if k not in skip and isinstance(v, float)]
+    if measures:
+        lines.append("task: " + "  ".join(f"{k} {v:.3f}" for k, v in measures))
+    return "\n".join(lines)

@@ -90,6 +90,16 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, help="episodes (default: eval.episodes)")
     p.add_argument("--seed", type=int, help="first seed (default: eval.seed)")
     p.add_argument(
+        "--render",
+        metavar="OUT.gif",
+        help="with --checkpoint: also write the episode on the first seed as an animated GIF",
+    )
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="with --checkpoint: print one JSON object instead of the table",
+    )
+    p.add_argument(
         "--allow-code",
         action="store_true",
         help="let a checkpoint's config import code (a 'module:factory' env, scripted teams)",
@@ -225,23 +235,9 @@ def code_in_checkpoint(state: dict[str, object]) -> list[str]:
 
 def _eval(a: argparse.Namespace) -> int:
     if a.checkpoint:
-        from marl_zenoh import checkpoint
-        from marl_zenoh.evaluation import evaluate
-        from marl_zenoh.learner import policy_from_checkpoint
-
-        code = code_in_checkpoint(checkpoint.load(Path(a.checkpoint)))
-        if code and not a.allow_code:
-            raise ConfigError(
-                f"{a.checkpoint} names code to import ({'; '.join(code)}): pass --allow-code "
-                "if you trust where the checkpoint came from"
-            )
-
-        cfg, spec, policy = policy_from_checkpoint(Path(a.checkpoint))
-        episodes = a.episodes or cfg.eval.episodes
-        seed = cfg.eval.seed if a.seed is None else a.seed
-        result = evaluate(policy, cfg.env, spec, episodes, seed)
-        print(json.dumps({"checkpoint": a.checkpoint, "env": spec.env, "seed": seed, **result}))
-        return 0
+        return _eval_checkpoint(a)
+    if a.render or a.json:
+        raise ConfigError("--render and --json go with --checkpoint")
     if not a.connect or not a.config:
         raise ConfigError("eval needs --checkpoint, or --config and --connect for a live run")
     from marl_zenoh.services import worker
@@ -249,6 +245,45 @@ def _eval(a: argparse.Namespace) -> int:
     cfg = config_mod.load(a.config, a.set)
     out = Path(a.out) if a.out else None
     return worker.run_evaluator(cfg, _link(a), a.run, out)
+
+
+def _eval_checkpoint(a: argparse.Namespace) -> int:
+    """`marl eval --checkpoint`: evaluate once without noise, print a table (or with --json one
+    JSON object), and with --render write the episode on the first seed as a GIF."""
+    from marl_zenoh import checkpoint
+    from marl_zenoh.evaluation import evaluate, table
+    from marl_zenoh.learner import policy_from_checkpoint
+    from marl_zenoh.render import check_gif_path, render_env, render_episode
+
+    if a.episodes is not None and a.episodes < 1:
+        raise ConfigError(f"--episodes must be >= 1, got {a.episodes}")
+    gif = check_gif_path(a.render) if a.render else None  # before a long evaluation
+    code = code_in_checkpoint(checkpoint.load(Path(a.checkpoint)))
+    if code and not a.allow_code:
+        raise ConfigError(
+            f"{a.checkpoint} names code to import ({'; '.join(code)}): pass --allow-code "
+            "if you trust where the checkpoint came from"
+        )
+
+    cfg, spec, policy = policy_from_checkpoint(Path(a.checkpoint))
+    if gif is not None:
+        render_env(cfg.env).close()  # an env that cannot draw frames fails here, not after
+    episodes = a.episodes or cfg.eval.episodes
+    seed = cfg.eval.seed if a.seed is None else a.seed
+    result = evaluate(policy, cfg.env, spec, episodes, seed)
+    frames = render_episode(cfg, spec, policy, gif, seed=seed) if gif is not None else 0
+    if a.json:
+        out = {"checkpoint": a.checkpoint, "env": spec.env, "seed": seed, **result}
+        if gif is not None:
+            out["render"], out["frames"] = str(gif), frames
+        print(json.dumps(out))
+        return 0
+    print(f"{spec.env}, checkpoint {a.checkpoint} (weights v{policy.version}): {episodes} "
+          f"episodes without noise on seeds {seed}-{seed + episodes - 1}")  # fmt: skip
+    print(table(result))
+    if gif is not None:
+        print(f"wrote {gif} ({frames} frames: the episode on seed {seed})")
+    return 0
 
 
 if __name__ == "__main__":

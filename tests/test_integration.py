@@ -190,7 +190,7 @@ def test_up_runs_scales_and_finishes(small_config, tmp_path, endpoint) -> None:
     assert "step budget of 60000 transitions reached" in (run_dir / "logs/learner.log").read_text()
     assert "steps" in out and "updates" in out and "done; final checkpoint" in out
     ev = subprocess.run(
-        [sys.executable, "-m", "marl_zenoh.services.cli", "eval", "--episodes", "5",
+        [sys.executable, "-m", "marl_zenoh.services.cli", "eval", "--episodes", "5", "--json",
          "--checkpoint", str(run_dir / "checkpoint.pt")],
         cwd=ROOT, capture_output=True, text=True, timeout=60,
     )  # fmt: skip
