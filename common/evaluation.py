@@ -197,3 +197,16 @@ def table(result: dict[str, Any]) -> str:
     if measures:
         lines.append("task: " + "  ".join(f"{k} {v:.3f}" for k, v in measures))
     return "\n".join(lines)
+
+
+def result_line(result: dict[str, Any], steps: int, wall_s: float) -> str:
+    """The learning benchmark's RESULT line for an evaluation: the summed return, the task's
+    measures, env steps trained, wall seconds and each team's return."""
+    skip = {"episodes", "return", "return_std", "agents", "teams", "agents_std", "teams_std"}
+    measures = "".join(
+        f" {k}={v:.4f}" for k, v in result.items() if k not in skip and isinstance(v, float)
+    )
+    teams = "".join(f" team_{k}={v:.3f}" for k, v in result["teams"].items())
+    return (
+        f"RESULT return={result['return']:.3f}{measures} steps={steps} wall_s={wall_s:.0f}{teams}"
+    )

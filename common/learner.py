@@ -334,49 +334,83 @@ class Trained:
     wall_s: float = 0.0
 
 
+def local_config(cfg: RunConfig) -> RunConfig:
+    """A run's config as one process trains it: one torch thread unless set (the thread tuner
+    would let timing decide the results) and no prefetching thread, so results are a function
+    of the config alone."""
+    one = dataclasses.replace(cfg.learner, prefetch=False, threads=cfg.learner.threads or 1)
+    return dataclasses.replace(cfg, learner=one)
+
+
+class LocalRun:
+    """The learner and a rollout worker in this process: the same LearnerCore, JointPolicy,
+    VectorEnv and Rollout as `marl learner` and `marl worker`, with the bus replaced by direct
+    hand-over (transitions into the core, versioned weights into the policy), alternating
+    deterministically: a rollout step whenever the replay ratio allows one, otherwise an
+    update. Runs in pieces: `run(until)` continues where the last call stopped."""
+
+    def __init__(self, cfg: RunConfig, envs: int | None = None, resume: Path | None = None):
+        cfg = local_config(cfg)
+        torch.set_num_threads(cfg.learner.threads)
+        self.cfg = cfg
+        self.spec = env_spec(cfg.env)
+        self.core = LearnerCore(cfg, self.spec)
+        if resume is not None:
+            self.core.load(resume)
+        self.policy = JointPolicy(self.spec, self.core.teams, cfg.seed + 3)
+        version, arrays = self.core.next_weights()
+        self.policy.load(arrays, version)
+        self.policy.set_progress(self.core.inserted)
+        k = envs or cfg.worker.envs
+        self.venv = VectorEnv(cfg.env, self.spec, env_seeds(cfg.seed, "local", k))
+        self.rollout = Rollout(self.venv, self.policy, cfg.algo.n_step, cfg.algo.gamma)
+        self.wall_s = 0.0
+
+    def run(
+        self,
+        until: int,
+        on_update: Callable[[LearnerCore, dict[str, float]], None] | None = None,
+        on_episodes: Callable[[list[Episode]], None] | None = None,
+    ) -> None:
+        """Train until the replay has had `until` transitions inserted in all."""
+        core, policy = self.core, self.policy
+        start = time.perf_counter()
+        try:
+            while core.inserted < until:
+                if core.ready():
+                    metrics = core.update()
+                    if core.updates % self.cfg.learner.publish_every == 0:
+                        version, arrays = core.next_weights()
+                        policy.load(arrays, version)
+                        policy.set_progress(core.inserted)
+                    if on_update:
+                        on_update(core, metrics)
+                else:
+                    t, episodes = self.rollout.step()
+                    core.add(t)
+                    if episodes and on_episodes:
+                        on_episodes(episodes)
+        finally:
+            self.wall_s += time.perf_counter() - start
+
+    def close(self) -> None:
+        self.venv.close()
+        self.core.close()
+
+
 def learn(
     cfg: RunConfig,
     steps: int,
     envs: int | None = None,
     on_update: Callable[[LearnerCore, dict[str, float]], None] | None = None,
 ) -> Trained:
-    """Train in this process for `steps` joint transitions: the library API.
-
-    The same learner and acting code as the distributed run, alternating deterministically:
-    a rollout step whenever the replay ratio allows one, otherwise an update. Deterministic
-    for a given config.
-    """
-    torch.set_num_threads(1)
-    spec = env_spec(cfg.env)
-    # One thread and no prefetching thread here: their timing would decide the results, and
-    # this loop is deterministic.
-    one = dataclasses.replace(cfg.learner, prefetch=False, threads=1)
-    cfg = dataclasses.replace(cfg, learner=one)
-    core = LearnerCore(cfg, spec)
-    policy = JointPolicy(spec, core.teams, cfg.seed + 3)
-    version, arrays = core.next_weights()
-    policy.load(arrays, version)
-    k = envs or cfg.worker.envs
-    venv = VectorEnv(cfg.env, spec, env_seeds(cfg.seed, "local", k))
-    rollout = Rollout(venv, policy, cfg.algo.n_step, cfg.algo.gamma)
-    out = Trained(core, policy)
-    start = time.perf_counter()
+    """Train in this process for `steps` joint transitions (see LocalRun); deterministic for a
+    given config. `marl_zenoh.MARL` is the friendlier face of the same thing."""
+    run = LocalRun(cfg, envs)
+    out = Trained(run.core, run.policy)
     try:
-        while core.inserted < steps:
-            if core.ready():
-                metrics = core.update()
-                if core.updates % cfg.learner.publish_every == 0:
-                    version, arrays = core.next_weights()
-                    policy.load(arrays, version)
-                    policy.set_progress(core.inserted)
-                if on_update:
-                    on_update(core, metrics)
-            else:
-                t, episodes = rollout.step()
-                core.add(t)
-                out.episodes.extend(episodes)
+        run.run(steps, on_update, out.episodes.extend)
     finally:
-        rollout.venv.close()
-        core.close()
-    out.wall_s = time.perf_counter() - start
+        run.close()
+    out.wall_s = run.wall_s
     return out
