@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from marl_zenoh import bus, wire
+from marl_zenoh import bus, tblog, wire
 from marl_zenoh import config as config_mod
 from marl_zenoh.config import ConfigError, RunConfig
 from marl_zenoh.learner import LearnerCore, torch_threads
@@ -28,6 +28,8 @@ CREDIT_HEARTBEAT_S = 1.0
 # The latest weights again, for a worker whose copy was dropped (DROP: see common/bus.py).
 WEIGHTS_HEARTBEAT_S = 2.0
 GONE_EXPIRE_S = 600.0  # a gone worker's books are kept this long, then forgotten
+STOP_REPEATS = 5  # copies of ctl/stop at the end of a run ...
+STOP_EVERY_S = 0.25  # ... this far apart
 PUBLIC_WORKER_FIELDS = (
     "alive", "transitions", "last_seq", "gaps", "outage_gaps", "messages", "bytes", "env_steps",
     "version", "lag", "limit", "silent",
@@ -95,6 +97,12 @@ class Learner:
         self.rates = {"t": time.monotonic(), "inserted": 0, "updates": 0}  # window start
         self.last_rates = (0.0, 0.0)  # (updates/s, transitions/s) of the last full window
         self.done_reason = ""
+        # Each worker's own latest metrics (metrics/worker/<id>): what TensorBoard shows of it
+        # beyond the learner's books. Only ids the learner keeps books for are written.
+        self.reports: dict[str, dict[str, Any]] = {}
+        self.refused_reports = OncePerReason("worker metrics")
+        self.tb: tblog.TBLog | None = None  # <run-dir>/tb/learner, opened by run()
+        self.ingest = (time.monotonic(), 0, 0)  # (time, messages in, bytes in) at the last record
 
     # --- bus wiring -------------------------------------------------------------------------
     def connect(self) -> None:
@@ -109,11 +117,31 @@ class Learner:
                 s, k.all_transitions, lambda key, data, tag: self.inbox.put((key, data, tag))
             ),
             bus.watch_alive(s, k.alive_role("worker"), self.on_alive),
+            bus.subscribe(s, k.metrics("worker/*"), self.on_worker_metrics),
             bus.watch_alive(s, k.alive_role("learner"), self.on_learner),
             bus.serve(s, k.weights, lambda: self.weights_bytes or None, sign),
             bus.serve(s, k.status, lambda: wire.encode_json(self.status()), sign),
             bus.declare_token(s, k.alive("learner", self.incarnation)),
         ]
+
+    def on_worker_metrics(self, key: str, data: bytes) -> None:
+        worker = key.rsplit("/", 1)[-1]
+        if not wire.valid_name(worker):
+            self.refused_reports("bad_name", key[:120])
+            return
+        try:
+            obj = wire.decode_json(data)
+        except wire.WireError as e:
+            self.refused_reports(e.reason, f"{e.detail} on {key[:120]}")
+            return
+        report = {"steps_per_s": tblog.number(obj.get("steps_per_s"))}
+        most = self.cfg.learner.max_workers
+        with self.lock:
+            if worker not in self.reports and len(self.reports) >= most:  # forget ids unbooked
+                for name in [n for n in self.reports if n not in self.workers]:
+                    del self.reports[name]
+            if worker in self.reports or len(self.reports) < most:
+                self.reports[worker] = report
 
     def on_learner(self, key: str, alive: bool) -> None:
         other = key.rsplit("/", 1)[-1]
@@ -303,10 +331,12 @@ class Learner:
     def elapsed(self) -> float:
         return self.elapsed_before + time.monotonic() - self.started
 
-    def status(self) -> dict[str, Any]:
+    def status(self, window_end: bool = False) -> dict[str, Any]:
+        """What the status query answers; `window_end`: the rates of the metrics window ending
+        now (a query mid-window may get the last full window's)."""
         core = self.core
         dt = time.monotonic() - self.rates["t"]
-        if dt < 1.0:  # a window just began: report the last full one
+        if dt < (0.1 if window_end else 1.0):  # a window just began: report the last full one
             updates_per_s, transitions_per_s = self.last_rates
         else:
             updates_per_s = round((core.updates - self.rates["updates"]) / dt, 2)
@@ -352,7 +382,9 @@ class Learner:
         return "training" if self.core.updates else "filling"
 
     def record_metrics(self, metrics_file: Any) -> None:
-        st = self.status()
+        # Its own window's rates: with metrics_every_s under 1 s every window "just began", and
+        # the rates stayed at the first window's (0) for the whole run.
+        st = self.status(window_end=True)
         losses = (
             {k: v / self.loss_count for k, v in self.loss_sums.items()} if self.loss_count else {}
         )
@@ -365,6 +397,7 @@ class Learner:
         metrics_file.write(json.dumps(record, allow_nan=False) + "\n")
         metrics_file.flush()
         self.metrics_pub.put(wire.encode_json(record))
+        self.record_tensorboard(record, st)
         self.loss_sums, self.loss_count = {}, 0
         self.last_rates = (st["updates_per_s"], st["transitions_per_s"])
         self.rates = {
@@ -372,6 +405,25 @@ class Learner:
             "inserted": self.core.inserted,
             "updates": self.core.updates,
         }
+
+    def record_tensorboard(self, record: dict[str, Any], st: dict[str, Any]) -> None:
+        """The record's numbers, each worker's books and own metrics, and the ingest rates as
+        TensorBoard scalars at the run's env-step clock."""
+        now = time.monotonic()
+        nbytes = sum(int(w["bytes"]) for w in st["workers"].values())
+        then, messages, before = self.ingest
+        dt = max(now - then, 1e-9)
+        rates = {
+            "messages_per_s": max(0, self.messages_in - messages) / dt,
+            "bytes_per_s": max(0, nbytes - before) / dt,
+        }
+        self.ingest = (now, self.messages_in, nbytes)
+        if self.tb is None:
+            return
+        with self.lock:
+            reports = {name: dict(r) for name, r in self.reports.items()}
+        scalars = tblog.learner_scalars(record, st["workers"], reports, rates)
+        self.tb.scalars(scalars, st["transitions"])
 
     def checkpoint(self) -> None:
         self.core.save(self.run_dir / "checkpoint.pt", {"elapsed_s": self.elapsed()})
@@ -388,13 +440,21 @@ class Learner:
     def run(self, stop: StopFlag) -> str:
         self.publish_weights()
         metrics_path = self.run_dir / "metrics.jsonl"
+        self.tb = tblog.TBLog(self.run_dir / "tb" / "learner", "learner TensorBoard")
         try:
             with metrics_path.open("a") as metrics_file:
                 self._loop(stop, metrics_file)
         finally:  # every exit path, exceptions included, leaves the final checkpoint
+            self.tb.close()
             self.checkpoint()
-        stop_msg = {"reason": self.done_reason, "learner": self.incarnation}
-        self.put(self.stop_pub, self.keys.ctl("stop"), wire.encode_json(stop_msg))
+        # ctl/stop is DROP like all control (no stalled worker may hold the learner), so it goes
+        # out STOP_REPEATS times over about a second: a queue full for a moment loses one copy,
+        # not the message. Workers take the first and ignore the rest.
+        stop_msg = wire.encode_json({"reason": self.done_reason, "learner": self.incarnation})
+        for i in range(STOP_REPEATS):
+            if i:
+                time.sleep(STOP_EVERY_S)
+            self.put(self.stop_pub, self.keys.ctl("stop"), stop_msg)
         return self.done_reason
 
     def _loop(self, stop: StopFlag, metrics_file: Any) -> None:

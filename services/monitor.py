@@ -1,17 +1,30 @@
-"""`marl monitor`: a live terminal view of one run, or one JSON snapshot for scripts."""
+"""`marl monitor`: a live terminal dashboard of one run (rich), refreshed in place; the same
+tables once per window when stdout is not a terminal; or JSON snapshots for scripts."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
+import logging
+import math
+import os
 import sys
 import threading
 import time
 from collections import defaultdict
-from typing import Any
+from collections.abc import Iterator
+from typing import IO, Any
+
+from rich import box
+from rich.console import Console, Group, RenderableType
+from rich.live import Live
+from rich.table import Table
+from rich.text import Text
 
 from marl_zenoh import bus, wire
+from marl_zenoh.config import ConfigError
 from marl_zenoh.evaluation import summary
-from marl_zenoh.services.launcher import returns_text
 from marl_zenoh.services.runtime import OncePerReason, StopFlag
 
 MAX_METRICS_SOURCES = 1024  # metrics keys remembered; more are counted, not kept
@@ -122,55 +135,205 @@ def _fmt_bytes(n: float) -> str:
     return f"{n:.1f} TB"
 
 
-def render(snap: dict[str, Any]) -> str:
-    try:
-        return _render(snap)
-    except (KeyError, TypeError, ValueError, AttributeError) as e:  # odd metrics from a client
-        return f"run {snap['run']}: unreadable snapshot ({type(e).__name__}: {e})"
+PLAIN_WIDTH = 120  # columns of the tables when stdout is not a terminal (COLUMNS overrides)
+UNREADABLE = (KeyError, TypeError, ValueError, AttributeError, IndexError)
 
 
-def _render(snap: dict[str, Any]) -> str:
-    st = snap["status"] or {}
-    lines = [f"run {snap['run']}   {time.strftime('%H:%M:%S')}"]
-    if not st:
-        lines.append("learner: not answering (not started, or unreachable)")
-    else:
-        lines += [
-            f"learner {st['state']}  elapsed {st['elapsed_s']:.0f}s  env {st['env']}",
-            f"  weights v{st['version']}  updates {st['updates']} ({st['updates_per_s']}/s)  "
-            f"transitions {st['transitions']} ({st['transitions_per_s']}/s)",
-            f"  replay {st['replay_size']}  samples/insert {st['samples_per_insert']} "
-            f"(target {st['target_samples_per_insert']})  episodes {st['episodes']}  "
-            f"{returns_text(st)}",
-            "  teams: "
-            + "  ".join(
-                f"{name} ({t['kind']}: {', '.join(t['agents'])})"
-                for name, t in st.get("teams", {}).items()
-            ),
-            f"  rejected {st['rejected'] or 'none'}",
-            "workers:",
-        ]
-        for name, w in sorted(st["workers"].items()):
-            lines.append(
-                f"  {name:<12} {'alive' if w['alive'] else 'gone '}"
-                f"  transitions {w['transitions']:>9}"
-                f"  seq {w['last_seq']:>6}  gaps {w['gaps']}  lag {w['lag']:.1f} versions"
-            )
-    ev = snap["metrics"].get("eval")
-    if ev:
-        try:
-            lines.append(f"eval v{ev['version']}: {summary(ev)}")
-        except (KeyError, TypeError, ValueError, AttributeError):
-            lines.append("eval: an unreadable record")
-    lines.append("topics:")
-    for topic, t in snap["topics"].items():
-        lines.append(
-            f"  {topic:<12} {t['msgs_per_s']:>9.1f} msg/s  {_fmt_bytes(t['bytes_per_s'])}/s"
-        )
+def _num(value: Any, fmt: str = "", dash: str = "-") -> str:
+    """A number from a snapshot as text; anything else (None, a string a client sent) as `dash`."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        return dash
+    return format(value, fmt)
+
+
+def _cell(value: Any, style: str = "") -> Text:
+    """A table cell as plain text: names from the bus are never read as rich markup."""
+    return Text(str(value), style=style)
+
+
+def _table(title: str, *columns: str, text: int = 1) -> Table:
+    """A table whose first `text` columns are names (left) and the rest numbers (right)."""
+    table = Table(title=title, title_justify="left", title_style="bold", box=box.SIMPLE_HEAD,
+                  pad_edge=False, show_edge=False)  # fmt: skip
+    for i, name in enumerate(columns):
+        table.add_column(name, justify="left" if i < text else "right", no_wrap=i == 0)
+    return table
+
+
+def _learner(st: dict[str, Any]) -> list[RenderableType]:
+    lines = Text()
+    state_style = {"training": "green", "filling": "yellow", "done": "cyan"}.get(st["state"], "")
+    lines.append("learner ", style="bold")
+    lines.append(str(st["state"]), style=state_style)
+    lines.append(f"  elapsed {_num(st['elapsed_s'], '.0f')} s  env {st['env']}"
+                 f"  weights v{st['version']}\n")  # fmt: skip
     lines.append(
-        "alive: " + "  ".join(f"{r}: {', '.join(ids)}" for r, ids in snap["alive"].items())
+        f"updates {st['updates']} ({_num(st['updates_per_s'], '.1f')}/s)"
+        f"  steps {st['transitions']} ({_num(st['transitions_per_s'], '.0f')}/s)"
+        f"  replay {st['replay_size']}"
+        f"  spi {_num(st['samples_per_insert'], '.2f')}"
+        f" (target {_num(st['target_samples_per_insert'], 'g')})"
+        f"  episodes {st['episodes']}\n"
     )
-    return "\n".join(lines)
+    rejected = st["rejected"]
+    lines.append("rejected ")
+    if rejected:
+        text = ", ".join(f"{k} {v}" for k, v in sorted(rejected.items()))
+        lines.append(text, style="yellow")
+    else:
+        lines.append("none")
+    return [lines]
+
+
+def _teams(st: dict[str, Any], ev: dict[str, Any] | None) -> Table:
+    table = _table("teams", "team", "kind", "agents", "return(100)", "last eval", text=3)
+    recent = st.get("return_recent") or {}
+    ev_teams = ev.get("teams") if isinstance(ev, dict) else None
+    ev_teams = ev_teams if isinstance(ev_teams, dict) else {}
+    teams = st.get("teams") or {name: {} for name in recent}
+    for name, t in teams.items():
+        kind = t.get("kind", "-") if isinstance(t, dict) else "-"
+        agents = t.get("agents", []) if isinstance(t, dict) else []
+        table.add_row(
+            _cell(name, "bold"),
+            _cell(kind),
+            _cell(", ".join(map(str, agents)) if isinstance(agents, list) else "-"),
+            _cell(_num(recent.get(name), ".2f")),
+            _cell(_num(ev_teams.get(name), ".2f")),
+        )
+    if len(teams) > 1:  # every agent summed: meaningful in cooperative tasks only
+        ev_total = ev.get("return") if isinstance(ev, dict) else None
+        table.add_row(_cell("sum", "dim"), _cell(""), _cell(""),
+                      _cell(_num(st.get("return_recent_total"), ".2f")),
+                      _cell(_num(ev_total, ".2f")))  # fmt: skip
+    return table
+
+
+def _workers(snap: dict[str, Any], st: dict[str, Any]) -> Table:
+    """One row per worker the learner books, has a token, or publishes metrics."""
+    books = st.get("workers") or {}
+    metrics = snap.get("metrics") or {}
+    reports = {k.split("/", 1)[1]: v for k, v in metrics.items() if k.startswith("worker/")}
+    tokens = set((snap.get("alive") or {}).get("worker", []))
+    table = _table("workers", "worker", "state", "steps/s", "transitions", "version",
+                   "policy lag", "gaps", "outage gaps", text=2)  # fmt: skip
+    for name in sorted({*books, *reports, *tokens}):
+        w = books.get(name)
+        report = reports.get(name)
+        report = report if isinstance(report, dict) else {}
+        if isinstance(w, dict):
+            state = "silent" if w.get("silent") else "alive" if w.get("alive") else "gone"
+        else:
+            state = "token" if name in tokens else "-"  # not (yet) in the learner's books
+            w = {}
+        style = {"alive": "green", "gone": "red", "silent": "yellow"}.get(state, "dim")
+        gaps = w.get("gaps")
+        table.add_row(
+            _cell(name, "bold"),
+            _cell(state, style),
+            _cell(_num(report.get("steps_per_s"), ".0f")),
+            _cell(_num(w.get("transitions"), "d")),
+            _cell(_num(w.get("version"), "d")),
+            _cell(_num(w.get("lag"), ".1f")),
+            _cell(_num(gaps, "d"), "red" if _num(gaps) not in ("-", "0") else ""),
+            _cell(_num(w.get("outage_gaps"), "d")),
+        )
+    if not table.rows:
+        table.add_row(_cell("none", "dim"), *[_cell("") for _ in range(7)])
+    return table
+
+
+def _eval(ev: Any) -> Text:
+    text = Text("last eval ", style="bold")
+    if not ev:
+        return text.append("none yet", style="dim")
+    try:
+        when = time.strftime("%H:%M:%S", time.localtime(ev["time"])) if "time" in ev else "?"
+        line = f"v{ev['version']} at {when} (updates {ev.get('updates', '?')}): {summary(ev)}"
+    except (*UNREADABLE, OverflowError, OSError):  # time.localtime of an absurd time
+        return text.append("an unreadable record", style="yellow")
+    return text.append(line)
+
+
+def _topics(snap: dict[str, Any]) -> Table:
+    table = _table("topics", "topic", "msg/s", "bytes/s")
+    for topic, t in snap["topics"].items():
+        table.add_row(_cell(topic), _cell(_num(t.get("msgs_per_s"), ".1f")),
+                      _cell(_fmt_bytes(t["bytes_per_s"]) + "/s"))  # fmt: skip
+    return table
+
+
+def dashboard(snap: dict[str, Any]) -> RenderableType:
+    """The monitor's view of one snapshot (Watch.snapshot()): learner, teams, workers, the last
+    evaluation, topic rates and who is alive. Odd metrics from a client never raise."""
+    try:
+        return _dashboard(snap)
+    except UNREADABLE as e:
+        return Text(f"run {snap.get('run')}: unreadable snapshot ({type(e).__name__}: {e})")
+
+
+def _dashboard(snap: dict[str, Any]) -> RenderableType:
+    st = snap["status"] or {}
+    when = time.strftime("%H:%M:%S", time.localtime(snap.get("time", time.time())))
+    parts: list[RenderableType] = [Text(f"marl monitor  run {snap['run']}  {when}", style="bold")]
+    ev = snap["metrics"].get("eval")
+    if st:
+        parts += _learner(st)
+        parts.append(_teams(st, ev if isinstance(ev, dict) else None))
+    else:
+        parts.append(Text("learner: not answering (not started, or unreachable)", style="red"))
+    parts.append(_workers(snap, st))
+    parts.append(_eval(ev))
+    parts.append(_topics(snap))
+    alive = Text("alive: ", style="bold")
+    alive.append("  ".join(f"{r}: {', '.join(ids)}" for r, ids in snap["alive"].items()) or "none")
+    parts.append(alive)
+    refused = snap.get("refused")
+    if refused:
+        text = ", ".join(f"{reason} {n}" for reason, n in sorted(refused.items()))
+        parts.append(Text(f"monitor refused: {text}", style="yellow"))
+    return Group(*parts)
+
+
+def _console(file: IO[str], terminal: bool) -> Console:
+    """A console for the dashboard: a terminal's own width and colours, or plain text (no
+    escape codes) PLAIN_WIDTH wide for a file or a pipe."""
+    if terminal:
+        return Console(file=file, highlight=False)
+    width = PLAIN_WIDTH
+    with contextlib.suppress(ValueError):
+        width = int(os.environ.get("COLUMNS", "")) or width
+    return _plain(file, width)
+
+
+def _plain(file: IO[str], width: int) -> Console:
+    return Console(file=file, width=width, color_system=None, force_terminal=False,
+                   highlight=False, emoji=False)  # fmt: skip
+
+
+def render(snap: dict[str, Any], width: int = PLAIN_WIDTH) -> str:
+    """The dashboard of one snapshot as plain text."""
+    out = io.StringIO()
+    _plain(out, width).print(dashboard(snap))
+    return out.getvalue()
+
+
+@contextlib.contextmanager
+def _logs_above() -> Iterator[None]:
+    """Inside a Live (which has put a proxy printing above the dashboard in sys.stderr): log
+    lines bound for the terminal go through it instead of tearing the dashboard; restored
+    afterwards."""
+    moved = []
+    if sys.__stderr__ is not None and sys.__stderr__.isatty():
+        for handler in logging.getLogger().handlers:
+            if isinstance(handler, logging.StreamHandler) and handler.stream is sys.__stderr__:
+                moved.append((handler, handler.stream))
+                handler.setStream(sys.stderr)
+    try:
+        yield
+    finally:
+        for handler, stream in moved:
+            handler.setStream(stream)
 
 
 def run(
@@ -180,20 +343,46 @@ def run(
     as_json: bool,
     window_s: float,
 ) -> int:
+    if not (math.isfinite(window_s) and window_s > 0):
+        raise ConfigError(f"--window must be a positive number of seconds, got {window_s}")
     stop = StopFlag().install()
     session = bus.open_client(link)
     try:
         watch = Watch(session, bus.Keys(run_name))
+        terminal = sys.stdout.isatty()
         if once:
             stop.wait(window_s)
             snap = watch.snapshot()
-            print(json.dumps(snap, indent=2) if as_json else render(snap), flush=True)
+            if as_json:
+                print(json.dumps(snap, indent=2), flush=True)
+            else:
+                _console(sys.stdout, terminal).print(dashboard(snap))
+                sys.stdout.flush()
             return 0 if snap["status"] else 1
-        while not stop.wait(window_s):
-            snap = watch.snapshot()
-            text = json.dumps(snap) if as_json else "\x1b[2J\x1b[H" + render(snap)
-            sys.stdout.write(text + "\n")
-            sys.stdout.flush()
+        if as_json:
+            while not stop.wait(window_s):
+                snap = watch.snapshot()
+                sys.stdout.write(json.dumps(snap) + "\n")
+                sys.stdout.flush()
+        elif terminal:
+            _live(watch, stop, window_s)
+        else:  # a file or a pipe: the whole dashboard once per window, plain text
+            console = _console(sys.stdout, False)
+            while not stop.wait(window_s):
+                console.print(dashboard(watch.snapshot()))
+                console.print()
+                sys.stdout.flush()
     finally:
         session.close()
     return 0
+
+
+def _live(watch: Watch, stop: StopFlag, window_s: float) -> None:
+    """The dashboard refreshed in place every window until Ctrl-C."""
+    waiting = Text(f"run {watch.keys.run}: measuring the first {window_s:g} s window ...")
+    console = _console(sys.stdout, True)
+    with Live(waiting, console=console, auto_refresh=False, redirect_stdout=False) as live:
+        live.refresh()
+        with _logs_above():
+            while not stop.wait(window_s):
+                live.update(dashboard(watch.snapshot()), refresh=True)

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from marl_zenoh import bus, wire
+from marl_zenoh import bus, tblog, wire
 from marl_zenoh.config import ConfigError, RunConfig
 from marl_zenoh.evaluation import evaluate, summary
 from marl_zenoh.replay import Transitions, concat
@@ -414,7 +414,8 @@ def run_evaluator(
     run_name: str,
     out: Path | None,
 ) -> int:
-    """Evaluate each new weight version (at most every eval.every_s) and publish the result."""
+    """Evaluate each new weight version (at most every eval.every_s) and publish the result;
+    with `out`, also append it there and write it as TensorBoard scalars to tb/eval beside it."""
     torch.set_num_threads(1)
     stop = StopFlag().install()
     keys = bus.Keys(run_name)
@@ -424,6 +425,9 @@ def run_evaluator(
     weights = WeightsInbox(spec, policy, trust)
     session = bus.open_client(link)
     started = time.monotonic()
+    board = None
+    if out is not None:
+        board = tblog.TBLog(out.parent / "tb" / "eval", "evaluator TensorBoard")
     try:
         entities = [
             *listen(session, keys, trust, weights, StopInbox(stop, trust)),
@@ -446,9 +450,14 @@ def run_evaluator(
             if out is not None:
                 with out.open("a") as f:
                     f.write(json.dumps(record) + "\n")
+            if board is not None:  # at the run's env-step clock, as the learner's scalars
+                board.scalars(tblog.eval_scalars(record), msg.steps, record["time"])
+                board.flush()  # one record per evaluation: on disk at once
             log.info("eval v%d: %s", policy.version, summary(result))
             stop.wait(cfg.eval.every_s)
         del entities
     finally:
+        if board is not None:
+            board.close()
         session.close()
     return 130 if stop.signal is not None else 0

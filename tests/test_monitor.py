@@ -1,0 +1,121 @@
+"""`marl monitor`'s dashboard: rendered from a real run's snapshot, in a pseudo-terminal (refreshed
+in place), to a pipe (plain tables, once per window), and on bad input."""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import pty
+import select
+import signal
+import struct
+import subprocess
+import sys
+import termios
+import time
+from typing import Any
+
+from marl_zenoh import bus
+from marl_zenoh.services.monitor import Watch, render
+from tests.conftest import ROOT, wait_for
+from tests.test_integration import learner_args, worker_args
+
+
+def monitor_cmd(endpoint: str, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "marl_zenoh.services.cli", "monitor", "--connect", endpoint,
+            *extra]  # fmt: skip
+
+
+def row(text: str, first: str) -> list[str]:
+    """The cells of the table row whose first cell is `first`."""
+    return next(line.split() for line in text.splitlines() if line.split()[:1] == [first])
+
+
+def read_pty(fd: int, until: Any, timeout: float) -> bytes:
+    """What a process writes to its terminal, until `until(output)` holds or `timeout`."""
+    out = b""
+    deadline = time.monotonic() + timeout
+    while not until(out) and time.monotonic() < deadline:
+        ready, _, _ = select.select([fd], [], [], deadline - time.monotonic())
+        if ready:
+            try:
+                out += os.read(fd, 65536)
+            except OSError:  # the process closed the terminal
+                break
+    return out
+
+
+def test_dashboard_of_a_real_run(procs, router, client, endpoint, small_config, tmp_path):
+    run_dir = tmp_path / "run"
+    procs("learner", learner_args(small_config, endpoint, run_dir))
+    procs("w0", [*worker_args(small_config, endpoint, "w0"), "--set", "worker.metrics_every_s=0.5"])
+    procs("eval", ["eval", "--config", str(small_config), "--connect", endpoint])
+    watch = Watch(client, bus.Keys("default"))
+
+    def ready() -> dict[str, Any] | None:
+        snap = watch.snapshot()
+        st, metrics = snap["status"], snap["metrics"]
+        w0 = (st or {}).get("workers", {}).get("w0", {})
+        full = st and st["updates"] > 0 and w0.get("transitions") and st["episodes"] > 0
+        return snap if full and "worker/w0" in metrics and "eval" in metrics else None
+
+    snap = wait_for(ready, 60, "a snapshot with training, w0's metrics and an evaluation", 0.5)
+    text = render(snap)
+    assert text.startswith("marl monitor  run default")
+    assert "learner training" in text and "env simple_speaker_listener_v4" in text
+    team = row(text, "all")
+    assert team[1:4] == ["maddpg", "speaker_0,", "listener_0"]
+    assert float(team[4]) == round(snap["status"]["return_recent"]["all"], 2)
+    w0 = row(text, "w0")  # worker, state, steps/s, transitions, version, lag, gaps, outage gaps
+    assert w0[1] == "alive" and float(w0[2]) > 0 and int(w0[3]) > 0 and w0[6] == "0"
+    assert f"last eval v{snap['metrics']['eval']['version']} at " in text and "reach" in text
+    assert float(row(text, "weights")[1]) > 0 and float(row(text, "transitions")[1]) > 0
+    assert "evaluator: " in text and "worker: w0" in text
+
+    # To a pipe: the same tables, once per window, without terminal escape codes.
+    piped = procs("piped", ["monitor", "--connect", endpoint, "--window", "0.5"])
+    wait_for(lambda: piped.output().count("marl monitor  run default") >= 2, 60, "two views")
+    piped.signal(signal.SIGINT)
+    assert piped.wait(30) == 0
+    out = piped.output()
+    assert "\x1b[" not in out and "Traceback" not in out and row(out, "w0")[1] == "alive"
+
+    # In a terminal: one view refreshed in place (the cursor moves back over it).
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 50, 120, 0, 0))
+    live = subprocess.Popen(monitor_cmd(endpoint, "--window", "0.5"), cwd=ROOT, stdin=slave,
+                            stdout=slave, stderr=slave, start_new_session=True,
+                            env={**os.environ, "TERM": "xterm-256color"})  # fmt: skip
+    os.close(slave)
+    try:
+        shown = read_pty(master, lambda o: o.count(b"outage gaps") >= 2, 60)
+        live.send_signal(signal.SIGINT)
+        assert live.wait(30) == 0
+    finally:
+        if live.poll() is None:
+            os.killpg(live.pid, signal.SIGKILL)
+            live.wait()
+        os.close(master)
+    assert shown.count(b"outage gaps") >= 2, shown[-2000:]
+    assert b"\x1b[2K" in shown or b"\x1b[1A" in shown  # erased and redrawn, not scrolled
+    assert b"Traceback" not in shown
+
+
+def test_odd_snapshots_render() -> None:
+    """Metrics any client may publish, and no learner: shown as dashes, never an exception."""
+    snap = {"run": "r", "time": time.time(), "status": None, "topics": {}, "alive": {},
+            "metrics": {"worker/x": {"steps_per_s": "fast"}, "worker/y": [1],
+                        "eval": {"version": 3, "return": "high", "time": 1e300},
+                        "worker/[bold]z": {"steps_per_s": 1e308 * 10}}}  # fmt: skip
+    text = render(snap)
+    assert "learner: not answering" in text and "an unreadable record" in text
+    assert row(text, "x")[1:3] == ["-", "-"] and row(text, "[bold]z")[2] == "-"
+
+
+def test_bad_window_is_a_clear_error() -> None:
+    for window in ("0", "-1", "nan"):
+        out = subprocess.run(monitor_cmd("tcp/127.0.0.1:9", "--window", window), cwd=ROOT,
+                             capture_output=True, text=True, timeout=60)  # fmt: skip
+        assert out.returncode == 2, out.stderr
+        assert "--window must be a positive number of seconds" in out.stderr
+        assert "Traceback" not in out.stderr
