@@ -210,6 +210,18 @@ def control_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     )
 
 
+def request_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A one-shot request from a command-line client (`marl scale`): BLOCK, since nothing else
+    waits on this session and a dropped request would be silently lost."""
+    return session.declare_publisher(
+        key,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+        priority=zenoh.Priority.INTERACTIVE_HIGH,
+        express=True,
+    )
+
+
 def metrics_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     """Metrics: best-effort by nature; DROP so a stopped monitor stalls no one."""
     return session.declare_publisher(

@@ -37,8 +37,11 @@ def main() -> None:
         agents={
             # epsilon from 1 to 0.02 over 100k steps; the Q network's lr decays 10x in 15k updates
             "speaker_0": DQN(
-                epsilon_start=1.0, epsilon_final=0.02, epsilon_decay_steps=100_000,
-                lr_final_fraction=0.1, lr_decay_updates=15_000,
+                epsilon_start=1.0,
+                epsilon_final=0.02,
+                epsilon_decay_steps=100_000,
+                lr_final_fraction=0.1,
+                lr_decay_updates=15_000,
             ),
             "listener_0": MADDPG(),  # a constant lr: a decaying one stalled it near -25
         },

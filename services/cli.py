@@ -208,7 +208,7 @@ def _dispatch(a: argparse.Namespace) -> int:
         try:
             key = bus.Keys(a.run).ctl("scale")
             data = wire.encode_json({"workers": a.workers})
-            bus.put(bus.control_publisher(session, key), data, signer.tag(key, data))
+            bus.put(bus.request_publisher(session, key), data, signer.tag(key, data))
         finally:
             session.close()
         print(f"asked run {a.run!r} for {a.workers} workers")
