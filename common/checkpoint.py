@@ -3,16 +3,17 @@
 A checkpoint holds only tensors, numbers, strings and containers: torch.load with
 weights_only=True reads it back, so loading one cannot run code. Format 2 keeps one state per
 roster team and, under "policies", each trainable team's acting parameters per member (what
-evaluation, frozen opponents and users load); format 1 (before rosters) held one MADDPG over
-every agent and is read as the team "all".
+evaluation, frozen opponents and users load; with a policy ensemble all K sub-policies, keyed
+"k.<parameter>", and the learner's state the sub-policies' targets and optimisers and any
+inferred policies); format 1 (before rosters) held one MADDPG over every agent and is read as
+the team "all".
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -21,6 +22,9 @@ from marl_zenoh import config as config_mod
 from marl_zenoh.config import ConfigError, RunConfig
 from marl_zenoh.roster import DEFAULT_TEAM, Team, resolve
 from marl_zenoh.specs import AgentSpec, EnvSpec
+
+if TYPE_CHECKING:
+    from marl_zenoh.algorithms.base import TeamPolicy
 
 FORMAT = 2
 
@@ -105,22 +109,33 @@ def check_fits(path: Path, state: dict[str, Any], spec: EnvSpec, teams: list[Tea
         for key, value in dict(old.get("arch", {})).items():  # type: ignore[call-overload]
             now = getattr(team.algo, key)
             if value != now:
-                where = "algo" if not team.config.algo else f"roster.{team.name}"
                 raise ConfigError(
                     f"{path}: team {team.name} trained with algo.{key} = {value!r}, this run "
-                    f"has {now!r}: pass --set {where}.{key}={value}"
+                    f"has {now!r}: pass --set {_where(team)}.{key}={value}"
                 )
+    for team in teams:  # the sub-policies a checkpoint holds, whatever else matches
+        was = by_name[team.name].algo.ensemble
+        if team.trainable and was != team.algo.ensemble:
+            raise ConfigError(
+                f"{path}: team {team.name} trained with algo.ensemble = {was}, this run has "
+                f"{team.algo.ensemble}: pass --set {_where(team)}.ensemble={was}"
+            )
+
+
+def _where(team: Team) -> str:
+    return "algo" if not team.config.algo else f"roster.{team.name}"
 
 
 def policy_arrays(state: dict[str, Any], team: str) -> list[dict[str, np.ndarray]]:
     return [{k: v.numpy() for k, v in member.items()} for member in state["policies"][team]]
 
 
-def frozen_actor(
-    checkpoint: str, source: str, agent: AgentSpec, where: str
-) -> Callable[[np.ndarray], np.ndarray]:
-    """Agent `source`'s policy from a checkpoint, acting without noise for `agent`, who must
-    observe and act alike; a one-line ConfigError otherwise."""
+def frozen_policy(
+    checkpoint: str, source: str, agent: AgentSpec, where: str, seed: int = 0
+) -> TeamPolicy:
+    """Agent `source`'s policy from a checkpoint (a policy of one member: act on [obs] without
+    exploration) for `agent`, who must observe and act alike; a one-line ConfigError
+    otherwise. `seed` draws an ensemble's sub-policies."""
     from marl_zenoh.algorithms.kinds import policy_for
 
     path = Path(checkpoint)
@@ -143,7 +158,7 @@ def frozen_actor(
     if not team.trainable:
         raise ConfigError(f"{where}: {source} in {path} is of kind {team.kind}, not a trained one")
     solo = dataclasses.replace(team, members=(index,))
-    policy = policy_for(spec, solo, 0)
+    policy = policy_for(spec, solo, seed)
     params = policy_arrays(state, team.name)[team.members.index(index)]
     policy.load([params])
-    return lambda obs: policy.act([obs], explore=False)[0]
+    return policy

@@ -127,6 +127,19 @@ class AlgoConfig:
     """Learning rates decay linearly to this fraction of their start value ..."""
     lr_decay_updates: int = 0
     """... over this many updates, then stay there (0: constant learning rates)."""
+    ensemble: int = 1
+    """maddpg, ddpg, matd3: K sub-policies (actors and target actors) per agent, the policy
+    ensembles of Lowe et al. (2017, section 4.3). Each agent acts with one of them drawn
+    uniformly at every episode's start; the drawn index travels with its transitions, and
+    sub-policy k trains only on the rows it acted in. An agent's critic is shared by its
+    sub-policies. 1: one policy per agent (up to MAX_ENSEMBLE)."""
+    infer_policies: bool = False
+    """maddpg, matd3: each agent learns an approximation of every other agent's policy its
+    critic sees, from that agent's observations and the actions replay holds (maximum
+    likelihood, section 4.2), and its critic target takes the approximation's a' instead of the
+    other's own policy (also where none can be asked: a human)."""
+    infer_entropy: float = 1e-3
+    """Weight of the entropy bonus in the inferred policies' loss (the paper's 1e-3)."""
 
 
 @dataclass(frozen=True)
@@ -195,6 +208,10 @@ class EvalConfig:
     """Seconds between evaluations by the evaluator process."""
 
 
+# The most sub-policies per agent: the index travels in one byte and every sub-policy's
+# parameters in each weights message.
+MAX_ENSEMBLE = 64
+
 # One replay, one batch and one n-step fold (with one discount) serve every team.
 RUN_WIDE = ("n_step", "batch_size", "gamma")
 TRAINABLE_KINDS = ("maddpg", "ddpg", "matd3", "dqn", "sac")
@@ -261,6 +278,7 @@ _POSITIVE = {
     "every_s",
     "alpha_lr",
     "init_alpha",
+    "ensemble",
 }
 _NON_NEGATIVE = {
     "tau",
@@ -280,6 +298,7 @@ _NON_NEGATIVE = {
     "noise_decay_steps",
     "epsilon_decay_steps",
     "target_entropy",
+    "infer_entropy",
 }
 _CHOICES = {
     "algo.name": TRAINABLE_KINDS,
@@ -326,6 +345,8 @@ def _check_value(name: str, value: Any, hint: Any, choices_of: str = "") -> Any:
         raise ConfigError(f"{name} must be in [0, 1], got {value!r}")
     if key == "n_step" and value > 255:  # transitions carry their span in one byte
         raise ConfigError(f"{name} must be at most 255, got {value!r}")
+    if key == "ensemble" and value > MAX_ENSEMBLE:
+        raise ConfigError(f"{name} must be at most {MAX_ENSEMBLE}, got {value!r}")
     choices = _CHOICES.get(choices_of or name)
     if choices and value not in choices:
         raise ConfigError(f"{name} must be one of {', '.join(choices)}, got {value!r}")

@@ -16,6 +16,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from marl_zenoh.config import MAX_ENSEMBLE
 from marl_zenoh.specs import AgentSpec, EnvSpec
 
 
@@ -30,6 +31,7 @@ class Transitions(NamedTuple):
     trunc: np.ndarray  # [n] bool: the episode was cut by the time limit (bootstrap through it)
     version: np.ndarray  # [n] int64: weight version of the policy that chose the action
     steps: np.ndarray  # [n] uint8: env steps the transition spans (n-step returns; 1 plain)
+    policy_index: tuple[np.ndarray, ...]  # [n] uint8: the sub-policy that acted (ensembles; 0)
 
     def __len__(self) -> int:
         return int(self.trunc.shape[0])
@@ -48,6 +50,8 @@ class Field:
     boolean: bool = False
     default: int | None = None
     """Value for a message or replay file from before the field existed (None: required)."""
+    limit: int | None = None
+    """Values must be below this (checked on the wire)."""
 
     def shape(self, n: int, agent: AgentSpec | None) -> tuple[int, ...]:
         return (n, self.width(agent)) if self.width is not None and agent is not None else (n,)
@@ -62,6 +66,9 @@ FIELDS: tuple[Field, ...] = (
     Field("trunc", "u1", False, boolean=True),
     Field("version", "<i8", False),
     Field("steps", "u1", False, default=1),  # 1-step before n-step returns existed
+    # Which of the agent's sub-policies acted (algo.ensemble; drawn per episode): sub-policy k
+    # trains on the rows holding k. 0 for one policy, and from senders before ensembles.
+    Field("policy_index", "u1", True, default=0, limit=MAX_ENSEMBLE),
 )
 assert tuple(f.name for f in FIELDS) == Transitions._fields, "FIELDS must follow Transitions"
 
@@ -121,13 +128,17 @@ class JointReplay:
 
     def _arrays(self, t: Transitions) -> list[tuple[str, np.ndarray]]:
         """(file key, array) for every array of `t`: per-agent ones as name_<agent index>."""
+        return [(key, a) for key, _, a in self._fields(t)]
+
+    @staticmethod
+    def _fields(t: Transitions) -> list[tuple[str, Field, np.ndarray]]:
         out = []
         for f in FIELDS:
             value = getattr(t, f.name)
             if f.per_agent:
-                out += [(f"{f.name}_{i}", a) for i, a in enumerate(value)]
+                out += [(f"{f.name}_{i}", f, a) for i, a in enumerate(value)]
             else:
-                out.append((f.name, value))
+                out.append((f.name, f, value))
         return out
 
     def add(self, t: Transitions) -> None:
@@ -170,12 +181,11 @@ class JointReplay:
                 raise ValueError(
                     f"replay capacity {capacity} in {path} != configured {self.capacity}"
                 )
-            defaults = {f.name: f.default for f in FIELDS}
-            for key, dst in self._arrays(self.store):
+            for key, f, dst in self._fields(self.store):
                 if key in data:
                     dst[:size] = data[key]
-                elif defaults.get(key) is not None:  # a file from before the field existed
-                    dst[:size] = defaults[key]
+                elif f.default is not None:  # a file from before the field existed
+                    dst[:size] = f.default
                 else:
                     raise ValueError(f"{path}: no {key!r} array: not a replay of this run")
         self.pos, self.size, self.added = pos, size, added

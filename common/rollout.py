@@ -9,9 +9,10 @@ from typing import Any
 
 import numpy as np
 
+from marl_zenoh import wire
 from marl_zenoh.algorithms.base import Params, TeamPolicy
 from marl_zenoh.algorithms.kinds import policy_for
-from marl_zenoh.config import EnvConfig
+from marl_zenoh.config import ConfigError, EnvConfig
 from marl_zenoh.replay import Transitions, concat, select
 from marl_zenoh.roster import Team
 from marl_zenoh.specs import EnvSpec, flatten_obs, make_env
@@ -23,15 +24,42 @@ def team_seed(seed: int, index: int) -> int:
 
 
 class JointPolicy:
-    """Every team's policy, acting together for all agents; weight swaps by version."""
+    """Every team's policy, acting together for all agents; weight swaps by version.
 
-    def __init__(self, spec: EnvSpec, teams: list[Team], seed: int):
+    `sub_policy`: teams with policy ensembles (algo.ensemble) act with that sub-policy only;
+    None, the default, draws one per agent at every episode's start."""
+
+    def __init__(self, spec: EnvSpec, teams: list[Team], seed: int, sub_policy: int | None = None):
         self.spec = spec
         self.teams = teams
         self.policies: list[TeamPolicy] = [
             policy_for(spec, team, team_seed(seed, j)) for j, team in enumerate(teams)
         ]
         self.version = -1  # no weights yet
+        unfit = wire.weights_unfit(self.shapes())
+        if unfit:
+            raise ConfigError(f"the actors' weights would not fit one weights message: {unfit}")
+        if sub_policy is not None:
+            self.fix_sub_policy(sub_policy)
+
+    def fix_sub_policy(self, k: int | None) -> None:
+        """Ensemble teams (frozen ones too) act with sub-policy k (None: drawn per episode);
+        a one-line ConfigError where a team has fewer. Teams of one policy are unchanged."""
+        for policy in self.policies:
+            policy.fix_sub_policy(k)
+
+    def sub_policies(self) -> list[np.ndarray | None] | None:
+        """Per agent, the sub-policy each env row acted with at the last `act` (None for an
+        agent of one policy); None where no team has an ensemble."""
+        chosen = [p.sub_policies() for p in self.policies]
+        if all(c is None for c in chosen):
+            return None
+        out: list[np.ndarray | None] = [None] * self.spec.n_agents
+        for team, indices in zip(self.teams, chosen, strict=True):
+            if indices is not None:
+                for i, index in zip(team.members, indices, strict=True):
+                    out[i] = index
+        return out
 
     @property
     def trainable(self) -> dict[str, TeamPolicy]:
@@ -150,6 +178,7 @@ class VectorEnv:
             trunc=trunc_a,
             version=np.zeros(self.n, np.int64),
             steps=np.ones(self.n, np.uint8),
+            policy_index=tuple(np.zeros(self.n, np.uint8) for _ in spec.agents),
         )
         new_obs = list(next_obs)
         for j in (int(x) for x in np.flatnonzero(done)):
@@ -225,7 +254,12 @@ class Rollout:
 
     def step(self) -> tuple[Transitions, list[Episode]]:
         actions = self.policy.act(self.venv.obs, explore=True)
+        chosen = self.policy.sub_policies()  # before episodes_ended draws the next ones
         t, episodes = self.venv.step(actions)
+        if chosen is not None:
+            for stored, index in zip(t.policy_index, chosen, strict=True):
+                if index is not None:
+                    stored[:] = index
         if episodes:
             ended = np.zeros(self.venv.n, np.bool_)
             ended[[e.env for e in episodes]] = True

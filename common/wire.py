@@ -28,6 +28,7 @@ MAX_TRANSITIONS = 65_536  # per message
 # 280 MB. A legitimate message holds a few objects per agent and per finished episode, so the
 # count is bounded before anything is decoded (a header walk, no allocation).
 MAX_OBJECTS = 1 << 17
+MAX_MAP_LEN = 1 << 12  # the most keys of one msgpack map (a member's parameters)
 MAX_SEQ_JUMP = 4096  # a live worker never skips more; a bigger jump is a forgery or a bug
 _NAME = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 
@@ -138,7 +139,7 @@ def _unpack(data: bytes, kind: str, max_bytes: int = MAX_MESSAGE_BYTES) -> dict[
             max_bin_len=MAX_MESSAGE_BYTES,
             max_str_len=1 << 16,
             max_array_len=MAX_TRANSITIONS,
-            max_map_len=1 << 12,
+            max_map_len=MAX_MAP_LEN,
         )
     except Exception as e:  # msgpack raises several unrelated types
         raise WireError("not_msgpack", str(e)[:120]) from None
@@ -224,6 +225,8 @@ def _field(raw: Any, f: Field, key: str, shape: tuple[int, ...]) -> np.ndarray:
         if arr.max(initial=0) > 1:
             raise WireError("bad_value", f"{key} is not boolean")
         return arr.astype(np.bool_)
+    if f.limit is not None and arr.max(initial=0) >= f.limit:
+        raise WireError("bad_value", f"{key} must be below {f.limit}")
     return arr.astype(np.dtype(f.dtype).newbyteorder("="), copy=False)
 
 
@@ -333,6 +336,24 @@ def encode_weights(m: WeightsMsg) -> bytes:
 
 Shapes = dict[str, list[dict[str, tuple[int, ...]]]]
 """Per trainable team, per member: each parameter's shape."""
+
+
+def weights_unfit(shapes: Shapes) -> str:
+    """Why a weights message of these parameters (every trainable team's, every sub-policy of
+    an ensemble) would be refused by the receivers' limits on bytes, msgpack objects and keys
+    per map, or "" where it fits."""
+    members = [p for team in shapes.values() for p in team]
+    n_bytes = sum(4 * int(np.prod(s)) + 16 + len(k) for p in members for k, s in p.items())
+    # per parameter: its key, [shape, bytes], the shape list and its items
+    objects = sum(4 + len(s) for p in members for s in p.values()) + len(members) + 64
+    widest = max((len(p) for p in members), default=0)
+    if n_bytes + (1 << 16) > MAX_MESSAGE_BYTES:
+        return f"{n_bytes} bytes of parameters, more than a message's {MAX_MESSAGE_BYTES}"
+    if objects > MAX_OBJECTS:
+        return f"{objects} msgpack objects, more than a message's {MAX_OBJECTS}"
+    if widest > MAX_MAP_LEN:
+        return f"{widest} parameters in one agent's policy, more than {MAX_MAP_LEN}"
+    return ""
 
 
 def decode_weights(data: bytes, spec: str, shapes: Shapes) -> WeightsMsg:

@@ -14,9 +14,10 @@ from marl_zenoh.roster import Team, resolve
 from marl_zenoh.specs import AgentSpec, EnvSpec
 
 
-def random_transitions(n: int, spec: EnvSpec, seed: int = 0) -> Transitions:
+def random_transitions(n: int, spec: EnvSpec, seed: int = 0, ensemble: int = 1) -> Transitions:
     """n random but well-formed joint transitions: every field of the schema filled with values
-    of its kind (soft actions in the simplex, 1-3 step spans, some terminations)."""
+    of its kind (soft actions in the simplex, 1-3 step spans, some terminations, sub-policy
+    indices below `ensemble`: all 0 by default)."""
     rng = np.random.default_rng(seed)
 
     def make(f: Field, agent: AgentSpec | None) -> np.ndarray:
@@ -28,6 +29,12 @@ def random_transitions(n: int, spec: EnvSpec, seed: int = 0) -> Transitions:
             return rng.integers(1, 4, n).astype(np.uint8)
         if f.name == "version":
             return np.zeros(n, np.int64)
+        if f.name == "policy_index":
+            return (
+                rng.integers(0, ensemble, n).astype(np.uint8)
+                if ensemble > 1
+                else np.zeros(n, np.uint8)
+            )
         if f.boolean:
             return rng.random(shape) < (0.2 if f.per_agent else 0.1)
         return rng.normal(size=shape).astype(np.float32)

@@ -69,6 +69,7 @@ def random_transitions(n: int, spec: EnvSpec = BOX, seed: int = 0) -> Transition
         trunc=rng.random(n) < 0.1,
         version=np.zeros(n, np.int64),
         steps=rng.integers(1, 4, n).astype(np.uint8),
+        policy_index=tuple(np.zeros(n, np.uint8) for _ in spec.agents),
     )
 
 

@@ -17,6 +17,7 @@ from typing import Any, ClassVar, NamedTuple
 import numpy as np
 import torch
 
+from marl_zenoh.config import ConfigError
 from marl_zenoh.replay import Transitions
 from marl_zenoh.roster import Team
 from marl_zenoh.specs import AgentSpec, EnvSpec
@@ -31,6 +32,12 @@ class Batch(NamedTuple):
     next_obs: tuple[torch.Tensor, ...]
     term: tuple[torch.Tensor, ...]  # float 0/1
     steps: torch.Tensor  # float: env steps each transition spans (n-step returns)
+    policy_index: tuple[torch.Tensor, ...]  # int64: the sub-policy that acted (algo.ensemble)
+    next_policy: dict[int, Callable[[], torch.Tensor]]
+    """What the learner knows of agent k's policy at next_obs, for the quality metrics of the
+    other teams' inferred policies (algo.infer_policies): the probabilities of a categorical
+    policy, the action of a deterministic Box one. Each team's next_actions fills its members'
+    (joint_update asks every team's before any update); evaluated only when read."""
 
 
 def to_batch(t: Transitions, device: torch.device) -> Batch:
@@ -44,6 +51,10 @@ def to_batch(t: Transitions, device: torch.device) -> Batch:
         next_obs=tt(t.next_obs),
         term=tuple(torch.as_tensor(a, device=device, dtype=torch.float32) for a in t.term),
         steps=torch.as_tensor(t.steps, device=device, dtype=torch.float32),
+        policy_index=tuple(
+            torch.as_tensor(a, device=device, dtype=torch.int64) for a in t.policy_index
+        ),
+        next_policy={},
     )
 
 
@@ -84,6 +95,33 @@ def uniform_actions(agent: AgentSpec, n: int, rng: np.random.Generator) -> np.nd
     return out
 
 
+ENSEMBLE_KINDS = ("maddpg", "ddpg", "matd3")
+"""The kinds that keep K sub-policies per agent (algo.ensemble) ..."""
+INFER_KINDS = ("maddpg", "matd3")
+"""... and those that infer the others' policies (algo.infer_policies): a critic that sees the
+others; ddpg's sees only its own agent."""
+
+
+def check_options(team: Team) -> None:
+    """algo.ensemble and algo.infer_policies only for the kinds that have them: a one-line
+    ConfigError otherwise. The kinds that never train ignore [algo], not their own roster
+    entry."""
+    if team.trainable:
+        ensemble, infer = team.algo.ensemble, team.algo.infer_policies
+    else:
+        own = team.config.algo
+        ensemble, infer = own.get("ensemble", 1), own.get("infer_policies", False)
+    where = f"team {team.name} (kind {team.kind})"
+    hint = "set it in the [roster.<team>] entries of the kinds that have it"
+    if ensemble != 1 and team.kind not in ENSEMBLE_KINDS:
+        raise ConfigError(f"{where}: algo.ensemble is for {', '.join(ENSEMBLE_KINDS)}; {hint}")
+    if infer and team.kind not in INFER_KINDS:
+        why = "its critic sees only its own agent" if team.kind == "ddpg" else "no such option"
+        raise ConfigError(
+            f"{where}: algo.infer_policies is for {', '.join(INFER_KINDS)} ({why}); {hint}"
+        )
+
+
 class TeamPolicy(ABC):
     """Acting for one team, on workers, the evaluator and (for the kinds that do not train)
     the learner."""
@@ -91,6 +129,7 @@ class TeamPolicy(ABC):
     trainable: ClassVar[bool] = True
 
     def __init__(self, spec: EnvSpec, team: Team, seed: int):
+        check_options(team)
         self.spec = spec
         self.team = team
         self.agents = [spec.agents[i] for i in team.members]
@@ -125,6 +164,18 @@ class TeamPolicy(ABC):
         """The exploration schedule's current values, for metrics."""
         return {}
 
+    def sub_policies(self) -> list[np.ndarray] | None:
+        """Per member, the sub-policy each env row acted with at the last `act` (ensembles), or
+        None: one policy per member."""
+        return None
+
+    def choose(self, index: Sequence[np.ndarray]) -> None:  # noqa: B027 (a hook)
+        """Act with these sub-policies (per member, one per row) until the rows change: the
+        learner asks a frozen ensemble for the a' of the sub-policy that acted."""
+
+    def fix_sub_policy(self, k: int | None) -> None:  # noqa: B027 (a hook)
+        """Act with sub-policy k only (None: one drawn per episode, the default)."""
+
 
 class TeamLearner(ABC):
     """Training for one team in the learner."""
@@ -132,6 +183,7 @@ class TeamLearner(ABC):
     trainable: ClassVar[bool] = True
 
     def __init__(self, spec: EnvSpec, team: Team, seed: int, device: torch.device):
+        check_options(team)
         self.spec = spec
         self.team = team
         self.members = list(team.members)

@@ -68,22 +68,44 @@ class ScriptedPolicy(TeamPolicy):
 
 class FrozenPolicy(TeamPolicy):
     """Each member plays an actor from a checkpoint of this project, without noise: by default
-    the checkpoint's agent of the same name, or the one `source` names."""
+    the checkpoint's agent of the same name, or the one `source` names. A policy ensemble's
+    sub-policy is drawn per episode as in training (or fixed with fix_sub_policy)."""
 
     trainable = False
 
     def __init__(self, spec: EnvSpec, team: Team, seed: int):
         super().__init__(spec, team, seed)
-        from marl_zenoh.checkpoint import frozen_actor  # the checkpoint module builds policies
+        from marl_zenoh.checkpoint import frozen_policy  # the checkpoint module builds policies
 
         where = f"roster.{team.name}"
         self.players = [
-            frozen_actor(team.config.checkpoint, team.config.source or agent.name, agent, where)
-            for agent in self.agents
-        ]
+            frozen_policy(team.config.checkpoint, team.config.source or agent.name, agent, where,
+                          seed + p)
+            for p, agent in enumerate(self.agents)
+        ]  # fmt: skip
 
     def act(self, obs: Sequence[np.ndarray], explore: bool) -> list[np.ndarray]:
-        return [play(o) for play, o in zip(self.players, obs, strict=True)]
+        return [player.act([o], explore=False)[0] for player, o in zip(self.players, obs,
+                                                                        strict=True)]  # fmt: skip
+
+    def episodes_ended(self, envs: np.ndarray) -> None:
+        for player in self.players:
+            player.episodes_ended(envs)
+
+    def sub_policies(self) -> list[np.ndarray] | None:
+        chosen = [player.sub_policies() for player in self.players]
+        if all(c is None for c in chosen):
+            return None
+        rows = next(c[0] for c in chosen if c is not None).shape
+        return [c[0] if c is not None else np.zeros(rows, np.uint8) for c in chosen]
+
+    def choose(self, index: Sequence[np.ndarray]) -> None:
+        for player, i in zip(self.players, index, strict=True):
+            player.choose([i])
+
+    def fix_sub_policy(self, k: int | None) -> None:
+        for player in self.players:
+            player.fix_sub_policy(k)
 
 
 # Arrow keys to MPE's movement components: 1 is -x, 2 +x, 3 -y, 4 +y, 0 no-op (the same order
@@ -124,9 +146,15 @@ class HumanPolicy(TeamPolicy):
 
 class FixedLearner(TeamLearner):
     """A team that never trains, in the learner: a' from its own policy (a uniform sample for
-    random, the function for scripted, the checkpoint's actor for frozen). A human cannot be
-    asked what they would have done: a' is the action they took in the sampled transition,
-    since a held key usually stays held for the next step."""
+    random, the function for scripted, the checkpoint's actor for frozen: with an ensemble the
+    sub-policy that acted in the row). A human cannot be asked what they would have done: a'
+    is the action they took in the sampled transition, since a held key usually stays held for
+    the next step; a team inferring the others' policies (algo.infer_policies) takes its own
+    approximation instead.
+
+    For those inferred policies' metrics, Batch.next_policy gets what is known of each
+    member's policy at o': a uniform categorical (random, categorical actions), the action
+    itself (scripted and frozen act deterministically), nothing for a human or a random Box."""
 
     trainable = False
 
@@ -136,19 +164,33 @@ class FixedLearner(TeamLearner):
         if team.kind != "human":
             self.policy = policy_class(team.kind)(spec, team, seed)
 
-    def _ask(
-        self, obs: tuple[torch.Tensor, ...], fallback: tuple[torch.Tensor, ...]
-    ) -> list[torch.Tensor]:
+    def _ask(self, batch: Batch, obs: tuple[torch.Tensor, ...]) -> list[torch.Tensor]:
         if self.policy is None:
-            return [fallback[i] for i in self.members]
+            return [batch.act[i] for i in self.members]
+        self.policy.choose([batch.policy_index[i].cpu().numpy() for i in self.members])
         actions = self.policy.act([obs[i].cpu().numpy() for i in self.members], explore=False)
         return [torch.as_tensor(a, device=self.device) for a in actions]
 
     def next_actions(self, batch: Batch) -> list[torch.Tensor]:
-        return self._ask(batch.next_obs, batch.act)
+        out = self._ask(batch, batch.next_obs)
+        for i, a in zip(self.members, out, strict=True):
+            known = self._known(i, a)
+            if known is not None:
+                batch.next_policy[i] = known
+        return out
+
+    def _known(self, agent: int, action: torch.Tensor) -> Callable[[], torch.Tensor] | None:
+        spec = self.spec.agents[agent]
+        if self.team.kind in ("scripted", "frozen"):
+            return lambda: action
+        if self.team.kind == "random" and spec.discrete:
+            sizes = torch.tensor(spec.segments, device=action.device, dtype=action.dtype)
+            uniform = torch.repeat_interleave(1.0 / sizes, sizes)
+            return lambda: uniform.expand_as(action)
+        return None
 
     def current_actions(self, batch: Batch) -> list[torch.Tensor]:
-        return self._ask(batch.obs, batch.act)
+        return self._ask(batch, batch.obs)
 
 
 def policy_class(kind: str) -> type[TeamPolicy]:
