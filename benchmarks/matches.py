@@ -1,0 +1,178 @@
+"""Matches: MADDPG against DDPG on a competitive scenario, as in the paper's comparison (Lowe
+et al., 2017, section 5), through the real processes.
+
+    python benchmarks/matches.py --scenario simple_adversary --minutes 30 --seed 0
+
+Four runs of `marl up`, each for --minutes, one after the other: the scenario's two sides
+trained as (A maddpg, B ddpg), (A ddpg, B maddpg), (both maddpg) and (both ddpg). Then every
+side A of one run plays every side B of another (16 pairings), without noise, each side's
+actors loaded from its run's checkpoint as a `frozen` team, over eval.episodes fixed seeds.
+One line per pairing:
+    RESULT <side A>=<kind>@<run> <side B>=<kind>@<run> <side>_return=<x> ... <measure>=<y> ...
+with each side's return (its agents' summed) and the task measures (common/evaluation.py), and
+matches.json / matches.csv under --out. Each side's own measure is named in SIDES (for the
+prey of simple_tag, fewer touches is better).
+
+--ensemble K gives every trained team K sub-policies (algo.ensemble; evaluation draws one per
+episode, or --sub-policy k plays sub-policy k); --infer turns on algo.infer_policies for the
+maddpg teams (ddpg's critic sees no one to infer). --set passes any other override to the
+training runs, e.g. --set learner.learning_starts=2000 for a short check.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from marl_zenoh import config as config_mod  # noqa: E402
+from marl_zenoh.config import ConfigError  # noqa: E402
+from marl_zenoh.evaluation import evaluate  # noqa: E402
+from marl_zenoh.rollout import JointPolicy  # noqa: E402
+from marl_zenoh.roster import resolve  # noqa: E402
+from marl_zenoh.specs import env_spec  # noqa: E402
+
+# Per scenario: its config and its two sides, each a roster team of that config with the task
+# measure that says how well the side did.
+SIDES: dict[str, tuple[tuple[str, str], tuple[str, str]]] = {
+    "simple_adversary": (("adversary", "adversary_success"), ("good", "good_success")),
+    "simple_push": (("adversary", "adversary_success"), ("good", "good_success")),
+    "simple_tag": (("predators", "touches"), ("prey", "touches")),
+    "simple_crypto": (("eve", "eve_success"), ("alice_bob", "bob_success")),
+}
+ASSIGNMENTS = (("maddpg", "ddpg"), ("ddpg", "maddpg"), ("maddpg", "maddpg"), ("ddpg", "ddpg"))
+
+
+def run_label(kinds: tuple[str, str]) -> str:
+    return f"{kinds[0]}-vs-{kinds[1]}"
+
+
+def train(a: argparse.Namespace, sides: tuple[str, str], kinds: tuple[str, str], out: Path) -> int:
+    """One `marl up` run with side A of kinds[0] and side B of kinds[1]."""
+    label = run_label(kinds)
+    run_dir = out / label / "run"
+    overrides = [f"seed={a.seed}", f"learner.max_seconds={a.minutes * 60}",
+                 "learner.max_env_steps=0"]  # fmt: skip
+    for side, kind in zip(sides, kinds, strict=True):
+        overrides.append(f"roster.{side}.kind={kind}")
+        if a.infer and kind == "maddpg":
+            overrides.append(f"roster.{side}.infer_policies=true")
+    if a.ensemble > 1:
+        overrides.append(f"algo.ensemble={a.ensemble}")
+    overrides += a.set
+    config = str(ROOT / "configs" / f"{a.scenario}.toml")
+    config_mod.load(config, overrides)  # a bad override is one line here, before any process
+    cmd = [sys.executable, "-m", "marl_zenoh.services.cli", "up", "--config", config,
+           "--workers", str(a.workers), "--run", f"match-{a.scenario}-{label}-s{a.seed}",
+           "--run-dir", str(run_dir), "--every", "15"]  # fmt: skip
+    for o in overrides:
+        cmd += ["--set", o]
+    print("$", " ".join(cmd), flush=True)
+    return subprocess.call(cmd, cwd=ROOT)
+
+
+def pairing(
+    a: argparse.Namespace, base: dict[str, Any], sides: tuple[str, str], runs: tuple[Path, Path]
+) -> dict[str, Any]:
+    """Side A from runs[0]'s checkpoint against side B from runs[1]'s, without noise."""
+    data = json.loads(json.dumps(base))  # a deep copy of plain data
+    for side, run in zip(sides, runs, strict=True):
+        agents = base["roster"][side]["agents"]
+        data["roster"][side] = {"agents": agents, "kind": "frozen",
+                                "checkpoint": str(run / "checkpoint.pt")}  # fmt: skip
+    cfg = config_mod.from_dict(data)
+    spec = env_spec(cfg.env)
+    policy = JointPolicy(spec, resolve(cfg, spec), cfg.seed, sub_policy=a.sub_policy)
+    episodes = a.episodes or cfg.eval.episodes
+    return evaluate(policy, cfg.env, spec, episodes, cfg.eval.seed)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--scenario", required=True, choices=sorted(SIDES))
+    ap.add_argument("--minutes", type=float, required=True, help="training wall budget per run")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--ensemble", type=int, default=1, help="sub-policies per agent (K)")
+    ap.add_argument("--infer", action="store_true", help="maddpg teams infer the others' policies")
+    ap.add_argument("--sub-policy", type=int, help="evaluate with this sub-policy only")
+    ap.add_argument("--episodes", type=int, default=0, help="per pairing (default eval.episodes)")
+    ap.add_argument(
+        "--out", help="results folder (default benchmarks/out/matches-<scenario>-s<seed>)"
+    )
+    ap.add_argument("--set", action="append", default=[], help="config override (repeatable)")
+    ap.add_argument("--evaluate-only", action="store_true",
+                    help="do not train: play the pairings of the runs in --out")  # fmt: skip
+    a = ap.parse_args()
+    if a.minutes <= 0 or a.ensemble < 1 or a.workers < 1:
+        print("--minutes, --ensemble and --workers must be positive", file=sys.stderr)
+        return 2
+    out = Path(a.out or ROOT / "benchmarks" / "out" / f"matches-{a.scenario}-s{a.seed}")
+    (side_a, measure_a), (side_b, measure_b) = SIDES[a.scenario]
+    sides = (side_a, side_b)
+    runs = {kinds: out / run_label(kinds) / "run" for kinds in ASSIGNMENTS}
+    try:
+        base = config_mod.to_dict(config_mod.load(ROOT / "configs" / f"{a.scenario}.toml"))
+        if not a.evaluate_only:
+            taken = [str(r) for r in runs.values() if r.exists()]
+            if taken:
+                print(f"{', '.join(taken)} exist: pass another --out (or --evaluate-only)",
+                      file=sys.stderr)  # fmt: skip
+                return 2
+            for kinds in ASSIGNMENTS:
+                started = time.time()
+                code = train(a, sides, kinds, out)
+                if code != 0:
+                    print(f"marl up ({run_label(kinds)}) exited with {code}", file=sys.stderr)
+                    return code
+                print(f"trained {run_label(kinds)} in {time.time() - started:.0f}s", flush=True)
+        rows = []
+        for kinds_x, run_x in runs.items():
+            for kinds_y, run_y in runs.items():
+                result = pairing(a, base, sides, (run_x, run_y))
+                row: dict[str, Any] = {
+                    side_a: f"{kinds_x[0]}@{run_label(kinds_x)}",
+                    side_b: f"{kinds_y[1]}@{run_label(kinds_y)}",
+                    f"{side_a}_kind": kinds_x[0], f"{side_b}_kind": kinds_y[1],
+                    f"{side_a}_return": result["teams"][side_a],
+                    f"{side_b}_return": result["teams"][side_b],
+                    f"{side_a}_measure": measure_a, f"{side_b}_measure": measure_b,
+                    **{k: v for k, v in result.items() if isinstance(v, float) and k != "return"},
+                    "episodes": result["episodes"],
+                }  # fmt: skip
+                rows.append(row)
+                numbers = " ".join(f"{k}={v:.3f}" for k, v in row.items() if isinstance(v, float))
+                print(f"RESULT {side_a}={row[side_a]} {side_b}={row[side_b]} {numbers}", flush=True)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
+    summary = {"command": " ".join(sys.argv), "scenario": a.scenario, "seed": a.seed,
+               "minutes": a.minutes, "ensemble": a.ensemble, "infer": a.infer,
+               "sub_policy": a.sub_policy, "sides": {side_a: measure_a, side_b: measure_b},
+               "pairings": rows}  # fmt: skip
+    (out / "matches.json").write_text(json.dumps(summary, indent=2))
+    with (out / "matches.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    print(f"\n{side_a} {measure_a} (rows: {side_a}'s run; columns: {side_b}'s run)")
+    labels = [run_label(k) for k in ASSIGNMENTS]
+    print(" " * 18 + "".join(f"{label:>18}" for label in labels))
+    for i, label in enumerate(labels):
+        cells = rows[4 * i : 4 * i + 4]
+        print(f"{label:>18}" + "".join(f"{c[measure_a]:>18.3f}" for c in cells))
+    print(f"results in {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
