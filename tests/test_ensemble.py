@@ -168,6 +168,30 @@ def test_ensemble_one_is_the_update_without_ensembles() -> None:
     assert [set(p) for p in default.policy_arrays()] == [set(default.actors[0].state_dict())] * 2
 
 
+# Computed by the code before ensembles existed (commit 3d73576): after three updates from seed
+# 0, each network list's summed |parameters| and the speaker's last critic and actor losses.
+BEFORE_ENSEMBLES = {
+    "maddpg": ((134.67539978027344, 150.224853515625, 134.6239013671875, 150.19415283203125),
+               (1.4403434991836548, 0.055253785103559494)),
+    "matd3": ((134.6606903076172, 295.0101013183594, 134.62344360351562, 295.1702880859375),
+              (1.4341505765914917, 0.055171508342027664)),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", sorted(BEFORE_ENSEMBLES))
+def test_ensemble_one_reproduces_the_update_from_before_ensembles(name: str) -> None:
+    algo = MADDPG(SPEC, teams(SPEC, name=name, hidden=16, ensemble=1)[0], 0)
+    for seed in range(3):
+        m = update(algo, random_transitions(64, SPEC, seed))
+    state = algo.state_dict()
+    sums = [float(sum(v.abs().sum() for v in state[key].values()))
+            for key in ("actors", "critics", "target_actors", "target_critics")]  # fmt: skip
+    want_sums, (critic_loss, actor_loss) = BEFORE_ENSEMBLES[name]
+    assert sums == pytest.approx(want_sums, rel=1e-5)
+    assert m["speaker/critic_loss"] == pytest.approx(critic_loss, rel=1e-5)
+    assert m["speaker/actor_loss"] == pytest.approx(actor_loss, rel=1e-5)
+
+
 def test_checkpoints_keep_every_sub_policy_and_inferred_policy(tmp_path: Path) -> None:
     cfg = config.from_dict(
         {**ADVERSARY, "learner": {"learning_starts": 32, "prefetch": False, "threads": 1}}

@@ -342,7 +342,8 @@ class MADDPG(TeamLearner):
     Inferred policies (algo.infer_policies): infer_of[(i, j)] is member i's mu_hat of agent j
     (every j != i that i's critic sees), with a target copy soft-updated at tau. They step first
     in an update, on the batch's (o_j, a_j): loss -mean log mu_hat(a_j|o_j) - infer_entropy *
-    mean entropy. Then member i's critic target takes mu_hat'_ij(o'_j) for a'_j. Metrics per
+    mean entropy (Adam at actor_lr and its schedule, each network's gradient clipped at
+    grad_clip). Then member i's critic target takes mu_hat'_ij(o'_j) for a'_j. Metrics per
     pair: log_lik and entropy on the batch; where the learner knows j's policy at o' (a maddpg
     kind's target actor, random, scripted, frozen: Batch.next_policy) "kl", the true
     KL(pi_j || mu_hat'_ij) for a categorical agent, or "action_mse", the mean squared distance
