@@ -7,6 +7,7 @@ what was expected, in one line, so a typo is a message and never a traceback.
 from __future__ import annotations
 
 import dataclasses
+import json
 import tomllib
 import types
 import typing
@@ -493,3 +494,34 @@ def _team_dict(team: TeamConfig) -> dict[str, Any]:
         if getattr(team, key):
             out[key] = getattr(team, key)
     return {**out, **team.algo}
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(float(value)) if isinstance(value, float) else str(value)
+    if isinstance(value, str):
+        return json.dumps(value)  # a JSON string is a valid TOML basic string
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"no TOML form for {value!r}")
+
+
+def to_toml(cfg: RunConfig) -> str:
+    """The config as a TOML file that `load` reads back to the same config (e.g. to start the
+    services on a run trained in Python)."""
+    lines: list[str] = []
+
+    def table(name: str, values: Mapping[str, Any]) -> None:
+        scalars = {k: v for k, v in values.items() if not isinstance(v, Mapping)}
+        if scalars or not name:
+            if name:
+                lines.append(f"\n[{name}]")
+            lines.extend(f"{k} = {_toml_value(v)}" for k, v in scalars.items())
+        for k, v in values.items():
+            if isinstance(v, Mapping):
+                table(f"{name}.{k}" if name else k, v)
+
+    table("", to_dict(cfg))
+    return "\n".join(lines).lstrip() + "\n"

@@ -31,7 +31,7 @@ SPACES: dict[str, tuple[str, ...]] = {
 }
 
 # The algo keys that fix what a team's weights mean: a checkpoint or a worker must agree on them.
-ARCHITECTURE = ("name", "hidden", "box_head", "share_params", "layer_norm", "obs_norm")
+ARCHITECTURE = ("name", "hidden", "box_head", "share_params", "layer_norm", "obs_norm", "ensemble")
 
 
 def space_kind(agent: AgentSpec) -> str:
