@@ -43,7 +43,7 @@ def main() -> None:
                 lr_final_fraction=0.1,
                 lr_decay_updates=15_000,
             ),
-            "listener_0": MADDPG(),  # a constant lr: a decaying one stalled it near -25
+            "listener_0": MADDPG(),  # a constant learning rate
         },
         seed=a.seed,
         algo={"hidden": 256, "batch_size": 1024, "grad_clip": 0.5},

@@ -207,3 +207,16 @@ def test_config_round_trips_through_toml() -> None:
         cfg = config.load(path)
         assert config.from_dict(tomllib.loads(config.to_toml(cfg))) == cfg, path.name
     assert env_spec(config.load(ROOT / "configs/simple_tag.toml").env).n_agents == 4
+
+
+def test_any_parallel_env_by_its_factory() -> None:
+    """A non-mpe2 env (MultiDiscrete actions, Discrete observations) from its top-level factory:
+    the config names the function, so workers and checkpoints can rebuild it."""
+    from tests.envs import matching
+
+    system = MARL(matching, **TINY)
+    assert system.config.env.name == "tests.envs:matching"
+    system.learn(total_timesteps=600, progress=False)
+    assert system.updates > 0 and np.isfinite(system.test(episodes=2)["return"])
+    with pytest.raises(ConfigError, match="pass the function that makes it"):
+        MARL(matching(max_cycles=5))
