@@ -13,13 +13,19 @@ own thread, so two subscriptions may see their samples in either order.
 from __future__ import annotations
 
 import json
+import re
+import shlex
 import shutil
 import socket
+import stat
 import subprocess
+import sys
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
+from typing import Any
 
 import pytest
 import zenoh
@@ -27,17 +33,27 @@ import zenoh
 from marl_zenoh import bus
 
 ROOT = Path(__file__).resolve().parents[1]
-ZENOH_DIR = ROOT / "deploy" / "zenoh"
-K8S_DIR = ROOT / "deploy" / "k8s"
+DEPLOY_DIR = ROOT / "deploy"
+ZENOH_DIR = DEPLOY_DIR / "zenoh"
+K8S_DIR = DEPLOY_DIR / "k8s"
+COMPOSE_FILE = DEPLOY_DIR / "docker" / "compose.yaml"
+MAKE_ROUTER_AUTH = ZENOH_DIR / "make-router-auth.py"
+MAKE_SECRETS = DEPLOY_DIR / "make-secrets.sh"
 JSON5_FILES = sorted(ZENOH_DIR.glob("*.json5"))
 ROUTER_FILES = ["router.json5", "router-auth.json5", "router-tls.json5"]
 CLIENT_FILES = [
     "client-learner.json5",
     "client-worker.json5",
+    "client-evaluator.json5",
     "client-monitor.json5",
     "client-tls.json5",
 ]
-ROLES = ["learner", "worker", "monitor"]
+ROLES = ["learner", "worker", "evaluator", "monitor"]
+RUN = "default"  # the run deploy/zenoh/router-auth.json5 is made for
+# What deploy/make-secrets.sh writes: the bundle the compose and Kubernetes files mount.
+BUNDLE = {"router-auth.json5", "credentials.txt", "run.secret"} | {
+    f"client-{role}.json5" for role in ROLES
+}
 BLOCK_WAIT_US = 60_000_000  # transport/link/tx/queue/congestion_control/block/wait_before_close
 TIMEOUT_S = 5.0
 
@@ -159,6 +175,7 @@ def publish_then_mark(
     ):
         assert wait_matching(data), f"no subscriber ever matched {key}"
         assert wait_matching(marker), f"no subscriber ever matched {marker_key}"
+        recorder.event(marker_key).clear()  # a marker of an earlier call has arrived already
         data.put("payload")
         marker.put("marker")
         assert recorder.event(marker_key).wait(TIMEOUT_S), f"marker {marker_key} never arrived"
@@ -173,6 +190,8 @@ def test_the_expected_configs_are_shipped() -> None:
     names = {path.name for path in JSON5_FILES}
     assert set(ROUTER_FILES + CLIENT_FILES) <= names
     assert (ZENOH_DIR / "credentials.txt.example").is_file()
+    assert MAKE_ROUTER_AUTH.is_file() and MAKE_SECRETS.is_file()
+    assert not (DEPLOY_DIR / "docker" / "compose.auth.yaml").exists()  # auth is the default
 
 
 @pytest.mark.parametrize("path", JSON5_FILES, ids=lambda path: path.name)
@@ -212,11 +231,11 @@ def test_router_listens_on_7447_and_tls_router_on_7448() -> None:
 def test_example_credentials_match_the_client_configs() -> None:
     lines = (ZENOH_DIR / "credentials.txt.example").read_text().split()
     dictionary = dict(line.split(":", 1) for line in lines)
-    assert sorted(dictionary) == sorted(ROLES)
+    assert sorted(dictionary) == sorted(f"{role}@{RUN}" for role in ROLES)
     for role in ROLES:
         config = zenoh.Config.from_file(ZENOH_DIR / f"client-{role}.json5")
-        assert get(config, "transport/auth/usrpwd/user") == role
-        assert get(config, "transport/auth/usrpwd/password") == dictionary[role]
+        assert get(config, "transport/auth/usrpwd/user") == f"{role}@{RUN}"
+        assert get(config, "transport/auth/usrpwd/password") == dictionary[f"{role}@{RUN}"]
 
 
 # ---------------------------------------------------------------------------------------
@@ -248,19 +267,186 @@ def test_router_json5_admin_space_lists_the_router() -> None:
 
 
 # ---------------------------------------------------------------------------------------
-# (c) router-auth.json5: credentials and role-based access control
+# (c) router-auth.json5: credentials and per-run, per-role access control
+
+
+def make_router_auth(*args: str) -> str:
+    """The output of deploy/zenoh/make-router-auth.py with these arguments."""
+    out = subprocess.run(
+        [sys.executable, str(MAKE_ROUTER_AUTH), *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
+    return out.stdout
+
+
+def password(user: str) -> str:
+    return f"pw-{user}"
+
+
+def dictionary_for(tmp_path: Path, users: list[str]) -> Path:
+    path = tmp_path / "credentials.txt"
+    path.write_text("".join(f"{u}:{password(u)}\n" for u in users))
+    return path
+
+
+def users_of(*args: str) -> list[str]:
+    return make_router_auth("--users", *args).split()
+
+
+OBSERVER = "observer"
+
+
+def add_observer(config: zenoh.Config) -> None:
+    """A test-only user that may subscribe to and receive everything: the witness for keys that
+    no shipped role may read from a publisher's link (another run's, say)."""
+    acl = json.loads(config.get_json("access_control"))
+    acl["rules"] += [
+        {"id": "observe", "permission": "allow", "flows": ["ingress"],
+         "messages": ["declare_subscriber"], "key_exprs": ["**"]},
+        {"id": "observed", "permission": "allow", "flows": ["egress"],
+         "messages": ["put", "delete"], "key_exprs": ["**"]},
+    ]  # fmt: skip
+    acl["subjects"].append({"id": OBSERVER, "usernames": [OBSERVER]})
+    acl["policies"].append({"rules": ["observe", "observed"], "subjects": [OBSERVER]})
+    put(config, "access_control", acl)
+
+
+def auth_router_config(tmp_path: Path, text: str, users: list[str], endpoint: str) -> zenoh.Config:
+    """A router from a router-auth config's text, with a dictionary in tmp_path for `users`."""
+    path = tmp_path / "router-auth.json5"
+    path.write_text(text)
+    config = router_config(str(path), endpoint)
+    put(config, "transport/auth/usrpwd/dictionary_file", str(dictionary_for(tmp_path, users)))
+    return config
 
 
 @pytest.fixture
 def auth_router(tmp_path: Path) -> Iterator[str]:
-    """A router from router-auth.json5 with a dictionary in tmp_path; yields its endpoint."""
-    dictionary = tmp_path / "credentials.txt"
-    dictionary.write_text("learner:l-secret\nworker:w-secret\nmonitor:m-secret\n")
+    """A router from the shipped router-auth.json5 with a dictionary in tmp_path holding every
+    role of the run plus the test's observer; yields its endpoint."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    config = router_config("router-auth.json5", endpoint)
-    put(config, "transport/auth/usrpwd/dictionary_file", str(dictionary))
+    users = [*(f"{role}@{RUN}" for role in ROLES), OBSERVER]
+    text = (ZENOH_DIR / "router-auth.json5").read_text()
+    config = auth_router_config(tmp_path, text, users, endpoint)
+    add_observer(config)
     with session(config):
         yield endpoint
+
+
+def test_router_auth_json5_is_the_generators_output() -> None:
+    """The shipped file is make-router-auth.py's for the run `default`: edit the script."""
+    assert (ZENOH_DIR / "router-auth.json5").read_text() == make_router_auth("--run", RUN), (
+        "deploy/zenoh/router-auth.json5 differs from its generator's output; regenerate it: "
+        "python3 deploy/zenoh/make-router-auth.py --run default -o deploy/zenoh/router-auth.json5"
+    )
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["--run", "a/b"],
+        ["--run", "*"],
+        ["--workers", "default=w/1"],
+        ["--workers", "**=w1"],
+        ["--workers", "default"],
+    ],
+    ids=["slash-in-run", "wildcard-run", "slash-in-worker", "wildcard-workers-run", "no-ids"],
+)
+def test_generator_refuses_names_unsafe_in_key_expressions(args: list[str]) -> None:
+    out = subprocess.run(
+        [sys.executable, str(MAKE_ROUTER_AUTH), *args], capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode != 0 and out.stderr.strip()
+
+
+def test_acl_keys_have_no_variables() -> None:
+    """Why per-worker scoping needs one user per worker: Zenoh refuses `${...}` in a rule's key."""
+    config = zenoh.Config.from_file(ZENOH_DIR / "router-auth.json5")
+    rules = json.loads(config.get_json("access_control/rules"))
+    rules[0]["key_exprs"] = ["marl/default/transitions/${username}"]
+    with pytest.raises(zenoh.ZError, match=r"\$"):
+        put(config, "access_control/rules", rules)
+
+
+WRITES = {"put", "delete", "liveliness_token", "declare_queryable", "reply"}
+
+
+def acl_table(config: zenoh.Config) -> dict[str, dict[str, set[str]]]:
+    """Per username, per ingress message kind, the key expressions it may send."""
+    acl = json.loads(config.get_json("access_control"))
+    rules = {rule["id"]: rule for rule in acl["rules"]}
+    subjects = {subject["id"]: subject["usernames"] for subject in acl["subjects"]}
+    table: dict[str, dict[str, set[str]]] = {}
+    for policy in acl["policies"]:
+        for subject in policy["subjects"]:
+            for name in subjects[subject]:
+                for rule in (rules[r] for r in policy["rules"]):
+                    assert rule["permission"] == "allow"
+                    if "ingress" in rule["flows"]:
+                        for message in rule["messages"]:
+                            kinds = table.setdefault(name, {}).setdefault(message, set())
+                            kinds.update(rule["key_exprs"])
+    return table
+
+
+def writes(table: dict[str, dict[str, set[str]]], user: str) -> dict[str, set[str]]:
+    return {m: keys for m, keys in table.get(user, {}).items() if m in WRITES}
+
+
+# The ACL table of docs/robustness.md and deploy/zenoh/README.md: what each user of the run may
+# send that changes the run (P = marl/default). Reads are checked below to stay in the run.
+P = f"marl/{RUN}"
+SHIPPED_WRITES = {
+    f"learner@{RUN}": {
+        "put": {f"{P}/weights", f"{P}/ctl/*", f"{P}/metrics/learner"},
+        "delete": {f"{P}/weights", f"{P}/ctl/*", f"{P}/metrics/learner"},
+        "liveliness_token": {f"{P}/alive/learner/*"},
+        "declare_queryable": {f"{P}/weights", f"{P}/learner/status"},
+        "reply": {f"{P}/weights", f"{P}/learner/status"},
+    },
+    f"worker@{RUN}": {
+        "put": {f"{P}/transitions/*", f"{P}/metrics/worker/*"},
+        "liveliness_token": {f"{P}/alive/worker/*"},
+    },
+    f"evaluator@{RUN}": {
+        "put": {f"{P}/metrics/eval"},
+        "liveliness_token": {f"{P}/alive/evaluator/*"},
+    },
+    f"monitor@{RUN}": {},
+}
+
+
+def test_acl_table_of_the_shipped_config() -> None:
+    table = acl_table(zenoh.Config.from_file(ZENOH_DIR / "router-auth.json5"))
+    assert set(table) == set(SHIPPED_WRITES)
+    for user, expected in SHIPPED_WRITES.items():
+        assert writes(table, user) == expected, user
+    # Every key any user may send or ask for is its own run's (the monitor also reads the
+    # router's admin space, which holds no run data).
+    for user, kinds in table.items():
+        for message, keys in kinds.items():
+            allowed_outside = {"@/**"} if (user, message) == (f"monitor@{RUN}", "query") else set()
+            assert {k for k in keys if not k.startswith(f"{P}/")} == allowed_outside, (
+                user,
+                message,
+            )
+
+
+def test_acl_per_worker_users_write_only_their_own_keys() -> None:
+    table = acl_table(zenoh.Config.from_json5(make_router_auth("--workers", f"{RUN}=w1,w2")))
+    assert f"worker@{RUN}" not in table  # the shared worker user is gone
+    for w in ("w1", "w2"):
+        assert writes(table, f"worker-{w}@{RUN}") == {
+            "put": {f"{P}/transitions/{w}", f"{P}/metrics/worker/{w}"},
+            "liveliness_token": {f"{P}/alive/worker/{w}"},
+        }
+    assert users_of("--run", RUN, "--workers", f"{RUN}=w1,w2") == [
+        f"learner@{RUN}", f"worker-w1@{RUN}", f"worker-w2@{RUN}", f"evaluator@{RUN}",
+        f"monitor@{RUN}",
+    ]  # fmt: skip
 
 
 def test_auth_router_does_not_start_without_its_dictionary(tmp_path: Path) -> None:
@@ -269,25 +455,36 @@ def test_auth_router_does_not_start_without_its_dictionary(tmp_path: Path) -> No
     assert refused(config)
 
 
-PASSWORDS = {"learner": "l-secret", "worker": "w-secret", "monitor": "m-secret"}
-
-
-def auth_client(endpoint: str, user: str) -> zenoh.Config:
-    return client_config(endpoint, f"client-{user}.json5", user, PASSWORDS[user])
+def auth_client(endpoint: str, user: str, base: str | None = None) -> zenoh.Config:
+    role = user.split("@")[0].split("-")[0]
+    base = base or (f"client-{role}.json5" if role in ROLES else None)
+    return client_config(endpoint, base, user, password(user))
 
 
 @pytest.mark.parametrize(
-    ("user", "password"),
-    [("worker", "wrong"), ("learner", "w-secret"), ("stranger", "w-secret"), (None, None)],
-    ids=["wrong-password", "another-users-password", "unknown-user", "no-credentials"],
+    ("user", "password_"),
+    [
+        (f"worker@{RUN}", "wrong"),
+        (f"learner@{RUN}", password(f"worker@{RUN}")),
+        ("stranger", password(f"worker@{RUN}")),
+        ("worker", password(f"worker@{RUN}")),
+        (None, None),
+    ],
+    ids=[
+        "wrong-password",
+        "another-users-password",
+        "unknown-user",
+        "role-without-run",
+        "no-credentials",
+    ],
 )
-def test_auth_router_refuses_bad_credentials(auth_router: str, user, password) -> None:
-    assert refused(client_config(auth_router, user=user, password=password))
+def test_auth_router_refuses_bad_credentials(auth_router: str, user, password_) -> None:
+    assert refused(client_config(auth_router, user=user, password=password_))
 
 
-@pytest.mark.parametrize("user", ROLES)
-def test_auth_router_accepts_the_right_password(auth_router: str, user: str) -> None:
-    with session(auth_client(auth_router, user)) as client:
+@pytest.mark.parametrize("role", ROLES)
+def test_auth_router_accepts_the_right_password(auth_router: str, role: str) -> None:
+    with session(auth_client(auth_router, f"{role}@{RUN}")) as client:
         assert str(client.zid())
 
 
@@ -303,29 +500,43 @@ def test_shipped_client_configs_log_in_with_the_example_credentials(tmp_path: Pa
                 pass
 
 
-# What reaches a monitor subscribed to marl/r/** when `user` puts on `key`. The monitor
-# may receive everything, so only the router's ingress rules decide. The marker key is
-# one the publishing role may always put on.
+# What reaches the run's learner, subscribed to all of marl/default/**, when `user` puts on
+# `key`. The learner may receive everything of its run, so only the router's ingress rules
+# decide. The marker is a key the publishing user may always put on.
+MARKERS = {
+    "worker": f"{P}/metrics/worker/marker",
+    "evaluator": f"{P}/metrics/eval",
+    "learner": f"{P}/metrics/learner",
+}
 ACL_CASES = [
-    ("worker", "marl/r/weights", False),
-    ("worker", "marl/r/ctl/credit", False),
-    ("worker", "marl/r/ctl/stop", False),
-    ("worker", "marl/r/learner/status", False),
-    ("worker", "marl/r/transitions/w1", True),
-    ("learner", "marl/r/weights", True),
-    ("learner", "marl/r/ctl/credit", True),
-    ("learner", "marl/r/ctl/stop", True),
+    ("worker", f"{P}/transitions/w1", True),
+    ("worker", f"{P}/metrics/worker/w1", True),
+    ("worker", f"{P}/weights", False),
+    ("worker", f"{P}/ctl/credit", False),
+    ("worker", f"{P}/ctl/stop", False),
+    ("worker", f"{P}/ctl/scale", False),
+    ("worker", f"{P}/learner/status", False),
+    ("worker", f"{P}/metrics/learner", False),
+    ("worker", f"{P}/metrics/eval", False),
+    ("evaluator", f"{P}/transitions/w1", False),
+    ("evaluator", f"{P}/weights", False),
+    ("evaluator", f"{P}/ctl/stop", False),
+    ("learner", f"{P}/weights", True),
+    ("learner", f"{P}/ctl/credit", True),
+    ("learner", f"{P}/ctl/stop", True),
+    ("learner", f"{P}/ctl/scale", True),
+    ("learner", f"{P}/transitions/w1", False),
 ]
 
 
-@pytest.mark.parametrize(("user", "key", "delivered"), ACL_CASES)
-def test_acl_decides_who_may_publish(auth_router: str, user: str, key: str, delivered) -> None:
+@pytest.mark.parametrize(("role", "key", "delivered"), ACL_CASES)
+def test_acl_decides_who_may_publish(auth_router: str, role: str, key: str, delivered) -> None:
     recorder = Recorder()
     with ExitStack() as stack:
-        monitor = stack.enter_context(session(auth_client(auth_router, "monitor")))
-        publisher = stack.enter_context(session(auth_client(auth_router, user)))
-        stack.enter_context(monitor.declare_subscriber("marl/r/**", recorder))
-        got = publish_then_mark(publisher, key, f"marl/r/metrics/{user}", recorder)
+        learner = stack.enter_context(session(auth_client(auth_router, f"learner@{RUN}")))
+        publisher = stack.enter_context(session(auth_client(auth_router, f"{role}@{RUN}")))
+        stack.enter_context(learner.declare_subscriber(f"{P}/**", recorder))
+        got = publish_then_mark(publisher, key, MARKERS[role], recorder)
         assert got == (["payload"] if delivered else [])
 
 
@@ -334,39 +545,218 @@ def test_acl_forged_weights_are_what_the_check_above_would_see_without_acl(
 ) -> None:
     """The same worker put on weights arrives when access control is off: the denial
     seen in test_acl_decides_who_may_publish is the ACL's doing, not the test's."""
-    dictionary = tmp_path / "credentials.txt"
-    dictionary.write_text("worker:w-secret\nmonitor:m-secret\n")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    config = router_config("router-auth.json5", endpoint)
-    put(config, "transport/auth/usrpwd/dictionary_file", str(dictionary))
+    config = auth_router_config(
+        tmp_path,
+        (ZENOH_DIR / "router-auth.json5").read_text(),
+        [f"worker@{RUN}", f"learner@{RUN}"],
+        endpoint,
+    )
     put(config, "access_control/enabled", False)
     recorder = Recorder()
     with ExitStack() as stack:
         stack.enter_context(session(config))
-        monitor = stack.enter_context(session(auth_client(endpoint, "monitor")))
-        worker = stack.enter_context(session(auth_client(endpoint, "worker")))
-        stack.enter_context(monitor.declare_subscriber("marl/r/**", recorder))
-        got = publish_then_mark(worker, "marl/r/weights", "marl/r/metrics/worker", recorder)
+        learner = stack.enter_context(session(auth_client(endpoint, f"learner@{RUN}")))
+        worker = stack.enter_context(session(auth_client(endpoint, f"worker@{RUN}")))
+        stack.enter_context(learner.declare_subscriber(f"{P}/**", recorder))
+        got = publish_then_mark(worker, f"{P}/weights", MARKERS["worker"], recorder)
         assert got == ["payload"]
+
+
+def router_subscribers(router: zenoh.Session) -> dict[str, set[str]]:
+    """The router's own table of subscriptions (its admin space, read locally): key expression
+    -> the zids of the clients subscribed to it."""
+    prefix = f"@/{router.zid()}/router/subscriber/"
+    table = {}
+    for reply in router.get(prefix + "**", timeout=TIMEOUT_S):
+        if reply.ok is not None:
+            entry = json.loads(reply.ok.payload.to_string())
+            table[str(reply.ok.key_expr)[len(prefix) :]] = set(entry.get("clients", []))
+    return table
+
+
+def wait_subscribed(router: zenoh.Session, key: str, client: zenoh.Session) -> dict:
+    """Poll the router's table until `client`'s subscription to `key` is in it. Declarations
+    from one session are handled in order, so every one made before it has been decided."""
+    deadline = time.monotonic() + TIMEOUT_S
+    while True:
+        table = router_subscribers(router)
+        if str(client.zid()) in table.get(key, set()):
+            return table
+        assert time.monotonic() < deadline, f"the router never took {client.zid()}'s {key}"
+        time.sleep(0.01)
+
+
+def hostile_put(client: zenoh.Session, key: str, value: str) -> None:
+    """A put sent whether or not the client knows of a subscriber (a declared publisher would
+    send nothing towards a run whose subscribers it may not see: a hostile client would)."""
+    client.put(key, value, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
+@pytest.fixture
+def two_runs(tmp_path: Path) -> Iterator[tuple[str, zenoh.Session]]:
+    """A router made by make-router-auth.py for the runs `default` and `other`, plus the
+    observer; yields its endpoint and the router's own session."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    args = ["--run", RUN, "--run", "other"]
+    config = auth_router_config(
+        tmp_path, make_router_auth(*args), [*users_of(*args), OBSERVER], endpoint
+    )
+    add_observer(config)
+    with session(config) as router:
+        yield endpoint, router
+
+
+@pytest.mark.parametrize(
+    ("user", "key"),
+    [
+        (f"worker@{RUN}", "marl/other/transitions/w1"),
+        (f"worker@{RUN}", "marl/other/metrics/worker/w1"),
+        (f"learner@{RUN}", "marl/other/weights"),
+        (f"learner@{RUN}", "marl/other/ctl/stop"),
+    ],
+)
+def test_acl_no_credential_writes_another_runs_keys(two_runs, user: str, key: str) -> None:
+    """A user of run `default` is refused on run `other`'s keys: the observer (who receives
+    everything) gets the marker the user put on its own run after it, and not the put; the
+    same put from run `other`'s own user reaches the observer and that run's learner."""
+    endpoint, router = two_runs
+    marker = MARKERS[user.split("@")[0]]
+    observed = Recorder()
+    theirs = Recorder()
+    with ExitStack() as stack:
+        observer = stack.enter_context(session(auth_client(endpoint, OBSERVER)))
+        other_learner = stack.enter_context(session(auth_client(endpoint, "learner@other")))
+        stack.enter_context(observer.declare_subscriber("marl/**", observed))
+        stack.enter_context(other_learner.declare_subscriber("marl/other/**", theirs))
+        wait_subscribed(router, "marl/**", observer)
+        wait_subscribed(router, "marl/other/**", other_learner)
+
+        forger = stack.enter_context(session(auth_client(endpoint, user)))
+        hostile_put(forger, key, "forged")
+        hostile_put(forger, marker, "marker")
+        assert observed.event(marker).wait(TIMEOUT_S), "the observer never got the marker"
+        assert observed.got(key) == []
+
+        own = stack.enter_context(session(auth_client(endpoint, user.replace(RUN, "other"))))
+        hostile_put(own, key, "payload")
+        assert observed.event(key).wait(TIMEOUT_S), f"{key} never arrived from its own run"
+        assert theirs.event(key).wait(TIMEOUT_S), f"run other's learner never got {key}"
+        assert observed.got(key) == theirs.got(key) == ["payload"]
+
+
+@pytest.mark.parametrize(
+    ("user", "refused", "allowed"),
+    [
+        (f"learner@{RUN}", ["marl/other/**", "marl/**", "marl/*/weights"], f"{P}/**"),
+        (f"worker@{RUN}", ["marl/other/weights", f"{P}/transitions/*", f"{P}/**"], f"{P}/weights"),
+        (f"monitor@{RUN}", ["marl/other/**", "marl/**", "@/**"], f"{P}/**"),
+    ],
+    ids=["learner", "worker", "monitor"],
+)
+def test_acl_no_credential_reads_another_runs_keys(two_runs, user, refused, allowed) -> None:
+    """A subscription is taken only when a rule's key includes it: another run's keys, or all
+    runs at once, are refused (and a worker may not read the transitions of its own run)."""
+    endpoint, router = two_runs
+    with session(auth_client(endpoint, user)) as client:
+        for key in [*refused, allowed]:
+            client.declare_subscriber(key, lambda sample: None)  # undeclared at close
+        table = wait_subscribed(router, allowed, client)
+        taken = {key for key, zids in table.items() if str(client.zid()) in zids}
+        assert taken == {allowed}
+
+
+class Tokens:
+    """A liveliness subscriber's samples, in order, with a wait for the n-th."""
+
+    def __init__(self) -> None:
+        self.cond = threading.Condition()
+        self.seen: list[tuple[str, str]] = []
+
+    def __call__(self, sample) -> None:
+        kind = "put" if sample.kind == zenoh.SampleKind.PUT else "delete"
+        with self.cond:
+            self.seen.append((kind, str(sample.key_expr)))
+            self.cond.notify_all()
+
+    def wait(self, n: int) -> list[tuple[str, str]]:
+        with self.cond:
+            assert self.cond.wait_for(lambda: len(self.seen) >= n, TIMEOUT_S), self.seen
+            return list(self.seen)
+
+
+def test_acl_per_worker_credentials(tmp_path: Path) -> None:
+    """With --workers, worker-w1 writes transitions/w1 and its token, never w2's."""
+    args = ["--run", RUN, "--workers", f"{RUN}=w1,w2"]
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    config = auth_router_config(tmp_path, make_router_auth(*args), users_of(*args), endpoint)
+    recorder = Recorder()
+    tokens = Tokens()
+    with ExitStack() as stack:
+        stack.enter_context(session(config))
+        learner = stack.enter_context(session(auth_client(endpoint, f"learner@{RUN}")))
+        w1 = stack.enter_context(
+            session(auth_client(endpoint, f"worker-w1@{RUN}", "client-worker.json5"))
+        )
+        stack.enter_context(learner.declare_subscriber(f"{P}/**", recorder))
+        mark = f"{P}/metrics/worker/w1"
+        assert publish_then_mark(w1, f"{P}/transitions/w2", mark, recorder) == []
+        assert publish_then_mark(w1, f"{P}/metrics/worker/w2", mark, recorder) == []
+        assert publish_then_mark(w1, f"{P}/transitions/w1", mark, recorder) == ["payload"]
+
+        # Tokens, in order on one link: w1 (taken: the learner's subscription is in place, with
+        # history in case the token came first), w1 withdrawn, w2 (refused), w1 again. Had w2's
+        # been taken, it would come before the last w1.
+        alive = learner.liveliness().declare_subscriber(f"{P}/alive/worker/*", tokens, history=True)
+        stack.enter_context(alive)
+        first = w1.liveliness().declare_token(f"{P}/alive/worker/w1")
+        tokens.wait(1)
+        first.undeclare()
+        tokens.wait(2)
+        stack.enter_context(w1.liveliness().declare_token(f"{P}/alive/worker/w2"))
+        stack.enter_context(w1.liveliness().declare_token(f"{P}/alive/worker/w1"))
+        w1_key = f"{P}/alive/worker/w1"
+        assert tokens.wait(3) == [("put", w1_key), ("delete", w1_key), ("put", w1_key)]
+
+
+def test_acl_worker_cannot_pose_as_learner(auth_router: str) -> None:
+    """A worker's learner or evaluator token is refused (a learner token would keep the real
+    learner from starting); tokens from one link arrive in order, between two of its own."""
+    tokens = Tokens()
+    with ExitStack() as stack:
+        learner = stack.enter_context(session(auth_client(auth_router, f"learner@{RUN}")))
+        worker = stack.enter_context(session(auth_client(auth_router, f"worker@{RUN}")))
+        alive = learner.liveliness().declare_subscriber(f"{P}/alive/**", tokens, history=True)
+        stack.enter_context(alive)
+        stack.enter_context(worker.liveliness().declare_token(f"{P}/alive/worker/w0"))
+        tokens.wait(1)
+        stack.enter_context(worker.liveliness().declare_token(f"{P}/alive/learner/fake"))
+        stack.enter_context(worker.liveliness().declare_token(f"{P}/alive/evaluator/fake"))
+        stack.enter_context(worker.liveliness().declare_token(f"{P}/alive/worker/w1"))
+        assert tokens.wait(2) == [("put", f"{P}/alive/worker/w0"), ("put", f"{P}/alive/worker/w1")]
 
 
 def test_acl_worker_receives_learner_weights_and_reaches_its_status(auth_router: str) -> None:
-    recorder = Recorder()
     with ExitStack() as stack:
-        learner = stack.enter_context(session(auth_client(auth_router, "learner")))
-        worker = stack.enter_context(session(auth_client(auth_router, "worker")))
+        learner = stack.enter_context(session(auth_client(auth_router, f"learner@{RUN}")))
+        worker = stack.enter_context(session(auth_client(auth_router, f"worker@{RUN}")))
         stack.enter_context(
             learner.declare_queryable(
-                "marl/r/learner/status", lambda query: query.reply(query.key_expr, '{"ok": true}')
+                f"{P}/learner/status", lambda query: query.reply(query.key_expr, '{"ok": true}')
             )
         )
-        # One subscription: the ACL lets a worker receive weights and ctl/** out of it.
-        stack.enter_context(worker.declare_subscriber("marl/r/**", recorder))
-        got = publish_then_mark(learner, "marl/r/weights", "marl/r/ctl/credit", recorder)
-        assert got == ["payload"]
+        # What a worker subscribes to, each key on its own (a rule must include the key).
+        for key in (f"{P}/weights", f"{P}/ctl/credit", f"{P}/ctl/stop"):
+            recorder = Recorder()
+            stack.enter_context(worker.declare_subscriber(key, recorder))
+            with learner.declare_publisher(key) as publisher:
+                assert wait_matching(publisher), f"the learner never saw the worker's {key}"
+                publisher.put("payload")
+            assert recorder.event(key).wait(TIMEOUT_S), f"the worker never got {key}"
+            assert recorder.got(key) == ["payload"]
 
         querier = stack.enter_context(
-            worker.declare_querier("marl/r/learner/status", timeout=TIMEOUT_S)
+            worker.declare_querier(f"{P}/learner/status", timeout=TIMEOUT_S)
         )
         assert wait_matching(querier), "the worker never saw the status queryable"
         replies = [reply.ok.payload.to_string() for reply in querier.get() if reply.ok]
@@ -382,36 +772,46 @@ def test_acl_learner_receives_worker_transitions_and_liveliness(auth_router: str
             alive.set()
 
     with ExitStack() as stack:
-        learner = stack.enter_context(session(auth_client(auth_router, "learner")))
-        worker = stack.enter_context(session(auth_client(auth_router, "worker")))
-        monitor = stack.enter_context(session(auth_client(auth_router, "monitor")))
-        stack.enter_context(learner.declare_subscriber("marl/r/**", recorder))
-        got = publish_then_mark(
-            worker, "marl/r/transitions/w1", "marl/r/metrics/worker/w1", recorder
-        )
+        learner = stack.enter_context(session(auth_client(auth_router, f"learner@{RUN}")))
+        worker = stack.enter_context(session(auth_client(auth_router, f"worker@{RUN}")))
+        monitor = stack.enter_context(session(auth_client(auth_router, f"monitor@{RUN}")))
+        stack.enter_context(learner.declare_subscriber(f"{P}/transitions/*", recorder))
+        got = publish_then_mark(worker, f"{P}/transitions/w1", f"{P}/transitions/marker", recorder)
         assert got == ["payload"]
 
         # What the learner does (history=True) and what `marl monitor` does (a get).
-        stack.enter_context(worker.liveliness().declare_token("marl/r/alive/worker/w1"))
+        stack.enter_context(worker.liveliness().declare_token(f"{P}/alive/worker/w1"))
         stack.enter_context(
-            learner.liveliness().declare_subscriber("marl/r/alive/worker/*", on_alive, history=True)
+            learner.liveliness().declare_subscriber(f"{P}/alive/worker/*", on_alive, history=True)
         )
         assert alive.wait(TIMEOUT_S), "the learner never saw the worker's liveliness token"
-        replies = monitor.liveliness().get("marl/r/alive/**", timeout=TIMEOUT_S)
+        replies = monitor.liveliness().get(f"{P}/alive/**", timeout=TIMEOUT_S)
         tokens = {str(reply.ok.key_expr) for reply in replies if reply.ok is not None}
-        assert tokens == {"marl/r/alive/worker/w1"}
+        assert tokens == {f"{P}/alive/worker/w1"}
+
+
+def test_acl_monitor_reads_metrics_but_not_transitions(auth_router: str) -> None:
+    """A stopped monitor must not hold workers back: it never receives their BLOCK puts."""
+    recorder = Recorder()
+    with ExitStack() as stack:
+        monitor = stack.enter_context(session(auth_client(auth_router, f"monitor@{RUN}")))
+        worker = stack.enter_context(session(auth_client(auth_router, f"worker@{RUN}")))
+        stack.enter_context(monitor.declare_subscriber(f"{P}/**", recorder))
+        got = publish_then_mark(worker, f"{P}/transitions/w1", MARKERS["worker"], recorder)
+        assert got == []
+        assert recorder.got(MARKERS["worker"]) == ["marker"]
 
 
 def test_acl_monitor_reads_the_admin_space_and_status(auth_router: str) -> None:
     with ExitStack() as stack:
-        learner = stack.enter_context(session(auth_client(auth_router, "learner")))
-        monitor = stack.enter_context(session(auth_client(auth_router, "monitor")))
+        learner = stack.enter_context(session(auth_client(auth_router, f"learner@{RUN}")))
+        monitor = stack.enter_context(session(auth_client(auth_router, f"monitor@{RUN}")))
         stack.enter_context(
             learner.declare_queryable(
-                "marl/r/learner/status", lambda query: query.reply(query.key_expr, "{}")
+                f"{P}/learner/status", lambda query: query.reply(query.key_expr, "{}")
             )
         )
-        querier = stack.enter_context(monitor.declare_querier("marl/r/learner/status"))
+        querier = stack.enter_context(monitor.declare_querier(f"{P}/learner/status"))
         assert wait_matching(querier), "the monitor never saw the status queryable"
         assert [reply.ok.payload.to_string() for reply in querier.get() if reply.ok] == ["{}"]
         replies = monitor.get("@/**", timeout=TIMEOUT_S)
@@ -504,7 +904,6 @@ def configmap_entries(text: str) -> dict[str, str]:
     ("entry", "source"),
     [
         ("simple_speaker_listener.toml", ROOT / "configs" / "simple_speaker_listener.toml"),
-        ("router.json5", ZENOH_DIR / "router.json5"),
     ],
 )
 def test_k8s_configmap_holds_current_copies(entry: str, source: Path) -> None:
@@ -516,3 +915,314 @@ def test_k8s_configmap_holds_current_copies(entry: str, source: Path) -> None:
         f"deploy/k8s/configmap.yaml holds an old copy of {source.relative_to(ROOT)}; "
         "regenerate it (see the head of configmap.yaml)"
     )
+
+
+def test_k8s_configmap_holds_no_router_config_or_secret() -> None:
+    """The router's config and every login come from the Secret marl-secrets."""
+    entries = configmap_entries((K8S_DIR / "configmap.yaml").read_text())
+    assert set(entries) == {"simple_speaker_listener.toml"}
+
+
+# ---------------------------------------------------------------------------------------
+# deploy/make-secrets.sh: the bundle the compose and Kubernetes files mount
+
+
+def make_secrets(out: Path, *args: str, check: bool = True) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        ["sh", str(MAKE_SECRETS), str(out), *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=check,
+    )
+
+
+def read_dictionary(path: Path) -> dict[str, str]:
+    return dict(line.split(":", 1) for line in path.read_text().split())
+
+
+def test_make_secrets_writes_a_private_random_bundle(tmp_path: Path) -> None:
+    bundle = tmp_path / "secrets"
+    make_secrets(bundle)
+    assert {p.name for p in bundle.iterdir()} == BUNDLE
+    for path in bundle.iterdir():
+        assert stat.S_IMODE(path.stat().st_mode) == 0o600, path.name
+    assert (bundle / "router-auth.json5").read_text() == (
+        ZENOH_DIR / "router-auth.json5"
+    ).read_text()
+    dictionary = read_dictionary(bundle / "credentials.txt")
+    assert list(dictionary) == users_of("--run", RUN)
+    hex64 = re.compile(r"^[0-9a-f]{64}$")
+    assert all(hex64.match(pw) for pw in dictionary.values())
+    assert len(set(dictionary.values())) == len(dictionary)
+    for role in ROLES:
+        config = zenoh.Config.from_file(bundle / f"client-{role}.json5")
+        user = get(config, "transport/auth/usrpwd/user")
+        assert user == f"{role}@{RUN}"
+        assert get(config, "transport/auth/usrpwd/password") == dictionary[user]
+    assert hex64.match((bundle / "run.secret").read_text().strip())
+
+    again = tmp_path / "again"
+    make_secrets(again)
+    assert set(read_dictionary(again / "credentials.txt").values()).isdisjoint(dictionary.values())
+    assert (again / "run.secret").read_text() != (bundle / "run.secret").read_text()
+
+    before = (bundle / "credentials.txt").read_text()
+    refused_run = make_secrets(bundle, check=False)
+    assert refused_run.returncode != 0 and "already holds" in refused_run.stderr
+    assert (bundle / "credentials.txt").read_text() == before
+
+
+@pytest.mark.parametrize("run", ["a/b", "*", "a b", "x" * 65])
+def test_make_secrets_refuses_run_names_unsafe_in_keys(tmp_path: Path, run: str) -> None:
+    out = make_secrets(tmp_path / "secrets", run, check=False)
+    assert out.returncode != 0 and not (tmp_path / "secrets").exists()
+
+
+@pytest.mark.parametrize("run", [RUN, "exp.2"])
+def test_make_secrets_bundle_logs_in_and_routes(tmp_path: Path, run: str) -> None:
+    """Every client file of a bundle logs in to the bundle's router config (with the bundle's
+    dictionary), and its worker's transitions reach its learner."""
+    bundle = tmp_path / "secrets"
+    make_secrets(bundle, run)
+    assert (bundle / "router-auth.json5").read_text() == make_router_auth("--run", run)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    config = router_config(str(bundle / "router-auth.json5"), endpoint)
+    put(config, "transport/auth/usrpwd/dictionary_file", str(bundle / "credentials.txt"))
+    recorder = Recorder()
+    with ExitStack() as stack:
+        stack.enter_context(session(config))
+        clients = {
+            role: stack.enter_context(
+                session(client_config(endpoint, str(bundle / f"client-{role}.json5")))
+            )
+            for role in ROLES
+        }
+        p = f"marl/{run}"
+        stack.enter_context(clients["learner"].declare_subscriber(f"{p}/**", recorder))
+        got = publish_then_mark(
+            clients["worker"], f"{p}/transitions/w1", f"{p}/metrics/worker/w1", recorder
+        )
+        assert got == ["payload"]
+        # The shipped placeholder passwords do not open this router.
+        assert refused(client_config(endpoint, "client-worker.json5"))
+
+
+# ---------------------------------------------------------------------------------------
+# The compose and Kubernetes files connect with credentials and run the auth config
+# (structure only: Docker and Kubernetes are not run by the tests)
+
+
+def yaml_documents(path: Path) -> list[Any]:
+    yaml = pytest.importorskip("yaml", reason="PyYAML reads the compose and Kubernetes files")
+    return [doc for doc in yaml.safe_load_all(path.read_text()) if doc is not None]
+
+
+def compose_defaults(value: str) -> str:
+    """Compose's variable syntax with no variable set: ${X:-default} -> default, $$ -> $."""
+    value = re.sub(r"\$\{\w+(?::?-([^}]*))?\}", lambda m: m.group(1) or "", value)
+    return value.replace("$$", "$")
+
+
+def marl_argv(command: list[str], entrypoint: list[str] | None) -> list[str]:
+    """The arguments `marl` gets: the command list, or the `set -- ...;` of a sh -c script."""
+    if entrypoint == ["/bin/sh", "-c"] or command[:2] == ["/bin/sh", "-c"]:
+        script = command[-1]
+        match = re.search(r"set -- (.*?);", script, re.S)
+        assert match, f"no `set -- ...;` in {script!r}"
+        return shlex.split(match.group(1))
+    return list(command)
+
+
+def option(argv: list[str], name: str) -> str | None:
+    return argv[argv.index(name) + 1] if name in argv else None
+
+
+ROLE_OF = {"learner": "learner", "worker": "worker", "eval": "evaluator", "monitor": "monitor"}
+NEEDS_RUN_SECRET = {"learner", "worker", "evaluator"}
+DICTIONARY_IN_IMAGE = "/app/" + get(
+    zenoh.Config.from_file(ZENOH_DIR / "router-auth.json5"), "transport/auth/usrpwd/dictionary_file"
+)
+
+
+def test_the_image_works_in_app() -> None:
+    """The mounts below put the dictionary at /app/<dictionary_file>: /app is the image's
+    working directory, against which router-auth.json5's relative path is resolved."""
+    assert "\nWORKDIR /app\n" in (DEPLOY_DIR / "docker" / "Dockerfile").read_text()
+    assert DICTIONARY_IN_IMAGE == "/app/deploy/zenoh/credentials.txt"
+
+
+def check_client(argv: list[str], files: dict[str, str], env: dict[str, str], where: str) -> str:
+    """One marl client: logs in with the bundle's client file of its role, for the run the bundle
+    was made for, and holds the run secret when its role signs. Returns the role."""
+    assert argv and argv[0] in ROLE_OF, f"{where}: not a marl client: {argv}"
+    role = ROLE_OF[argv[0]]
+    zenoh_config = option(argv, "--zenoh-config")
+    assert zenoh_config, f"{where}: {argv[0]} connects without credentials (--zenoh-config)"
+    assert zenoh_config.endswith(".json5"), f"{where}: zenoh reads a config by its extension"
+    assert files.get(zenoh_config) == f"client-{role}.json5", (where, zenoh_config, files)
+    template = zenoh.Config.from_file(ZENOH_DIR / f"client-{role}.json5")
+    assert get(template, "transport/auth/usrpwd/user") == f"{role}@{RUN}"
+    assert (option(argv, "--run") or RUN) == RUN, f"{where}: another run than the bundle's"
+    if role in NEEDS_RUN_SECRET:
+        assert files.get(env.get("MARL_RUN_SECRET_FILE", "")) == "run.secret", where
+    assert "MARL_RUN_SECRET" not in env, f"{where}: the run secret belongs in a mounted file"
+    return role
+
+
+def check_router(argv: list[str], files: dict[str, str], where: str) -> None:
+    assert argv[0] == "router", where
+    router_file = option(argv, "--config")
+    assert router_file and router_file.endswith(".json5"), where
+    assert files.get(router_file) == "router-auth.json5", (where, router_file, files)
+    assert files.get(DICTIONARY_IN_IMAGE) == "credentials.txt", (where, files)
+
+
+def test_compose_runs_the_auth_config_and_every_service_logs_in() -> None:
+    (compose,) = yaml_documents(COMPOSE_FILE)
+    secret_files = {
+        name: Path(compose_defaults(spec["file"])) for name, spec in compose["secrets"].items()
+    }
+    for name, file in secret_files.items():
+        assert file.parent == Path("../secrets"), f"secret {name} is not from the bundle"
+        assert file.name in BUNDLE, f"secret {name}: make-secrets.sh writes no {file.name}"
+    roles = set()
+    for name, service in compose["services"].items():
+        files = {}  # path in the container -> bundle file
+        for entry in service.get("secrets", []):
+            source = entry if isinstance(entry, str) else entry["source"]
+            target = source if isinstance(entry, str) else entry.get("target", source)
+            path = target if target.startswith("/") else f"/run/secrets/{target}"
+            files[path] = secret_files[source].name
+        command = [compose_defaults(str(c)) for c in service["command"]]
+        argv = marl_argv(command, service.get("entrypoint"))
+        env = {k: compose_defaults(str(v)) for k, v in (service.get("environment") or {}).items()}
+        if argv[0] == "router":
+            check_router(argv, files, f"compose service {name}")
+            expected = {"router-auth.json5", "credentials.txt"}
+            roles.add("router")
+        else:
+            role = check_client(argv, files, env, f"compose service {name}")
+            expected = {f"client-{role}.json5"} | (
+                {"run.secret"} if role in NEEDS_RUN_SECRET else set()
+            )
+            roles.add(role)
+        assert set(files.values()) == expected, f"compose service {name} gets {files}"
+    assert roles == {"router", "learner", "worker", "monitor"}
+
+
+POD_KINDS = {"Deployment", "StatefulSet", "DaemonSet", "Job", "Pod"}
+
+
+def k8s_pods() -> list[tuple[str, dict[str, Any]]]:
+    pods = []
+    for path in sorted(K8S_DIR.glob("*.yaml")):
+        for doc in yaml_documents(path):
+            if doc.get("kind") in POD_KINDS:
+                spec = doc["spec"] if doc["kind"] == "Pod" else doc["spec"]["template"]["spec"]
+                pods.append((f"{path.name}: {doc['kind']} {doc['metadata']['name']}", spec))
+    return pods
+
+
+def mounted_secret_files(pod: dict[str, Any], container: dict[str, Any]) -> dict[str, str]:
+    """Path in the container -> key of the Secret marl-secrets mounted there."""
+    volumes = {v["name"]: v for v in pod.get("volumes", [])}
+    files = {}
+    for mount in container.get("volumeMounts", []):
+        secret = volumes[mount["name"]].get("secret")
+        if secret is None:
+            continue
+        assert secret["secretName"] == "marl-secrets"
+        assert secret.get("defaultMode", 0o644) & 0o040, "the Secret's files must be group-readable"
+        for item in secret["items"]:
+            assert item["key"] in BUNDLE, f"make-secrets.sh writes no {item['key']}"
+            if "subPath" in mount:
+                if mount["subPath"] == item["path"]:
+                    files[mount["mountPath"]] = item["key"]
+            else:
+                files[f"{mount['mountPath'].rstrip('/')}/{item['path']}"] = item["key"]
+    return files
+
+
+def test_k8s_router_runs_the_auth_config_and_every_pod_logs_in() -> None:
+    roles = set()
+    for where, pod in k8s_pods():
+        context = pod.get("securityContext", {})
+        for container in pod["containers"]:
+            files = mounted_secret_files(pod, container)
+            if files:  # the Secret is group-readable for the pod's group, the marl user's
+                assert context.get("fsGroup") == context.get("runAsUser") == 1000, where
+            argv = marl_argv(container.get("command", []) + container.get("args", []), None)
+            if argv[:1] == ["marl"]:
+                argv = argv[1:]
+            env = {e["name"]: e.get("value", "") for e in container.get("env", [])}
+            argv = [a.replace("$(MARL_RUN)", env.get("MARL_RUN", "")) for a in argv]
+            argv = [a.replace("$MARL_RUN", env.get("MARL_RUN", "")) for a in argv]
+            if argv[0] == "router":
+                check_router(argv, files, where)
+                roles.add("router")
+            else:
+                assert env.get("MARL_RUN") == RUN, f"{where}: MARL_RUN is not the bundle's run"
+                roles.add(check_client(argv, files, env, where))
+    assert roles == {"router", "learner", "worker"}
+
+
+# ---------------------------------------------------------------------------------------
+# A real run (router, learner, worker, evaluator, monitor as processes) under the shipped ACL
+
+
+def test_a_run_trains_under_the_shipped_access_control(
+    procs, small_config: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from tests.conftest import status, wait_for
+
+    bundle = tmp_path / "secrets"
+    make_secrets(bundle)
+    # The bundle's router config, with its dictionary where this test keeps it.
+    router_file = tmp_path / "router-auth.json5"
+    router_file.write_text(
+        make_router_auth("--run", RUN, "--dictionary", str(bundle / "credentials.txt"))
+    )
+    monkeypatch.setenv("MARL_RUN_SECRET_FILE", str(bundle / "run.secret"))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    common = ["--config", str(small_config), "--connect", endpoint, "--zenoh-config"]
+    router = procs("router", ["router", "--config", str(router_file), "--listen", endpoint])
+    wait_for(lambda: "router ready" in router.output(), 30, "the router to listen")
+    learner = procs("learner", ["learner", *common, str(bundle / "client-learner.json5"),
+                                "--run-dir", str(tmp_path / "run")])  # fmt: skip
+    worker = procs("w0", ["worker", *common, str(bundle / "client-worker.json5"), "--id", "w0"])
+    procs("eval", ["eval", *common, str(bundle / "client-evaluator.json5")])
+
+    link = bus.Link((endpoint,), str(bundle / "client-monitor.json5"), wait_s=10)
+    watcher = bus.open_client(link)
+    evals = Recorder()  # the evaluator publishes a result per weight version it received
+    try:
+        watcher.declare_subscriber(f"{P}/metrics/eval", evals)  # undeclared at close
+        st = wait_for(
+            lambda: (s := status(watcher)) and s["updates"] > 0
+            and s["workers"].get("w0", {}).get("version", 0) >= 1 and s,
+            120,
+            "updates, and the worker acting with published weights",
+        )  # fmt: skip
+        assert st["rejected"] == {}
+        alive = wait_for(
+            lambda: (
+                (a := bus.alive_now(watcher, f"{P}/alive/**"))
+                and any("evaluator" in k for k in a)
+                and a
+            ),
+            60,
+            "the evaluator's token",
+        )
+        assert {key.split("/")[3] for key in alive} == {"learner", "worker", "evaluator"}
+        assert evals.event(f"{P}/metrics/eval").wait(60), "no evaluation result"
+        assert json.loads(evals.got(f"{P}/metrics/eval")[0])["version"] >= 1
+    finally:
+        watcher.close()
+    with pytest.raises(bus.BusError):  # no credentials, no session
+        bus.open_client(bus.Link((endpoint,), wait_s=0.5)).close()
+
+    # Ctrl-C: the learner stops the run; the worker takes its signed, allowed ctl/stop.
+    learner.signal(2)
+    assert learner.wait(60) == 130
+    assert worker.wait(30) == 0

@@ -5,13 +5,15 @@
 #   docker build -f deploy/docker/Dockerfile -t marl-zenoh:latest .
 # Run:
 #   docker run --rm marl-zenoh:latest --help
-#   docker run --rm -p 7447:7447 marl-zenoh:latest router \
-#       --config deploy/zenoh/router.json5 --listen tcp/0.0.0.0:7447
+#   docker run --rm -p 7447:7447 \
+#       -v "$PWD/deploy/secrets/credentials.txt:/app/deploy/zenoh/credentials.txt:ro" \
+#       marl-zenoh:latest router --config deploy/zenoh/router-auth.json5 --listen tcp/0.0.0.0:7447
 #
 # The working directory is /app, a copy of the repository, so the relative paths used in
 # the docs (configs/..., deploy/zenoh/...) work inside the container as they do in a
-# checkout. Credentials (deploy/zenoh/credentials.txt) and certificates
-# (deploy/zenoh/certs/) are never baked in (see Dockerfile.dockerignore): mount them.
+# checkout. Secrets (deploy/secrets/ from deploy/make-secrets.sh, deploy/zenoh/credentials.txt)
+# and certificates (deploy/zenoh/certs/) are never baked in (see Dockerfile.dockerignore):
+# mount them, as deploy/docker/compose.yaml and deploy/k8s do.
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \

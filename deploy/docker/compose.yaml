@@ -1,22 +1,32 @@
-# A whole run in containers: one router, one learner, N workers (+ a monitor on demand).
+# A whole run in containers: one router, one learner, N workers (+ a monitor on demand), with
+# login and access control: the router runs router-auth.json5, every process logs in as its role
+# and may touch only its run's keys, and every process of the run holds the run secret.
 #
+#   deploy/make-secrets.sh                       # once: the secrets, into deploy/secrets/
 #   cd deploy/docker
 #   docker compose up --build -d                 # router, learner, 2 workers
 #   docker compose up -d --scale worker=6        # more (or fewer) workers, at any time
 #   docker compose run --rm monitor              # live view (profile "tools")
-#   docker compose run --rm monitor monitor --connect tcp/router:7447 --once --json
+#   docker compose run --rm monitor monitor --connect tcp/router:7447 --once --json \
+#       --zenoh-config /run/secrets/zenoh-client-monitor.json5
 #   docker compose logs -f learner
 #   docker compose down                          # the runs volume stays; `down -v` drops it
 #
-# Workers on other machines join the same run by connecting to this host's port 7447:
-#   marl worker --config configs/simple_speaker_listener.toml --connect tcp/<this-host>:7447
+# The secrets (deploy/make-secrets.sh writes them, mode 0600; the containers run as uid 1000,
+# which must be able to read them) are mounted per service, each service getting only its own:
+#   router   router-auth.json5 (its config) and credentials.txt (the users and passwords)
+#   learner  client-learner.json5 and run.secret;  worker  client-worker.json5 and run.secret
+#   monitor  client-monitor.json5
+# Workers on other machines join with the worker login of the same bundle (and its run secret):
+#   MARL_RUN_SECRET_FILE=deploy/secrets/run.secret marl worker --config ... \
+#       --connect tcp/<this-host>:7447 --zenoh-config deploy/secrets/client-worker.json5
 #
-# Variables (shell or deploy/docker/.env): MARL_RUN (run name, default "default"),
-# MARL_CONFIG (run config inside the image, default configs/simple_speaker_listener.toml),
-# MARL_ENVS (envs per worker, default 8), MARL_PORT (published router port, default 7447),
-# MARL_RUN_SECRET (required: the run secret every process signs with).
-# The run configs are mounted from ../../configs, so an edit there needs only a restart.
-# With credentials and access control: add -f compose.auth.yaml (see that file).
+# Variables (shell or deploy/docker/.env): MARL_RUN (run name, default "default"; it must be the
+# run the secrets were made for: deploy/make-secrets.sh DIR RUN), MARL_SECRETS (the secrets'
+# folder, default ../secrets), MARL_CONFIG (run config inside the image, default
+# configs/simple_speaker_listener.toml), MARL_ENVS (envs per worker, default 8), MARL_PORT
+# (published router port, default 7447). The run configs are mounted from ../../configs, so an
+# edit there needs only a restart.
 
 name: marl
 
@@ -26,12 +36,13 @@ x-marl: &marl
     context: ../..
     dockerfile: deploy/docker/Dockerfile
   init: true          # a tiny init as PID 1: signals reach marl, zombies are reaped
-  environment:
-    # The run secret signing weights and control (docs/robustness.md): required, e.g.
-    #   echo "MARL_RUN_SECRET=$(openssl rand -hex 32)" > .env
-    MARL_RUN_SECRET: ${MARL_RUN_SECRET:?set MARL_RUN_SECRET (see deploy/README.md)}
   stop_grace_period: 30s
   restart: unless-stopped
+
+# What signs weights and control (docs/robustness.md); the learner and workers read it from the
+# file MARL_RUN_SECRET_FILE names.
+x-run-secret: &run-secret
+  MARL_RUN_SECRET_FILE: /run/secrets/marl-run-secret
 
 services:
   router:
@@ -39,9 +50,15 @@ services:
     command:
       - router
       - --config
-      - deploy/zenoh/router.json5
+      - /run/secrets/zenoh-router.json5
       - --listen
       - tcp/0.0.0.0:7447
+    secrets:
+      - source: zenoh-router
+        target: zenoh-router.json5      # zenoh reads a config by its extension
+      # router-auth.json5 names deploy/zenoh/credentials.txt, relative to /app.
+      - source: zenoh-credentials
+        target: /app/deploy/zenoh/credentials.txt
     ports:
       - "${MARL_PORT:-7447}:7447"
     healthcheck:
@@ -57,6 +74,7 @@ services:
 
   learner:
     <<: *marl
+    environment: *run-secret
     # `marl learner` refuses to overwrite a run dir holding a checkpoint and --resume needs
     # one, so a restarted container resumes only when there is something to resume.
     entrypoint: ["/bin/sh", "-c"]
@@ -64,9 +82,14 @@ services:
       - >-
         set -- learner --config "${MARL_CONFIG:-configs/simple_speaker_listener.toml}"
         --connect tcp/router:7447 --run "${MARL_RUN:-default}"
-        --run-dir "runs/${MARL_RUN:-default}";
+        --run-dir "runs/${MARL_RUN:-default}"
+        --zenoh-config /run/secrets/zenoh-client-learner.json5;
         if [ -f "runs/${MARL_RUN:-default}/checkpoint.pt" ]; then set -- "$$@" --resume; fi;
         exec marl "$$@"
+    secrets:
+      - source: zenoh-client-learner
+        target: zenoh-client-learner.json5
+      - marl-run-secret
     volumes:
       - runs:/app/runs
       - ../../configs:/app/configs:ro
@@ -76,6 +99,7 @@ services:
 
   worker:
     <<: *marl
+    environment: *run-secret
     command:
       - worker
       - --config
@@ -86,6 +110,12 @@ services:
       - ${MARL_RUN:-default}
       - --envs
       - "${MARL_ENVS:-8}"
+      - --zenoh-config
+      - /run/secrets/zenoh-client-worker.json5
+    secrets:
+      - source: zenoh-client-worker
+        target: zenoh-client-worker.json5
+      - marl-run-secret
     volumes:
       - ../../configs:/app/configs:ro
     deploy:
@@ -106,9 +136,31 @@ services:
       - tcp/router:7447
       - --run
       - ${MARL_RUN:-default}
+      - --zenoh-config
+      - /run/secrets/zenoh-client-monitor.json5
+    secrets:
+      - source: zenoh-client-monitor
+        target: zenoh-client-monitor.json5
     depends_on:
       router:
         condition: service_healthy
+
+# Files of the bundle deploy/make-secrets.sh writes. Without them nothing runs: Docker refuses
+# the mount of a missing file (older Compose versions mount an empty folder instead, which the
+# router and the clients then refuse as a config).
+secrets:
+  zenoh-router:
+    file: ${MARL_SECRETS:-../secrets}/router-auth.json5
+  zenoh-credentials:
+    file: ${MARL_SECRETS:-../secrets}/credentials.txt
+  zenoh-client-learner:
+    file: ${MARL_SECRETS:-../secrets}/client-learner.json5
+  zenoh-client-worker:
+    file: ${MARL_SECRETS:-../secrets}/client-worker.json5
+  zenoh-client-monitor:
+    file: ${MARL_SECRETS:-../secrets}/client-monitor.json5
+  marl-run-secret:
+    file: ${MARL_SECRETS:-../secrets}/run.secret
 
 volumes:
   runs:

@@ -1,14 +1,14 @@
-# The run config and the router config, mounted at /etc/marl in every marl pod.
+# The run config, mounted at /etc/marl in the learner and worker pods.
 #
-# The two entries are copies of configs/simple_speaker_listener.toml and
-# deploy/zenoh/router.json5 (tests/test_deploy.py checks that they still match).
-# Regenerate after changing either file:
+# The entry is a copy of configs/simple_speaker_listener.toml (tests/test_deploy.py checks that
+# it still matches). The router's config, the logins and the run secret are not here: they are
+# the Secret marl-secrets (see router.yaml). Regenerate after changing the config:
 #   kubectl create configmap marl-config \
-#     --from-file=configs/simple_speaker_listener.toml --from-file=deploy/zenoh/router.json5 \
+#     --from-file=configs/simple_speaker_listener.toml \
 #     --dry-run=client -o yaml > deploy/k8s/configmap.yaml
 # or edit in place and roll the pods:
 #   kubectl apply -f deploy/k8s/configmap.yaml
-#   kubectl rollout restart deployment/marl-router deployment/marl-learner deployment/marl-worker
+#   kubectl rollout restart deployment/marl-learner deployment/marl-worker
 apiVersion: v1
 kind: ConfigMap
 metadata:
@@ -63,52 +63,3 @@ data:
     episodes = 100
     seed = 1000000
     every_s = 30.0
-  router.json5: |
-    // Plain Zenoh router config for the marl system (no authentication, TCP only).
-    //
-    // Used by:   marl router --config deploy/zenoh/router.json5 [--listen tcp/0.0.0.0:7447]
-    // Also a valid zenohd config:   zenohd -c deploy/zenoh/router.json5
-    // `--listen` on the marl command line replaces listen/endpoints below.
-    {
-      mode: "router",
-
-      listen: {
-        endpoints: ["tcp/0.0.0.0:7447"],
-      },
-
-      // No multicast discovery: every process is told where the router is (--connect).
-      // Gossip stays on: it only exchanges locators over links that already exist.
-      scouting: {
-        multicast: { enabled: false },
-        gossip: { enabled: true },
-      },
-
-      // The admin space lets `marl monitor` (or any client) list sessions, links,
-      // subscribers and liveliness tokens with get("@/**").
-      adminspace: {
-        enabled: true,
-        permissions: { read: true, write: false },
-      },
-
-      transport: {
-        // Same-host shared memory off: zenoh drops a message on that path silently when a process
-        // is descheduled ~100 ms at the wrong moment or cannot map a segment (eclipse-zenoh/zenoh
-        // issues 2628, 2788); here a lost transition batch would show up as a gap. TCP loopback
-        // carries the ~10 messages/s of ~50 KB a run needs many times over.
-        shared_memory: { enabled: false },
-        link: {
-          tx: {
-            queue: {
-              congestion_control: {
-                block: {
-                  // Microseconds. A link whose peer does not drain a BLOCK message for this long
-                  // is closed and its queued messages are lost. Zenoh's default is 5000000 (5 s),
-                  // shorter than a learner's checkpoint or GC pause; 60 s here.
-                  wait_before_close: 60000000,
-                },
-              },
-            },
-          },
-        },
-      },
-    }

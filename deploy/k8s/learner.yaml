@@ -41,27 +41,25 @@ spec:
         runAsNonRoot: true
         runAsUser: 1000
         runAsGroup: 1000
-        fsGroup: 1000          # makes the volume writable by the marl user
+        fsGroup: 1000          # makes the volume writable, the Secret readable, by marl
       terminationGracePeriodSeconds: 60   # time for a last checkpoint on SIGTERM
       containers:
         - name: learner
           image: marl-zenoh:latest
           imagePullPolicy: IfNotPresent
           env:
-            - name: MARL_RUN        # run name: keys marl/<run>/..., files in runs/<run>
-              value: default
-            - name: MARL_RUN_SECRET   # signs weights and control (docs/robustness.md)
-              valueFrom:
-                secretKeyRef:
-                  name: marl-run        # kubectl create secret generic marl-run \
-                  key: secret           #   --from-literal=secret=$(openssl rand -hex 32)
+            - name: MARL_RUN        # run name: keys marl/<run>/..., files in runs/<run>;
+              value: default        # the run the Secret marl-secrets was made for
+            - name: MARL_RUN_SECRET_FILE   # signs weights and control (docs/robustness.md)
+              value: /etc/marl-secret/run.secret
           # `marl learner` refuses a run dir that holds a checkpoint unless --resume is
           # given, and --resume needs one: pick by what is on the volume.
           command: ["/bin/sh", "-c"]
           args:
             - >-
               set -- learner --config /etc/marl/simple_speaker_listener.toml
-              --connect tcp/marl-router:7447 --run "$MARL_RUN" --run-dir "runs/$MARL_RUN";
+              --connect tcp/marl-router:7447 --run "$MARL_RUN" --run-dir "runs/$MARL_RUN"
+              --zenoh-config /etc/marl-secret/client-learner.json5;
               if [ -f "runs/$MARL_RUN/checkpoint.pt" ]; then set -- "$@" --resume; fi;
               exec marl "$@"
           resources:
@@ -76,6 +74,9 @@ spec:
             - name: config
               mountPath: /etc/marl
               readOnly: true
+            - name: secrets
+              mountPath: /etc/marl-secret
+              readOnly: true
       volumes:
         - name: runs
           persistentVolumeClaim:
@@ -83,3 +84,12 @@ spec:
         - name: config
           configMap:
             name: marl-config
+        - name: secrets         # the learner's login and the run secret (see router.yaml)
+          secret:
+            secretName: marl-secrets
+            defaultMode: 0440
+            items:
+              - key: client-learner.json5
+                path: client-learner.json5
+              - key: run.secret
+                path: run.secret

@@ -25,19 +25,17 @@ spec:
         runAsNonRoot: true
         runAsUser: 1000
         runAsGroup: 1000
+        fsGroup: 1000          # the Secret's files (mode 0440) are readable by the marl user
       terminationGracePeriodSeconds: 15
       containers:
         - name: worker
           image: marl-zenoh:latest
           imagePullPolicy: IfNotPresent
           env:
-            - name: MARL_RUN        # must match the learner's
+            - name: MARL_RUN        # must match the learner's (and the Secret's run)
               value: default
-            - name: MARL_RUN_SECRET   # signs weights and control (docs/robustness.md)
-              valueFrom:
-                secretKeyRef:
-                  name: marl-run        # kubectl create secret generic marl-run \
-                  key: secret           #   --from-literal=secret=$(openssl rand -hex 32)
+            - name: MARL_RUN_SECRET_FILE   # signs weights and control (docs/robustness.md)
+              value: /etc/marl-secret/run.secret
           args:
             - worker
             - --config
@@ -48,6 +46,8 @@ spec:
             - $(MARL_RUN)
             - --envs
             - "8"
+            - --zenoh-config
+            - /etc/marl-secret/client-worker.json5
           resources:
             requests:
               cpu: "1"
@@ -58,7 +58,19 @@ spec:
             - name: config
               mountPath: /etc/marl
               readOnly: true
+            - name: secrets
+              mountPath: /etc/marl-secret
+              readOnly: true
       volumes:
         - name: config
           configMap:
             name: marl-config
+        - name: secrets         # the worker login and the run secret (see router.yaml)
+          secret:
+            secretName: marl-secrets
+            defaultMode: 0440
+            items:
+              - key: client-worker.json5
+                path: client-worker.json5
+              - key: run.secret
+                path: run.secret
