@@ -117,6 +117,17 @@ def procs(tmp_path: Path) -> Iterator[Callable[[str, list[str]], Proc]]:
 
 
 @pytest.fixture
+def one_torch_thread() -> Iterator[None]:
+    """Small networks on shared cores: a second torch thread only contends (30x slower)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture
 def small_config(tmp_path: Path) -> Path:
     path = tmp_path / "small.toml"
     path.write_text(SMALL_RUN)

@@ -24,14 +24,7 @@ from marl_zenoh.specs import AgentSpec, EnvSpec, env_spec
 from tests import scripts
 from tests.builders import random_transitions
 
-
-@pytest.fixture(autouse=True)
-def one_thread() -> Any:
-    """Small networks on shared cores: a second torch thread only contends (30x slower)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def toward_first(obs: np.ndarray) -> int:
