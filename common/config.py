@@ -91,8 +91,10 @@ class AlgoConfig:
     """How acting explores on workers: "relaxed", the sampled soft actions of the losses (the
     paper's; maddpg, ddpg and matd3's default); "ou", Ornstein-Uhlenbeck noise added to the
     deterministic action; "gaussian", independent normal noise; "epsilon", a uniformly random
-    action with probability epsilon (dqn's default, dqn's only choice); "" the kind's default
-    (sac explores by sampling its stochastic policy and takes nothing else)."""
+    action with probability epsilon (dqn's default); "boltzmann" (dqn), an action drawn from
+    softmax(Q / T) with T = `temperature`, so an agent explores more where its values are close
+    and its exploration depends on what it observes; "" the kind's default (sac explores by
+    sampling its stochastic policy and takes nothing else)."""
     noise_sigma: float = 0.2
     """Scale of OU and Gaussian noise, on actions in [0, 1] ..."""
     noise_sigma_final: float = 0.0
@@ -303,7 +305,7 @@ _NON_NEGATIVE = {
 }
 _CHOICES = {
     "algo.name": TRAINABLE_KINDS,
-    "algo.exploration": ("", "relaxed", "ou", "gaussian", "epsilon"),
+    "algo.exploration": ("", "relaxed", "ou", "gaussian", "epsilon", "boltzmann"),
     "algo.epsilon_decay": ("linear", "exponential"),
     "algo.critic_input": ("all", "own"),
     "algo.discrete_relaxation": ("soft", "straight_through"),

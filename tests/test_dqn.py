@@ -264,6 +264,25 @@ def test_epsilon_follows_the_schedule(decay: str) -> None:
         assert all(np.array_equal(a, b) for a, b in zip(again, greedy, strict=True))
 
 
+@pytest.mark.parametrize("temperature", [0.5, 2.0])
+def test_boltzmann_samples_softmax_of_q_over_t(temperature: float) -> None:
+    policy = GreedyQ(SPEC, dqn_team(exploration="boltzmann", temperature=temperature), seed=0)
+    assert policy.exploration() == {"temperature": temperature}
+    obs = np.random.default_rng(1).normal(size=(1, 4)).astype(np.float32)
+    many = [np.repeat(obs, 40_000, axis=0)] * 3
+    with torch.no_grad():
+        q = policy.q[2](torch.from_numpy(obs)).numpy()[0]
+    acted = policy.act(many, explore=True)[2]
+    # per component (2 and 3 values): frequencies match softmax(Q / T) of that component
+    for start, n in ((0, 2), (2, 3)):
+        z = q[start : start + n] / temperature
+        want = np.exp(z - z.max()) / np.exp(z - z.max()).sum()
+        got = acted[:, start : start + n].mean(axis=0)
+        assert np.allclose(got, want, atol=0.01), (got, want)
+    greedy = policy.act(many, explore=False)[2]
+    assert (greedy == greedy[0]).all()  # without exploration: the argmax, every row
+
+
 def test_state_dict_round_trip_restores_outputs_and_optimisers() -> None:
     a = make(seed=0, lr_decay_updates=10, lr_final_fraction=0.5)
     sample = transitions(64, seed=1)

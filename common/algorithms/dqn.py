@@ -50,10 +50,10 @@ def check_supported(spec: EnvSpec, team: Team) -> None:
     """A one-line ConfigError for what dqn cannot do: explore otherwise than epsilon-greedily,
     normalise observations, or act in a Box."""
     algo = team.algo
-    if algo.exploration not in ("", "epsilon"):
+    if algo.exploration not in ("", "epsilon", "boltzmann"):
         raise ConfigError(
-            f"team {team.name}: kind dqn explores epsilon-greedily only, not "
-            f"algo.exploration = {algo.exploration!r}"
+            f"team {team.name}: kind dqn explores epsilon-greedily or by Boltzmann sampling "
+            f"(epsilon, boltzmann), not algo.exploration = {algo.exploration!r}"
         )
     if algo.obs_norm:
         raise ConfigError(f"team {team.name}: kind dqn does not implement algo.obs_norm = true")
@@ -269,6 +269,8 @@ class GreedyQ(TeamPolicy):
         self.networks = self.q
 
     def exploration(self) -> dict[str, float]:
+        if self.cfg.exploration == "boltzmann":
+            return {"temperature": self.cfg.temperature}
         return {"epsilon": exploration.epsilon(self.cfg, self.env_steps)}
 
     def act(self, obs: Sequence[np.ndarray], explore: bool) -> list[np.ndarray]:
@@ -279,6 +281,11 @@ class GreedyQ(TeamPolicy):
         with torch.no_grad():
             for net, agent, o in zip(self.q, self.agents, obs, strict=True):
                 q = net(torch.as_tensor(o, dtype=torch.float32)).numpy()
+                if explore and self.cfg.exploration == "boltzmann":
+                    # argmax of Gumbel-perturbed Q / T: an exact sample of softmax(Q / T)
+                    gumbel = self.rng.gumbel(size=q.shape).astype(np.float32)
+                    out.append(one_hot(agent, q / self.cfg.temperature + gumbel))
+                    continue
                 a = one_hot(agent, q)
                 if explore:
                     random = self.rng.random(len(o)) < eps
