@@ -273,7 +273,7 @@ class MARL:
 
     def _start(self, cfg: RunConfig, resume: Path | None = None) -> None:
         self.run = LocalRun(cfg, resume=resume)
-        self.config = self.run.cfg
+        self.config = cfg  # as given: LocalRun's own copy pins one thread and no prefetching
         self.spec = self.run.spec
         self.teams = self.run.core.teams
         self.recent: collections.deque[Episode] = collections.deque(maxlen=100)
