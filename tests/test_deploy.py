@@ -133,6 +133,22 @@ def wait_matching(entity, timeout: float = TIMEOUT_S) -> bool:
         listener.undeclare()
 
 
+def query(client: zenoh.Session, selector: str) -> list[tuple[str, str]] | None:
+    """A get's (key, payload) replies, or None if it did not complete within TIMEOUT_S.
+    Replies go to a callback and the wait is Python's: iterating a get's channel can block past
+    its timeout (seen on a router's get of its own admin space, forever), and a blocked
+    iteration cannot be interrupted."""
+    replies: list[tuple[str, str]] = []
+    done = threading.Event()
+
+    def on_reply(reply) -> None:
+        if reply.ok is not None:
+            replies.append((str(reply.ok.key_expr), reply.ok.payload.to_string()))
+
+    client.get(selector, zenoh.handlers.Callback(on_reply, done.set), timeout=TIMEOUT_S)
+    return list(replies) if done.wait(TIMEOUT_S + 1.0) else None
+
+
 class Recorder:
     """A subscriber callback that records payloads per key and signals each arrival."""
 
@@ -261,9 +277,9 @@ def test_router_json5_admin_space_lists_the_router() -> None:
     with ExitStack() as stack:
         router = stack.enter_context(session(router_config("router.json5", endpoint)))
         client = stack.enter_context(session(client_config(endpoint)))
-        replies = client.get(f"@/{router.zid()}/router", timeout=TIMEOUT_S)
-        keys = [str(reply.ok.key_expr) for reply in replies if reply.ok is not None]
-        assert keys == [f"@/{router.zid()}/router"]
+        replies = query(client, f"@/{router.zid()}/router")
+        assert replies is not None, "the router's admin space never answered"
+        assert [key for key, _ in replies] == [f"@/{router.zid()}/router"]
 
 
 # ---------------------------------------------------------------------------------------
@@ -563,16 +579,16 @@ def test_acl_forged_weights_are_what_the_check_above_would_see_without_acl(
         assert got == ["payload"]
 
 
-def router_subscribers(router: zenoh.Session) -> dict[str, set[str]]:
+def router_subscribers(router: zenoh.Session) -> dict[str, set[str]] | None:
     """The router's own table of subscriptions (its admin space, read locally): key expression
-    -> the zids of the clients subscribed to it."""
+    -> the zids of the clients subscribed to it; None if the query never completed."""
     prefix = f"@/{router.zid()}/router/subscriber/"
-    table = {}
-    for reply in router.get(prefix + "**", timeout=TIMEOUT_S):
-        if reply.ok is not None:
-            entry = json.loads(reply.ok.payload.to_string())
-            table[str(reply.ok.key_expr)[len(prefix) :]] = set(entry.get("clients", []))
-    return table
+    replies = query(router, prefix + "**")
+    if replies is None:
+        return None
+    return {
+        key[len(prefix) :]: set(json.loads(payload).get("clients", [])) for key, payload in replies
+    }
 
 
 def wait_subscribed(router: zenoh.Session, key: str, client: zenoh.Session) -> dict:
@@ -581,7 +597,7 @@ def wait_subscribed(router: zenoh.Session, key: str, client: zenoh.Session) -> d
     deadline = time.monotonic() + TIMEOUT_S
     while True:
         table = router_subscribers(router)
-        if str(client.zid()) in table.get(key, set()):
+        if table is not None and str(client.zid()) in table.get(key, set()):
             return table
         assert time.monotonic() < deadline, f"the router never took {client.zid()}'s {key}"
         time.sleep(0.01)
