@@ -1,20 +1,24 @@
 #!/bin/sh
 # Make the secrets of one run for the shipped compose and Kubernetes files: the router's
-# access-control config, a random password per user, one Zenoh client config per role carrying
+# access-control config, a random password per user, one Zenoh client config per user carrying
 # its password, and the run secret that signs weights and control.
 #
-# usage: deploy/make-secrets.sh [OUT_DIR] [RUN]
+# usage: deploy/make-secrets.sh [OUT_DIR] [RUN] [WORKERS]
 #   OUT_DIR  where to write (default: deploy/secrets beside this script; git and the Docker
 #            build ignore it). Refuses to overwrite an existing bundle: running processes would
 #            lose their logins.
 #   RUN      the run name, --run / MARL_RUN (default: default). Users are <role>@RUN.
+#   WORKERS  how many worker slots (default 4): one login per worker, worker-w<i>@RUN for
+#            i = 0 .. WORKERS-1, each of which may write only the keys of worker id w<i>
+#            (`marl worker --id w<i>`). A worker's login cannot pose as another worker.
 #
 # Writes (mode 0600):
-#   router-auth.json5   the router config: deploy/zenoh/router-auth.json5 for the run
-#                       `default`, else the output of deploy/zenoh/make-router-auth.py --run RUN
+#   router-auth.json5   the router config: deploy/zenoh/make-router-auth.py --run RUN
+#                       --workers RUN=w0,...
 #   credentials.txt     the router's dictionary: one `user:password` line per user
-#   client-learner.json5 client-worker.json5 client-evaluator.json5 client-monitor.json5
-#                       --zenoh-config files, each logging in as <role>@RUN
+#   client-learner.json5 client-evaluator.json5 client-monitor.json5
+#   client-worker-w0.json5 ... client-worker-w<WORKERS-1>.json5
+#                       --zenoh-config files, each logging in as its user
 #   run.secret          MARL_RUN_SECRET_FILE for the learner, workers and evaluator
 #
 # Compose reads the bundle from deploy/secrets (MARL_SECRETS overrides it); Kubernetes takes it as
@@ -24,13 +28,20 @@ set -eu
 HERE=$(cd "$(dirname "$0")" && pwd)
 OUT=${1:-$HERE/secrets}
 RUN=${2:-default}
-ROLES="learner worker evaluator monitor"
+WORKERS=${3:-4}
 
 case $RUN in
   *[!A-Za-z0-9_.-]* | "") echo "run name '$RUN': use 1-64 of A-Z a-z 0-9 _ . -" >&2; exit 2 ;;
 esac
 if [ ${#RUN} -gt 64 ]; then
   echo "run name '$RUN': at most 64 characters" >&2
+  exit 2
+fi
+case $WORKERS in
+  *[!0-9]* | "" | 0*) echo "workers '$WORKERS': give a number of worker slots, 1 to 256" >&2; exit 2 ;;
+esac
+if [ "$WORKERS" -gt 256 ]; then
+  echo "workers '$WORKERS': at most 256 slots" >&2
   exit 2
 fi
 if [ -e "$OUT/credentials.txt" ]; then
@@ -46,29 +57,34 @@ random_hex() {
 umask 077
 mkdir -p "$OUT"
 
-if [ "$RUN" = default ]; then
-  cp "$HERE/zenoh/router-auth.json5" "$OUT/router-auth.json5"
-else
-  "${PYTHON:-python3}" "$HERE/zenoh/make-router-auth.py" --run "$RUN" -o "$OUT/router-auth.json5"
-fi
+IDS=$(i=0; while [ "$i" -lt "$WORKERS" ]; do printf 'w%d ' "$i"; i=$((i + 1)); done)
+"${PYTHON:-python3}" "$HERE/zenoh/make-router-auth.py" --run "$RUN" \
+  --workers "$RUN=$(echo $IDS | tr ' ' ',')" -o "$OUT/router-auth.json5"
 
-: > "$OUT/credentials.txt"
-for role in $ROLES; do
+# One client file per user, from its role's template, whose user is <role>@default and password
+# change-me-<role>.
+client() {  # client ROLE USER FILE
   password=$(random_hex)
-  echo "$role@$RUN:$password" >> "$OUT/credentials.txt"
-  # The template's user is <role>@default, its password change-me-<role>.
-  sed -e "s|$role@default|$role@$RUN|g" -e "s|run \`default\`|run \`$RUN\`|g" \
-      -e "s|password: \"change-me-$role\"|password: \"$password\"|" \
-      "$HERE/zenoh/client-$role.json5" > "$OUT/client-$role.json5"
-  if ! grep -q "password: \"$password\"" "$OUT/client-$role.json5" \
-      || ! grep -q "user: \"$role@$RUN\"" "$OUT/client-$role.json5"; then
-    echo "could not set the password in $OUT/client-$role.json5" >&2
+  echo "$2:$password" >> "$OUT/credentials.txt"
+  sed -e "s|$1@default|$2|g" -e "s|run \`default\`|run \`$RUN\`|g" \
+      -e "s|password: \"change-me-$1\"|password: \"$password\"|" \
+      "$HERE/zenoh/client-$1.json5" > "$OUT/$3"
+  if ! grep -q "password: \"$password\"" "$OUT/$3" || ! grep -q "user: \"$2\"" "$OUT/$3"; then
+    echo "could not set the password in $OUT/$3" >&2
     exit 1
   fi
+}
+
+: > "$OUT/credentials.txt"
+client learner "learner@$RUN" client-learner.json5
+for id in $IDS; do
+  client worker "worker-$id@$RUN" "client-worker-$id.json5"
 done
+client evaluator "evaluator@$RUN" client-evaluator.json5
+client monitor "monitor@$RUN" client-monitor.json5
 random_hex > "$OUT/run.secret"
 chmod 600 "$OUT"/*
 
-echo "wrote the secrets of run '$RUN' to $OUT:"
+echo "wrote the secrets of run '$RUN' ($WORKERS worker slots, w0 to w$((WORKERS - 1))) to $OUT:"
 ls "$OUT"
 echo "The containers run as uid 1000: if yours is not 1000, make the files readable to it."

@@ -50,10 +50,14 @@ CLIENT_FILES = [
 ]
 ROLES = ["learner", "worker", "evaluator", "monitor"]
 RUN = "default"  # the run deploy/zenoh/router-auth.json5 is made for
-# What deploy/make-secrets.sh writes: the bundle the compose and Kubernetes files mount.
-BUNDLE = {"router-auth.json5", "credentials.txt", "run.secret"} | {
-    f"client-{role}.json5" for role in ROLES
-}
+# What deploy/make-secrets.sh writes: the bundle the compose and Kubernetes files mount, with
+# its default 4 worker slots, each its own login.
+SLOTS = [f"w{i}" for i in range(4)]
+BUNDLE = (
+    {"router-auth.json5", "credentials.txt", "run.secret"}
+    | {f"client-{role}.json5" for role in ROLES if role != "worker"}
+    | {f"client-worker-{w}.json5" for w in SLOTS}
+)
 BLOCK_WAIT_US = 60_000_000  # transport/link/tx/queue/congestion_control/block/wait_before_close
 TIMEOUT_S = 5.0
 
@@ -963,18 +967,20 @@ def test_make_secrets_writes_a_private_random_bundle(tmp_path: Path) -> None:
     assert {p.name for p in bundle.iterdir()} == BUNDLE
     for path in bundle.iterdir():
         assert stat.S_IMODE(path.stat().st_mode) == 0o600, path.name
-    assert (bundle / "router-auth.json5").read_text() == (
-        ZENOH_DIR / "router-auth.json5"
-    ).read_text()
+    slots = ["--workers", f"{RUN}={','.join(SLOTS)}"]
+    assert (bundle / "router-auth.json5").read_text() == make_router_auth("--run", RUN, *slots)
     dictionary = read_dictionary(bundle / "credentials.txt")
-    assert list(dictionary) == users_of("--run", RUN)
+    assert list(dictionary) == users_of("--run", RUN, *slots)
+    assert f"worker@{RUN}" not in dictionary  # no login shared by the workers
     hex64 = re.compile(r"^[0-9a-f]{64}$")
     assert all(hex64.match(pw) for pw in dictionary.values())
     assert len(set(dictionary.values())) == len(dictionary)
-    for role in ROLES:
-        config = zenoh.Config.from_file(bundle / f"client-{role}.json5")
-        user = get(config, "transport/auth/usrpwd/user")
-        assert user == f"{role}@{RUN}"
+    logins = {f"client-{r}.json5": f"{r}@{RUN}" for r in ROLES if r != "worker"} | {
+        f"client-worker-{w}.json5": f"worker-{w}@{RUN}" for w in SLOTS
+    }
+    for name, user in logins.items():
+        config = zenoh.Config.from_file(bundle / name)
+        assert get(config, "transport/auth/usrpwd/user") == user
         assert get(config, "transport/auth/usrpwd/password") == dictionary[user]
     assert hex64.match((bundle / "run.secret").read_text().strip())
 
@@ -995,31 +1001,41 @@ def test_make_secrets_refuses_run_names_unsafe_in_keys(tmp_path: Path, run: str)
     assert out.returncode != 0 and not (tmp_path / "secrets").exists()
 
 
+@pytest.mark.parametrize("workers", ["0", "-1", "two", "07", "257"])
+def test_make_secrets_refuses_bad_worker_counts(tmp_path: Path, workers: str) -> None:
+    out = make_secrets(tmp_path / "secrets", RUN, workers, check=False)
+    assert out.returncode == 2 and "workers" in out.stderr
+    assert not (tmp_path / "secrets").exists()
+
+
 @pytest.mark.parametrize("run", [RUN, "exp.2"])
 def test_make_secrets_bundle_logs_in_and_routes(tmp_path: Path, run: str) -> None:
     """Every client file of a bundle logs in to the bundle's router config (with the bundle's
-    dictionary), and its worker's transitions reach its learner."""
+    dictionary); a worker slot's transitions reach its learner, and not those it sends as
+    another slot."""
     bundle = tmp_path / "secrets"
-    make_secrets(bundle, run)
-    assert (bundle / "router-auth.json5").read_text() == make_router_auth("--run", run)
+    make_secrets(bundle, run, "2")
+    slots = ["--workers", f"{run}=w0,w1"]
+    assert (bundle / "router-auth.json5").read_text() == make_router_auth("--run", run, *slots)
+    assert not (bundle / "client-worker-w2.json5").exists()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     config = router_config(str(bundle / "router-auth.json5"), endpoint)
     put(config, "transport/auth/usrpwd/dictionary_file", str(bundle / "credentials.txt"))
     recorder = Recorder()
     with ExitStack() as stack:
         stack.enter_context(session(config))
+        names = ["learner", "worker-w0", "worker-w1", "evaluator", "monitor"]
         clients = {
-            role: stack.enter_context(
-                session(client_config(endpoint, str(bundle / f"client-{role}.json5")))
+            name: stack.enter_context(
+                session(client_config(endpoint, str(bundle / f"client-{name}.json5")))
             )
-            for role in ROLES
+            for name in names
         }
         p = f"marl/{run}"
         stack.enter_context(clients["learner"].declare_subscriber(f"{p}/**", recorder))
-        got = publish_then_mark(
-            clients["worker"], f"{p}/transitions/w1", f"{p}/metrics/worker/w1", recorder
-        )
-        assert got == ["payload"]
+        w1, mark = clients["worker-w1"], f"{p}/metrics/worker/w1"
+        assert publish_then_mark(w1, f"{p}/transitions/w1", mark, recorder) == ["payload"]
+        assert publish_then_mark(w1, f"{p}/transitions/w0", mark, recorder) == []
         # The shipped placeholder passwords do not open this router.
         assert refused(client_config(endpoint, "client-worker.json5"))
 
@@ -1068,22 +1084,28 @@ def test_the_image_works_in_app() -> None:
     assert DICTIONARY_IN_IMAGE == "/app/deploy/zenoh/credentials.txt"
 
 
-def check_client(argv: list[str], files: dict[str, str], env: dict[str, str], where: str) -> str:
-    """One marl client: logs in with the bundle's client file of its role, for the run the bundle
-    was made for, and holds the run secret when its role signs. Returns the role."""
+def check_client(
+    argv: list[str], files: dict[str, str], env: dict[str, str], where: str
+) -> tuple[str, str]:
+    """One marl client: logs in with the bundle's client file of its role (a worker: of its
+    slot, the one its --id names), for the run the bundle was made for, and holds the run secret
+    when its role signs. Returns the role and the login's file."""
     assert argv and argv[0] in ROLE_OF, f"{where}: not a marl client: {argv}"
     role = ROLE_OF[argv[0]]
     zenoh_config = option(argv, "--zenoh-config")
     assert zenoh_config, f"{where}: {argv[0]} connects without credentials (--zenoh-config)"
     assert zenoh_config.endswith(".json5"), f"{where}: zenoh reads a config by its extension"
-    assert files.get(zenoh_config) == f"client-{role}.json5", (where, zenoh_config, files)
-    template = zenoh.Config.from_file(ZENOH_DIR / f"client-{role}.json5")
-    assert get(template, "transport/auth/usrpwd/user") == f"{role}@{RUN}"
+    login = f"client-{role}.json5"
+    if role == "worker":
+        slot = option(argv, "--id")
+        assert slot in SLOTS, f"{where}: a worker's --id must be a slot of the bundle: {slot}"
+        login = f"client-worker-{slot}.json5"
+    assert files.get(zenoh_config) == login, (where, zenoh_config, files)
     assert (option(argv, "--run") or RUN) == RUN, f"{where}: another run than the bundle's"
     if role in NEEDS_RUN_SECRET:
         assert files.get(env.get("MARL_RUN_SECRET_FILE", "")) == "run.secret", where
     assert "MARL_RUN_SECRET" not in env, f"{where}: the run secret belongs in a mounted file"
-    return role
+    return role, login
 
 
 def check_router(argv: list[str], files: dict[str, str], where: str) -> None:
@@ -1103,6 +1125,7 @@ def test_compose_runs_the_auth_config_and_every_service_logs_in() -> None:
         assert file.parent == Path("../secrets"), f"secret {name} is not from the bundle"
         assert file.name in BUNDLE, f"secret {name}: make-secrets.sh writes no {file.name}"
     roles = set()
+    logins: list[str] = []
     for name, service in compose["services"].items():
         files = {}  # path in the container -> bundle file
         for entry in service.get("secrets", []):
@@ -1113,18 +1136,27 @@ def test_compose_runs_the_auth_config_and_every_service_logs_in() -> None:
         command = [compose_defaults(str(c)) for c in service["command"]]
         argv = marl_argv(command, service.get("entrypoint"))
         env = {k: compose_defaults(str(v)) for k, v in (service.get("environment") or {}).items()}
+        argv = [env.get(a[1:], a) if a.startswith("$") else a for a in argv]  # what sh expands
         if argv[0] == "router":
             check_router(argv, files, f"compose service {name}")
             expected = {"router-auth.json5", "credentials.txt"}
             roles.add("router")
         else:
-            role = check_client(argv, files, env, f"compose service {name}")
-            expected = {f"client-{role}.json5"} | (
-                {"run.secret"} if role in NEEDS_RUN_SECRET else set()
-            )
+            role, login = check_client(argv, files, env, f"compose service {name}")
+            expected = {login} | ({"run.secret"} if role in NEEDS_RUN_SECRET else set())
             roles.add(role)
+            logins.append(login)
         assert set(files.values()) == expected, f"compose service {name} gets {files}"
     assert roles == {"router", "learner", "worker", "monitor"}
+    # Every slot of the default bundle once; w0 and w1 start with a plain `up`.
+    workers = [f"client-worker-{w}.json5" for w in SLOTS]
+    assert sorted(logins) == sorted(["client-learner.json5", "client-monitor.json5", *workers])
+    assert [n for n, s in compose["services"].items() if "profiles" not in s] == [
+        "router",
+        "learner",
+        "worker-w0",
+        "worker-w1",
+    ]
 
 
 POD_KINDS = {"Deployment", "StatefulSet", "DaemonSet", "Job", "Pod"}
@@ -1136,7 +1168,9 @@ def k8s_pods() -> list[tuple[str, dict[str, Any]]]:
         for doc in yaml_documents(path):
             if doc.get("kind") in POD_KINDS:
                 spec = doc["spec"] if doc["kind"] == "Pod" else doc["spec"]["template"]["spec"]
-                pods.append((f"{path.name}: {doc['kind']} {doc['metadata']['name']}", spec))
+                replicas = doc["spec"].get("replicas", 1) if doc["kind"] != "Pod" else 1
+                where = f"{path.name}: {doc['kind']} {doc['metadata']['name']}"
+                pods.append((f"{where}, replicas: {replicas}", spec))
     return pods
 
 
@@ -1160,8 +1194,21 @@ def mounted_secret_files(pod: dict[str, Any], container: dict[str, Any]) -> dict
     return files
 
 
+def test_k8s_workers_yaml_is_the_generators_output() -> None:
+    """The shipped file is make-workers.py's for two slots: edit the script."""
+    made = subprocess.run(
+        [sys.executable, str(K8S_DIR / "make-workers.py"), "2"],
+        capture_output=True, text=True, timeout=60, check=True,
+    ).stdout  # fmt: skip
+    assert (K8S_DIR / "workers.yaml").read_text() == made, (
+        "deploy/k8s/workers.yaml differs from its generator's output; regenerate it: "
+        "python3 deploy/k8s/make-workers.py 2 > deploy/k8s/workers.yaml"
+    )
+
+
 def test_k8s_router_runs_the_auth_config_and_every_pod_logs_in() -> None:
     roles = set()
+    logins = []
     for where, pod in k8s_pods():
         context = pod.get("securityContext", {})
         for container in pod["containers"]:
@@ -1179,8 +1226,17 @@ def test_k8s_router_runs_the_auth_config_and_every_pod_logs_in() -> None:
                 roles.add("router")
             else:
                 assert env.get("MARL_RUN") == RUN, f"{where}: MARL_RUN is not the bundle's run"
-                roles.add(check_client(argv, files, env, where))
+                role, login = check_client(argv, files, env, where)
+                roles.add(role)
+                logins.append(login)
+                if role == "worker":  # one pod per login: a second would be a second worker id
+                    assert "replicas: 1" in where, where
+                    assert set(files.values()) == {login, "run.secret"}, (where, files)
     assert roles == {"router", "learner", "worker"}
+    assert [x for x in logins if "worker" in x] == [
+        "client-worker-w0.json5",
+        "client-worker-w1.json5",
+    ]
 
 
 # ---------------------------------------------------------------------------------------
@@ -1197,7 +1253,14 @@ def test_a_run_trains_under_the_shipped_access_control(
     # The bundle's router config, with its dictionary where this test keeps it.
     router_file = tmp_path / "router-auth.json5"
     router_file.write_text(
-        make_router_auth("--run", RUN, "--dictionary", str(bundle / "credentials.txt"))
+        make_router_auth(
+            "--run",
+            RUN,
+            "--workers",
+            f"{RUN}={','.join(SLOTS)}",
+            "--dictionary",
+            str(bundle / "credentials.txt"),
+        )
     )
     monkeypatch.setenv("MARL_RUN_SECRET_FILE", str(bundle / "run.secret"))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -1206,7 +1269,7 @@ def test_a_run_trains_under_the_shipped_access_control(
     wait_for(lambda: "router ready" in router.output(), 30, "the router to listen")
     learner = procs("learner", ["learner", *common, str(bundle / "client-learner.json5"),
                                 "--run-dir", str(tmp_path / "run")])  # fmt: skip
-    worker = procs("w0", ["worker", *common, str(bundle / "client-worker.json5"), "--id", "w0"])
+    worker = procs("w0", ["worker", *common, str(bundle / "client-worker-w0.json5"), "--id", "w0"])
     procs("eval", ["eval", *common, str(bundle / "client-evaluator.json5")])
 
     link = bus.Link((endpoint,), str(bundle / "client-monitor.json5"), wait_s=10)

@@ -4,8 +4,9 @@
 #
 #   deploy/make-secrets.sh                       # once: the secrets, into deploy/secrets/
 #   cd deploy/docker
-#   docker compose up --build -d                 # router, learner, 2 workers
-#   docker compose up -d --scale worker=6        # more (or fewer) workers, at any time
+#   docker compose up --build -d                 # router, learner, workers w0 and w1
+#   docker compose up -d worker-w2 worker-w3     # more workers (slots w2, w3), at any time
+#   docker compose stop worker-w3                # fewer
 #   docker compose run --rm monitor              # live view (profile "tools")
 #   docker compose run --rm monitor monitor --connect tcp/router:7447 --once --json \
 #       --zenoh-config /run/secrets/zenoh-client-monitor.json5
@@ -15,11 +16,16 @@
 # The secrets (deploy/make-secrets.sh writes them, mode 0600; the containers run as uid 1000,
 # which must be able to read them) are mounted per service, each service getting only its own:
 #   router   router-auth.json5 (its config) and credentials.txt (the users and passwords)
-#   learner  client-learner.json5 and run.secret;  worker  client-worker.json5 and run.secret
+#   learner  client-learner.json5 and run.secret
+#   worker-wI  client-worker-wI.json5 (its own login: it may write only worker wI's keys) and
+#            run.secret
 #   monitor  client-monitor.json5
-# Workers on other machines join with the worker login of the same bundle (and its run secret):
-#   MARL_RUN_SECRET_FILE=deploy/secrets/run.secret marl worker --config ... \
-#       --connect tcp/<this-host>:7447 --zenoh-config deploy/secrets/client-worker.json5
+# Each worker slot needs its own login: the bundle has 4 (w0 to w3). For more, make the bundle
+# with more slots (deploy/make-secrets.sh DIR RUN 8) and add services worker-w4 ... as copies of
+# worker-w3, with their secrets below. A worker on another machine takes a free slot of the same
+# bundle (its login and the run secret), with that slot's id:
+#   MARL_RUN_SECRET_FILE=deploy/secrets/run.secret marl worker --config ... --id w3 \
+#       --connect tcp/<this-host>:7447 --zenoh-config deploy/secrets/client-worker-w3.json5
 #
 # Variables (shell or deploy/docker/.env): MARL_RUN (run name, default "default"; it must be the
 # run the secrets were made for: deploy/make-secrets.sh DIR RUN), MARL_SECRETS (the secrets'
@@ -43,6 +49,22 @@ x-marl: &marl
 # file MARL_RUN_SECRET_FILE names.
 x-run-secret: &run-secret
   MARL_RUN_SECRET_FILE: /run/secrets/marl-run-secret
+
+# A rollout worker; each slot below sets its MARL_WORKER_ID and mounts its own login.
+x-worker: &worker
+  <<: *marl
+  entrypoint: ["/bin/sh", "-c"]
+  command:
+    - >-
+      set -- worker --config "${MARL_CONFIG:-configs/simple_speaker_listener.toml}"
+      --connect tcp/router:7447 --run "${MARL_RUN:-default}" --envs "${MARL_ENVS:-8}"
+      --id "$$MARL_WORKER_ID" --zenoh-config /run/secrets/zenoh-client-worker.json5;
+      exec marl "$$@"
+  volumes:
+    - ../../configs:/app/configs:ro
+  depends_on:
+    router:
+      condition: service_healthy
 
 services:
   router:
@@ -97,32 +119,35 @@ services:
       router:
         condition: service_healthy
 
-  worker:
-    <<: *marl
-    environment: *run-secret
-    command:
-      - worker
-      - --config
-      - ${MARL_CONFIG:-configs/simple_speaker_listener.toml}
-      - --connect
-      - tcp/router:7447
-      - --run
-      - ${MARL_RUN:-default}
-      - --envs
-      - "${MARL_ENVS:-8}"
-      - --zenoh-config
-      - /run/secrets/zenoh-client-worker.json5
+  # One service per worker slot of the bundle (deploy/make-secrets.sh makes 4: w0 to w3). Each
+  # mounts only its own login, which may write only its own worker id's keys, and runs with that
+  # --id. w0 and w1 start with `up`; w2 and w3 (profile "more-workers") when named.
+  worker-w0:
+    <<: *worker
+    environment: {<<: *run-secret, MARL_WORKER_ID: w0}
     secrets:
-      - source: zenoh-client-worker
-        target: zenoh-client-worker.json5
+      - {source: zenoh-client-worker-w0, target: zenoh-client-worker.json5}
       - marl-run-secret
-    volumes:
-      - ../../configs:/app/configs:ro
-    deploy:
-      replicas: 2
-    depends_on:
-      router:
-        condition: service_healthy
+  worker-w1:
+    <<: *worker
+    environment: {<<: *run-secret, MARL_WORKER_ID: w1}
+    secrets:
+      - {source: zenoh-client-worker-w1, target: zenoh-client-worker.json5}
+      - marl-run-secret
+  worker-w2:
+    <<: *worker
+    profiles: ["more-workers"]
+    environment: {<<: *run-secret, MARL_WORKER_ID: w2}
+    secrets:
+      - {source: zenoh-client-worker-w2, target: zenoh-client-worker.json5}
+      - marl-run-secret
+  worker-w3:
+    <<: *worker
+    profiles: ["more-workers"]
+    environment: {<<: *run-secret, MARL_WORKER_ID: w3}
+    secrets:
+      - {source: zenoh-client-worker-w3, target: zenoh-client-worker.json5}
+      - marl-run-secret
 
   monitor:
     <<: *marl
@@ -155,8 +180,14 @@ secrets:
     file: ${MARL_SECRETS:-../secrets}/credentials.txt
   zenoh-client-learner:
     file: ${MARL_SECRETS:-../secrets}/client-learner.json5
-  zenoh-client-worker:
-    file: ${MARL_SECRETS:-../secrets}/client-worker.json5
+  zenoh-client-worker-w0:
+    file: ${MARL_SECRETS:-../secrets}/client-worker-w0.json5
+  zenoh-client-worker-w1:
+    file: ${MARL_SECRETS:-../secrets}/client-worker-w1.json5
+  zenoh-client-worker-w2:
+    file: ${MARL_SECRETS:-../secrets}/client-worker-w2.json5
+  zenoh-client-worker-w3:
+    file: ${MARL_SECRETS:-../secrets}/client-worker-w3.json5
   zenoh-client-monitor:
     file: ${MARL_SECRETS:-../secrets}/client-monitor.json5
   marl-run-secret:

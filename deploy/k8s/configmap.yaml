@@ -8,7 +8,7 @@
 #     --dry-run=client -o yaml > deploy/k8s/configmap.yaml
 # or edit in place and roll the pods:
 #   kubectl apply -f deploy/k8s/configmap.yaml
-#   kubectl rollout restart deployment/marl-learner deployment/marl-worker
+#   kubectl rollout restart deployment -l app.kubernetes.io/name=marl
 apiVersion: v1
 kind: ConfigMap
 metadata:
