@@ -56,6 +56,9 @@ class TransitionMsg:
     """Finished episodes: (length, return of each agent in spec order)."""
     most: int = 0
     """The most transitions one worker step yields: a worker holding less credit waits."""
+    credit: tuple[str, int] = ("", 0)
+    """(learner, epoch) of the credit these transitions spend: the learner refuses those beyond
+    the credit it granted the worker in that epoch. ("", 0): a sender that does not say."""
 
 
 @dataclass
@@ -206,6 +209,7 @@ def encode_transitions(m: TransitionMsg) -> bytes:
         "agents": agents,
         "episodes": [[int(n), [float(r) for r in rets]] for n, rets in m.episodes],
         "most": m.most,
+        "credit": [m.credit[0], m.credit[1]],
     }
     for f in FIELDS:
         value = getattr(t, f.name)
@@ -307,8 +311,16 @@ def _decode_transitions(data: bytes, spec: EnvSpec) -> TransitionMsg:
     most = _uint(obj, "most") if "most" in obj else 0
     if most > MAX_TRANSITIONS:
         raise WireError("bad_value", f"most = {most}")
+    credit = ("", 0)
+    if "credit" in obj:
+        raw = obj["credit"]
+        if not (isinstance(raw, list) and len(raw) == 2 and isinstance(raw[0], str)
+                and _is_number(raw[1], int) and 0 <= raw[1] < 1 << 62
+                and (raw[0] == "" or valid_name(raw[0]))):  # fmt: skip
+            raise WireError("bad_value", "credit must be [learner, epoch]")
+        credit = (raw[0], int(raw[1]))
     return TransitionMsg(
-        worker, incarnation, _uint(obj, "seq"), _uint(obj, "env_steps"), t, episodes, most
+        worker, incarnation, _uint(obj, "seq"), _uint(obj, "env_steps"), t, episodes, most, credit
     )
 
 

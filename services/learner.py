@@ -46,6 +46,8 @@ class WorkerInfo:
     transitions: int = 0  # received from this id, all incarnations
     credited: int = 0  # received in the current epoch
     limit: int = 0  # credit: transitions this epoch may reach
+    stale_room: int = 0  # unused credit of its earlier epochs: what may still be in flight
+    foreign_room: int = -1  # what it may send under a predecessor learner's credit (-1: unset)
     last_seq: int = -1
     gaps: int = 0  # messages missing in seq order while it was alive throughout
     outage_gaps: int = 0  # missing across a time it was gone or silent (link cut, stop)
@@ -172,6 +174,7 @@ class Learner:
 
     def _join(self, worker: str, info: WorkerInfo, how: str) -> None:
         # A join, a return after the lease expired or after silence: a new credit epoch.
+        self._retire_credit(info)
         info.alive, info.silent, info.epoch = True, False, info.epoch + 1
         info.credited = info.limit = 0
         info.heard = time.monotonic()
@@ -180,7 +183,38 @@ class Learner:
 
     def _gone(self, info: WorkerInfo) -> None:
         info.alive, info.outage, info.gone_at = False, True, time.monotonic()
-        info.limit = info.credited  # its unused credit goes back to the others
+        self._retire_credit(info)  # its unused credit goes back to the others
+
+    def _retire_credit(self, info: WorkerInfo) -> None:
+        """End the epoch's unused credit; what the worker sent under it may still be in flight,
+        so it stays spendable by messages labelled with an earlier epoch. Credit granted once
+        buys transitions once, in whichever epoch they land."""
+        info.stale_room += max(0, info.limit - info.credited)
+        info.limit = info.credited
+
+    def _charge(self, info: WorkerInfo, credit: tuple[str, int], n: int) -> bool:
+        """Whether n transitions sent under `credit` (learner, epoch) fit what was granted, and
+        if so book them: the current epoch's credit; an earlier epoch's unused credit (a batch
+        in flight across a rejoin); a predecessor learner's (a batch in flight across a learner
+        restart), for which each worker id gets insert_slack once. An epoch never granted fits
+        nothing."""
+        learner, epoch = credit
+        if learner == self.incarnation:
+            if epoch == info.epoch:
+                if info.credited + n > info.limit:
+                    return False
+                info.credited += n
+                return True
+            if epoch > info.epoch or n > info.stale_room:
+                return False
+            info.stale_room -= n
+            return True
+        if info.foreign_room < 0:
+            info.foreign_room = self.cfg.learner.insert_slack
+        if n > info.foreign_room:
+            return False
+        info.foreign_room -= n
+        return True
 
     def _make_room(self) -> bool:
         """Whether a new worker id may be booked: forget gone ones past GONE_EXPIRE_S, then the
@@ -253,10 +287,18 @@ class Learner:
                 self._join(msg.worker, info, "is back")
             info.last_seq = msg.seq
             info.heard = time.monotonic()
-            info.most = msg.most
             n = len(msg.transitions)
+            if not self._charge(info, msg.credit, n):
+                learner, epoch = msg.credit
+                self.rejected(
+                    "over_credit",
+                    f"{n} transitions from {msg.worker} beyond its credit (epoch {epoch} of "
+                    f"{learner or 'no learner'}; now epoch {info.epoch}, "
+                    f"{info.limit - info.credited} left)",
+                )
+                return
+            info.most = msg.most
             info.transitions += n
-            info.credited += n
             info.messages += 1
             info.bytes += len(data)
             info.env_steps = msg.env_steps + n

@@ -8,6 +8,7 @@ import threading
 import time
 import zlib
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -54,11 +55,15 @@ class Trust:
         self.lock = threading.Lock()
         self.learner = ""  # incarnation of the learner whose weights we hold
         self.live: set[str] = set()  # learner tokens seen alive
+        self.on_gone: list[Callable[[str], None]] = []  # called with a learner whose token went
 
     def on_alive(self, key: str, alive: bool) -> None:
         learner = key.rsplit("/", 1)[-1]
         with self.lock:
             (self.live.add if alive else self.live.discard)(learner)
+        if not alive:
+            for hook in self.on_gone:
+                hook(learner)
 
     def may_switch_to(self, learner: str) -> bool:
         with self.lock:
@@ -138,6 +143,15 @@ class Credit:
         self.sent = 0  # in the current epoch
         self.received = Received("credit message")
         self.refused = self.received.refused
+        trust.on_gone.append(self.void)
+
+    def void(self, learner: str) -> None:
+        """The learner's token went (it died, or the link to the router did): its credit buys
+        nothing more until it grants again (it re-sends every second), so a dead learner's
+        credit is not spent at its successor."""
+        with self.cond:
+            if self.epoch[0] == learner:
+                self.limit = self.sent
 
     def offer(self, key: str, data: bytes, tag: bytes | None = None) -> None:
         try:
@@ -160,17 +174,21 @@ class Credit:
             self.limit = limit
             self.cond.notify_all()
 
-    def room(self) -> int:
+    def state(self) -> tuple[tuple[str, int], int]:
+        """The current epoch, whose credit new transitions spend, and the room left in it."""
         with self.cond:
-            return self.limit - self.sent
+            return self.epoch, self.limit - self.sent
 
     def wait(self, need: int, timeout: float) -> bool:
         with self.cond:
             return self.cond.wait_for(lambda: self.limit - self.sent >= need, timeout)
 
-    def spend(self, n: int) -> None:
+    def spend(self, n: int, epoch: tuple[str, int]) -> None:
+        """n transitions sent under `epoch`'s credit: counted if that is still the epoch (a
+        batch collected before a new epoch began spent the old one's credit, not the new)."""
         with self.cond:
-            self.sent += n
+            if epoch == self.epoch:
+                self.sent += n
 
 
 def worker_seed(cfg: RunConfig, worker: str) -> int:
@@ -330,6 +348,7 @@ def _loop(
     batch_n = cfg.worker.batch_transitions
     pending: list[Transitions] = []
     pending_n = 0
+    pending_credit = credit.state()[0]  # the epoch whose credit the pending batch spends
     episodes: list[tuple[int, tuple[float, ...]]] = []
     teams = rollout.policy.teams
     recent = {t.name: deque[float](maxlen=100) for t in teams}
@@ -342,11 +361,12 @@ def _loop(
         if not pending_n:
             return
         msg = wire.TransitionMsg(
-            worker, me, seq, rollout.steps - pending_n, concat(pending), episodes, k
-        )
+            worker, me, seq, rollout.steps - pending_n, concat(pending), episodes, k,
+            pending_credit,
+        )  # fmt: skip
         data = wire.encode_transitions(msg)
         bus.put(pub, data, signer.tag(key, data))
-        credit.spend(pending_n)
+        credit.spend(pending_n, pending_credit)
         seq += 1
         pending, pending_n, episodes = [], 0, []
 
@@ -381,7 +401,10 @@ def _loop(
         msg = weights.take(rollout.policy.version)  # swap weights only between steps
         if msg is not None:
             load_weights(rollout.policy, msg)
-        if credit.room() - pending_n < k:
+        epoch, room = credit.state()
+        if pending_n and epoch != pending_credit:
+            flush()  # collected under the previous epoch's credit: sent as such
+        if room - pending_n < k:
             flush()  # send what credit covers, then wait for more
             since = last_log = time.monotonic()
             while not stop and not credit.wait(k, 0.5):
@@ -395,6 +418,8 @@ def _loop(
                              time.monotonic() - since)  # fmt: skip
                     last_log = time.monotonic()
             continue
+        if not pending_n:
+            pending_credit = epoch
         t, done = rollout.step()
         pending.append(t)
         pending_n += len(t)

@@ -298,7 +298,7 @@ def test_poison_is_refused_and_counted(procs, router, client, endpoint, small_co
     forge()
 
     # Transitions: a huge finite return, absurd actions, a negative episode length, a seq jump,
-    # 3.9 MiB of nested empty arrays, one unsigned message.
+    # 3.9 MiB of nested empty arrays, one unsigned message, one beyond the credit of its epoch.
     evil = keys.transitions("evil")
 
     def batch(seq: int, **change: Any) -> bytes:
@@ -306,7 +306,10 @@ def test_poison_is_refused_and_counted(procs, router, client, endpoint, small_co
         episodes = change.pop("episodes", [])
         if "act" in change:
             t.act[0][:] = change.pop("act")
-        return wire.encode_transitions(wire.TransitionMsg("evil", "i1", seq, 0, t, episodes))
+        credit = change.pop("credit", ("", 0))
+        return wire.encode_transitions(
+            wire.TransitionMsg("evil", "i1", seq, 0, t, episodes, 1, credit)
+        )
 
     signed(evil, batch(0))
     signed(evil, batch(1, episodes=[(25, (1.7e308,) * spec.n_agents)]))
@@ -319,7 +322,9 @@ def test_poison_is_refused_and_counted(procs, router, client, endpoint, small_co
     signed(evil, big)
     signed(evil, nested)
     bus.data_publisher(client, evil).put(batch(4))  # unsigned
-    want = {"bad_value": 3, "seq_jump": 1, "too_large": 1, "bad_type": 1, "bad_signature": 1}
+    signed(evil, batch(10**6 + 1, credit=(st["learner"], 0)))  # never granted any
+    want = {"bad_value": 3, "seq_jump": 1, "too_large": 1, "bad_type": 1, "bad_signature": 1,
+            "over_credit": 1}  # fmt: skip
     st = until(client, lambda s: s["rejected"] == want, f"refusals {want}", 30)
     assert st["workers"]["evil"]["transitions"] == 4  # the one good message
     assert rss_mb(learner.popen.pid) - rss_before < 60

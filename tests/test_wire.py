@@ -58,6 +58,25 @@ def _valid_obj(n: int = 4) -> dict:
     return msgpack.unpackb(wire.encode_transitions(m))
 
 
+@pytest.mark.parametrize(
+    "bad", [["L1"], ["L1", -1], [7, 7], ["a b", 1], "L1:7", ["L1", 2**62], ["L1", True]]
+)
+def test_a_malformed_credit_label_is_refused(bad) -> None:
+    obj = _valid_obj()
+    obj["credit"] = bad
+    with pytest.raises(WireError, match="credit") as e:
+        wire.decode_transitions(msgpack.packb(obj), SPEC)
+    assert e.value.reason == "bad_value"
+
+
+def test_the_credit_label_travels() -> None:
+    m = wire.TransitionMsg("w0", "inc", 0, 0, empty(SPEC, 2), [], 1, ("L1", 7))
+    assert wire.decode_transitions(wire.encode_transitions(m), SPEC).credit == ("L1", 7)
+    obj = _valid_obj()
+    del obj["credit"]  # a sender that does not say
+    assert wire.decode_transitions(msgpack.packb(obj), SPEC).credit == ("", 0)
+
+
 def _set(o: dict, agent: int, key: str, value: float) -> None:
     """Set every element of one agent's float array field to `value`."""
     arr = np.frombuffer(o["agents"][agent][key], np.float32).copy()

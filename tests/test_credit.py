@@ -1,0 +1,98 @@
+"""The learner holds every worker to the credit it granted (issue 9): a worker, or anyone holding
+the run secret, cannot push more than its share into the replay. Messages go through the wire
+codec into the services' learner, as from a worker; grants come back through its own encoder."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from marl_zenoh import bus, config, wire
+from marl_zenoh.services.learner import Learner
+from tests.builders import random_transitions
+from tests.conftest import ROOT
+
+SLACK = 100
+
+
+class Books:
+    """A learner without a bus: its credit grants are kept, its inbox is fed by hand."""
+
+    def __init__(self, tmp_path: Path):
+        cfg = config.load(ROOT / "configs/simple_speaker_listener.toml", [
+            "algo.hidden=16", "learner.learning_starts=200", f"learner.insert_slack={SLACK}",
+        ])  # fmt: skip
+        self.learner = Learner(cfg, bus.Keys("default"), tmp_path, session=None)
+        self.grants: list[bytes] = []
+        self.learner.credit_pub = None
+        self.learner.put = lambda _pub, _key, data: self.grants.append(data)  # type: ignore[method-assign]
+        self.seq: dict[str, int] = {}
+
+    def join(self, worker: str) -> None:
+        self.learner.on_alive(f"marl/default/alive/worker/{worker}", True)
+
+    def leave(self, worker: str) -> None:
+        self.learner.on_alive(f"marl/default/alive/worker/{worker}", False)
+
+    def grant(self, worker: str) -> tuple[tuple[str, int], int]:
+        """Credit now, as the learner's loop grants it: (the label, the limit) for `worker`."""
+        self.learner.grant_credit(force=True)
+        learner, mine = wire.decode_credit(self.grants[-1], worker)
+        assert learner == self.learner.incarnation and mine is not None
+        return (learner, mine[0]), mine[1]
+
+    def send(self, worker: str, n: int, credit: tuple[str, int]) -> bool:
+        """n transitions under `credit`; whether the replay took them."""
+        seq = self.seq.get(worker, 0)
+        self.seq[worker] = seq + 1
+        t = random_transitions(n, self.learner.spec, seed=seq)
+        msg = wire.TransitionMsg(worker, "inc", seq, 0, t, [], 1, credit)
+        before = self.learner.core.inserted
+        self.learner.handle(f"marl/default/transitions/{worker}", wire.encode_transitions(msg))
+        return self.learner.core.inserted == before + n
+
+    def refused(self) -> dict[str, int]:
+        return self.learner.rejected.snapshot()
+
+
+def test_a_worker_gets_no_more_than_its_credit(tmp_path: Path) -> None:
+    books = Books(tmp_path)
+    books.join("w1")
+    label, limit = books.grant("w1")
+    assert limit == 200 + SLACK  # learning_starts plus the slack, all to the one worker
+    assert books.send("w1", limit - 10, label)
+    assert not books.send("w1", 11, label)  # one beyond what is left
+    assert books.send("w1", 10, label)  # exactly what is left
+    assert not books.send("w1", 1, label)
+    assert not books.send("w1", 1, (label[0], label[1] + 1))  # an epoch never granted
+    assert books.refused() == {"over_credit": 3}
+    # Refused data is not a gap: the next message is judged from the refused one's seq.
+    assert books.learner.workers["w1"].gaps == 0
+
+
+def test_a_batch_in_flight_across_a_rejoin_spends_the_old_epochs_credit(tmp_path: Path) -> None:
+    books = Books(tmp_path)
+    books.join("w1")
+    old, limit = books.grant("w1")
+    assert books.send("w1", 100, old)
+    books.leave("w1")  # its token went (a link cut); it comes back before its last batch lands
+    books.join("w1")
+    new, _ = books.grant("w1")
+    assert new[1] == old[1] + 1
+    unused = limit - 100
+    assert books.send("w1", unused - 5, old)  # sent under the old epoch: its unused credit
+    assert not books.send("w1", 6, old)  # but no more than that
+    assert books.send("w1", 5, old)
+    assert books.refused() == {"over_credit": 1}
+    # The new epoch's credit is whole: what the worker counts from zero in it.
+    assert books.learner.workers["w1"].credited == 0
+
+
+def test_a_predecessor_learners_credit_buys_the_slack_once(tmp_path: Path) -> None:
+    """A resumed learner cannot know what its predecessor granted: batches labelled with another
+    learner (or with none) get insert_slack per worker id, once."""
+    books = Books(tmp_path)
+    assert books.send("w2", SLACK - 1, ("learner-before", 4))
+    assert not books.send("w2", 2, ("learner-before", 4))
+    assert books.send("w2", 1, ("", 0))  # a sender that does not say: the same allowance
+    assert not books.send("w2", 1, ("", 0))
+    assert books.refused() == {"over_credit": 2}
