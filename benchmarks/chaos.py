@@ -4,15 +4,16 @@ learner SIGKILL + `--resume`, router restart on the same port.
     python benchmarks/chaos.py --minutes 10 [--workers 3] [--seed 0] [--out benchmarks/out/chaos]
 
 Watches the learner's status every 0.25 s and ends with one line:
-    RESULT faults=<n> crashes=<c> lost=<l> stalls_over_1s=<s> gaps_unexplained=<g>
+    RESULT faults=<n> crashes=<c> lost=<l> stalls_over_1s=<s> gaps_unexplained=<g> refused=<r>
 crashes: processes that exited without being killed by the benchmark; lost: transition
 messages missing from a worker that no fault touched while the current learner ran
 (outage_gaps of untouched workers; a router restart touches every worker, since the messages
 in flight on its links are lost with them);
 stalls_over_1s: status queries that took over 1 s, or went unanswered, while the learner and
 the router were up and had been for 10 s; gaps_unexplained: messages missing while a worker
-was alive throughout (the status `gaps`, summed over every learner incarnation). All but
-faults should be 0.
+was alive throughout (the status `gaps`, summed over every learner incarnation); refused:
+transition messages the learner refused, any reason (`over_credit` included), summed likewise:
+the workers are honest, so each would be a defect. All but faults should be 0.
 """
 
 from __future__ import annotations
@@ -142,9 +143,13 @@ def main() -> int:
     end = time.monotonic() + a.minutes * 60
     next_fault = time.monotonic() + 20.0 + rng.expovariate(1 / a.every)
 
+    refused: dict[str, int] = {}  # per reason, summed at each learner kill and at the end
+
     def books(st: dict[str, Any] | None) -> tuple[int, int]:
         if not st:
             return 0, 0
+        for reason, count in st["rejected"].items():
+            refused[reason] = refused.get(reason, 0) + count
         ws = st["workers"]
         gaps = sum(w["gaps"] for w in ws.values())
         return gaps, sum(w.get("outage_gaps", 0) for n, w in ws.items() if n not in touched)
@@ -205,16 +210,18 @@ def main() -> int:
     finally:
         session.close()
         run.close()
-    summary = {"faults": faults, "crashes": run.crashes, "last_status": last}
+    summary = {"faults": faults, "crashes": run.crashes, "refused": refused, "last_status": last}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     for c in run.crashes:
         print("crash:", c)
     print(
         f"RESULT faults={len(faults)} crashes={len(run.crashes)} lost={lost_total} "
-        f"stalls_over_1s={stalls} gaps_unexplained={gaps_total}",
+        f"stalls_over_1s={stalls} gaps_unexplained={gaps_total} refused={sum(refused.values())}",
         flush=True,
     )
-    return 0 if not (run.crashes or lost_total or stalls or gaps_total) else 1
+    if refused:
+        print("refused by reason:", refused)
+    return 0 if not (run.crashes or lost_total or stalls or gaps_total or refused) else 1
 
 
 if __name__ == "__main__":

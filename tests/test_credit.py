@@ -87,6 +87,22 @@ def test_a_batch_in_flight_across_a_rejoin_spends_the_old_epochs_credit(tmp_path
     assert books.learner.workers["w1"].credited == 0
 
 
+def test_a_batch_landing_after_its_worker_was_marked_gone_spends_its_retired_credit(
+    tmp_path: Path,
+) -> None:
+    """The router restarts: the learner sees the worker's token go before the worker's last
+    batch, labelled with the epoch just retired, lands."""
+    books = Books(tmp_path)
+    books.join("w1")
+    label, limit = books.grant("w1")
+    assert books.send("w1", limit - 50, label)
+    books.leave("w1")
+    assert books.send("w1", 30, label)
+    assert not books.send("w1", 21, label)
+    assert books.send("w1", 20, label)
+    assert books.refused() == {"over_credit": 1}
+
+
 def test_a_predecessor_learners_credit_buys_the_slack_once(tmp_path: Path) -> None:
     """A resumed learner cannot know what its predecessor granted: batches labelled with another
     learner (or with none) get insert_slack per worker id, once."""
