@@ -195,9 +195,9 @@ class Learner:
     def _charge(self, info: WorkerInfo, credit: tuple[str, int], n: int) -> bool:
         """Whether n transitions sent under `credit` (learner, epoch) fit what was granted, and
         if so book them: the current epoch's credit; an earlier (or retired) epoch's unused
-        credit (a batch in flight across a rejoin or a lost token); a predecessor learner's (a batch in flight across a learner
-        restart), for which each worker id gets insert_slack once. An epoch never granted fits
-        nothing."""
+        credit (a batch in flight across a rejoin or a lost token); a predecessor learner's (a
+        batch in flight across a learner restart), for which each worker id gets insert_slack
+        once. An epoch never granted fits nothing."""
         learner, epoch = credit
         if learner == self.incarnation:
             if epoch == info.epoch and info.alive:

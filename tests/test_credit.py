@@ -24,8 +24,12 @@ class Books:
         self.learner = Learner(cfg, bus.Keys("default"), tmp_path, session=None)
         self.grants: list[bytes] = []
         self.learner.credit_pub = None
-        self.learner.put = lambda _pub, _key, data: self.grants.append(data)  # type: ignore[method-assign]
+        self.learner.put = self.keep  # type: ignore[method-assign]
         self.seq: dict[str, int] = {}
+
+    def keep(self, _pub: object, _key: str, data: bytes) -> None:
+        """The learner's publish, here: the grant kept instead of sent."""
+        self.grants.append(data)
 
     def join(self, worker: str) -> None:
         self.learner.on_alive(f"marl/default/alive/worker/{worker}", True)
