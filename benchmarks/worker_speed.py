@@ -5,7 +5,8 @@
 raw: K envs stepped with uniformly random actions (only env.step, reset at episode ends);
 worker: the worker's loop without the bus: batched inference of every team's policy with
 exploration, stored actions mapped to the env's, transitions stamped and folded, and every
-`worker.batch_transitions` encoded as the wire message. Rounds alternate; the medians print
+`worker.batch_transitions` encoded as the wire message. The two take turns every --lockstep
+steps (so a shared host's changing speed hits both alike); the medians of the rounds print
     RESULT env_steps_per_s=<worker> raw_env_steps_per_s=<raw> ratio=<worker/raw>
 (an env step is one step of one env: K per lockstep step).
 """
@@ -31,47 +32,73 @@ from marl_zenoh.roster import resolve  # noqa: E402
 from marl_zenoh.specs import env_spec, make_env  # noqa: E402
 
 
-def raw(cfg: config_mod.RunConfig, k: int, seconds: float) -> float:
+class Raw:
     """Only env.step: random actions drawn up front, so drawing them costs nothing here."""
-    envs = [make_env(cfg.env) for _ in range(k)]
-    spaces = {a: envs[0].action_space(a) for a in envs[0].possible_agents}
-    for i, env in enumerate(envs):
-        env.reset(seed=i)
-    for s in spaces.values():
-        s.seed(0)
-    pool = [{a: s.sample() for a, s in spaces.items()} for _ in range(997)]
-    steps, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        for env in envs:
-            _, _, term, trunc, _ = env.step(pool[steps % len(pool)])
-            if all(term[a] or trunc[a] for a in spaces):
-                env.reset()
-            steps += 1
-    rate = steps / (time.perf_counter() - start)
-    for env in envs:
-        env.close()
-    return rate
+
+    def __init__(self, cfg: config_mod.RunConfig, k: int):
+        self.envs = [make_env(cfg.env) for _ in range(k)]
+        self.spaces = {a: self.envs[0].action_space(a) for a in self.envs[0].possible_agents}
+        for i, env in enumerate(self.envs):
+            env.reset(seed=i)
+        for s in self.spaces.values():
+            s.seed(0)
+        self.pool = [{a: s.sample() for a, s in self.spaces.items()} for _ in range(997)]
+        self.steps = 0
+
+    def run(self, lockstep: int) -> int:
+        """`lockstep` steps of every env; the env steps taken."""
+        for _ in range(lockstep):
+            for env in self.envs:
+                _, _, term, trunc, _ = env.step(self.pool[self.steps % len(self.pool)])
+                if all(term[a] or trunc[a] for a in self.spaces):
+                    env.reset()
+                self.steps += 1
+        return lockstep * len(self.envs)
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
 
 
-def worker(cfg: config_mod.RunConfig, k: int, seconds: float) -> float:
-    spec = env_spec(cfg.env)
-    policy = JointPolicy(spec, resolve(cfg, spec), 0)
-    policy.version = 1
-    rollout = Rollout(VectorEnv(cfg.env, spec, env_seeds(0, "w", k)), policy, cfg.algo.n_step,
-                      cfg.algo.gamma)  # fmt: skip
-    pending, n, seq = [], 0, 0
-    steps, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        t, _ = rollout.step()
-        pending.append(t)
-        n += len(t)
-        steps += k
-        if n >= cfg.worker.batch_transitions:
-            wire.encode_transitions(wire.TransitionMsg("w", "i", seq, 0, concat(pending), []))
-            pending, n, seq = [], 0, seq + 1
-    rate = steps / (time.perf_counter() - start)
-    rollout.venv.close()
-    return rate
+class Worker:
+    """The worker's loop without the bus."""
+
+    def __init__(self, cfg: config_mod.RunConfig, k: int):
+        spec = env_spec(cfg.env)
+        policy = JointPolicy(spec, resolve(cfg, spec), 0)
+        policy.version = 1
+        venv = VectorEnv(cfg.env, spec, env_seeds(0, "w", k))
+        self.rollout = Rollout(venv, policy, cfg.algo.n_step, cfg.algo.gamma)
+        self.batch = cfg.worker.batch_transitions
+        self.pending: list = []
+        self.n = self.seq = 0
+
+    def run(self, lockstep: int) -> int:
+        for _ in range(lockstep):
+            t, _ = self.rollout.step()
+            self.pending.append(t)
+            self.n += len(t)
+            if self.n >= self.batch:
+                msg = wire.TransitionMsg("w", "i", self.seq, 0, concat(self.pending), [])
+                wire.encode_transitions(msg)
+                self.pending, self.n, self.seq = [], 0, self.seq + 1
+        return lockstep * self.rollout.venv.n
+
+    def close(self) -> None:
+        self.rollout.venv.close()
+
+
+def measure(sides: dict[str, Raw | Worker], seconds: float, lockstep: int) -> dict[str, float]:
+    """Env steps per second of each side, taking turns in slices of `lockstep` steps, so a
+    change in the machine's speed (a shared host) hits both alike."""
+    steps = dict.fromkeys(sides, 0)
+    spent = dict.fromkeys(sides, 0.0)
+    while sum(spent.values()) < 2 * seconds:
+        for name, side in sides.items():
+            start = time.perf_counter()
+            steps[name] += side.run(lockstep)
+            spent[name] += time.perf_counter() - start
+    return {name: steps[name] / spent[name] for name in sides}
 
 
 def main() -> int:
@@ -79,19 +106,23 @@ def main() -> int:
     ap.add_argument("--config", required=True)
     ap.add_argument("--envs", type=int, help="K (default: worker.envs)")
     ap.add_argument("--seconds", type=float, default=5.0, help="per round and side")
+    ap.add_argument("--lockstep", type=int, default=20, help="steps per turn of a side")
     ap.add_argument("--rounds", type=int, default=3)
     a = ap.parse_args()
     torch.set_num_threads(1)  # as a worker runs
     cfg = config_mod.load(a.config)
     k = a.envs or cfg.worker.envs
-    rates: dict[str, list[float]] = {"raw": [], "worker": []}
-    for _ in range(a.rounds):
-        rates["raw"].append(raw(cfg, k, a.seconds))
-        rates["worker"].append(worker(cfg, k, a.seconds))
-    r, w = float(np.median(rates["raw"])), float(np.median(rates["worker"]))
-    print(f"config {Path(a.config).stem}, {k} envs; rounds raw {rates['raw']} worker "
-          f"{rates['worker']}")  # fmt: skip
-    print(f"RESULT env_steps_per_s={w:.0f} raw_env_steps_per_s={r:.0f} ratio={w / r:.3f}")
+    sides: dict[str, Raw | Worker] = {"raw": Raw(cfg, k), "worker": Worker(cfg, k)}
+    measure(sides, 0.5, a.lockstep)  # warm-up
+    rounds = [measure(sides, a.seconds, a.lockstep) for _ in range(a.rounds)]
+    for side in sides.values():
+        side.close()
+    r = float(np.median([x["raw"] for x in rounds]))
+    w = float(np.median([x["worker"] for x in rounds]))
+    ratio = float(np.median([x["worker"] / x["raw"] for x in rounds]))
+    per_round = ", ".join(f"{x['worker']:.0f}/{x['raw']:.0f}" for x in rounds)
+    print(f"config {Path(a.config).stem}, {k} envs; rounds worker/raw {per_round}")
+    print(f"RESULT env_steps_per_s={w:.0f} raw_env_steps_per_s={r:.0f} ratio={ratio:.3f}")
     return 0
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import re
 from collections.abc import Callable, Sequence
 
@@ -299,3 +300,99 @@ def relaxed_bernoulli(
     u = torch.rand(logits.shape, generator=generator, device=logits.device, dtype=logits.dtype)
     u = u.clamp(1e-7, 1.0 - 1e-7)
     return torch.sigmoid((logits + torch.log(u) - torch.log1p(-u)) / temperature)
+
+
+class ArrayForward:
+    """A network's forward pass in numpy, for acting on a few rows at a time: a worker's
+    inference at K = 8 rows spends most of torch's time in per-op overhead, several times that
+    of numpy's (docs/speed.md). Covers the MLPs here (Linear, LayerNorm, ReLU) after a
+    Normalised module's input normalisation; the arrays are taken again whenever any parameter
+    or buffer has changed in place (torch's version counters), so loading weights into the
+    module is all it takes."""
+
+    def __init__(self, module: Normalised):
+        net = getattr(module, "net", None)
+        if not isinstance(net, nn.Sequential):
+            raise TypeError(f"{type(module).__name__} has no MLP to run in numpy")
+        self.module = module
+        self.tensors = [*module.parameters(), *module.buffers()]
+        self.key: tuple[int, ...] = ()
+        self.ops: list[Callable[[np.ndarray], np.ndarray]] = []
+
+    def _build(self) -> None:
+        def arr(t: torch.Tensor) -> np.ndarray:
+            return t.detach().cpu().numpy().astype(np.float32)
+
+        ops: list[Callable[[np.ndarray], np.ndarray]] = []
+        module = self.module
+        if module.normalised:
+            ops.append(functools.partial(_standardise, mean=arr(module.in_mean),
+                                         std=arr(module.in_std)))  # fmt: skip
+        net = getattr(module, "net")  # noqa: B009 (checked in __init__)
+        for layer in net:
+            if isinstance(layer, nn.Linear):
+                w = np.ascontiguousarray(arr(layer.weight).T)
+                ops.append(functools.partial(_affine, w=w, b=arr(layer.bias)))
+            elif isinstance(layer, nn.LayerNorm):
+                ops.append(functools.partial(_layer_norm, g=arr(layer.weight),
+                                             b=arr(layer.bias), eps=layer.eps))  # fmt: skip
+            elif isinstance(layer, nn.ReLU):
+                ops.append(_relu)
+            else:
+                raise TypeError(f"no numpy form for {type(layer).__name__}")
+        self.ops = ops
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        key = tuple(t._version for t in self.tensors)
+        if key != self.key or not self.ops:
+            self._build()
+            self.key = key
+        x = np.asarray(x, np.float32)
+        for op in self.ops:
+            x = op(x)
+        return x
+
+
+def _standardise(x: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+    return (x - mean) / std
+
+
+def _affine(x: np.ndarray, w: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return x @ w + b
+
+
+def _layer_norm(x: np.ndarray, g: np.ndarray, b: np.ndarray, eps: float) -> np.ndarray:
+    mean = x.mean(axis=-1, keepdims=True)
+    return (x - mean) / np.sqrt(x.var(axis=-1, keepdims=True) + eps) * g + b
+
+
+def _relu(x: np.ndarray) -> np.ndarray:
+    return np.maximum(x, 0.0)
+
+
+def softmax_np(x: np.ndarray, segments: tuple[int, ...] = ()) -> np.ndarray:
+    """softmax over the last axis, or over each segment of it."""
+    parts = np.split(x, np.cumsum(segments)[:-1], axis=-1) if segments else [x]
+    out = []
+    for p in parts:
+        e = np.exp(p - p.max(axis=-1, keepdims=True))
+        out.append(e / e.sum(axis=-1, keepdims=True))
+    return np.concatenate(out, axis=-1) if segments else out[0]
+
+
+def actor_action_np(
+    actor: Actor, logits: np.ndarray, temperature: float | None, rng: np.random.Generator
+) -> np.ndarray:
+    """Actor.action in numpy, for acting: the same soft samples (Gumbel-softmax per segment,
+    or the binary Concrete for the sigmoid head) or deterministic actions. A straight-through
+    actor's forward value is the one-hot of the soft sample's argmax, which is what `stored`
+    keeps of any categorical action, so the soft sample stands for it."""
+    if actor.head == "sigmoid":
+        if temperature is not None:
+            u = rng.random(logits.shape, dtype=np.float32).clip(1e-7, 1.0 - 1e-7)
+            logits = (logits + np.log(u) - np.log1p(-u)) / temperature
+        return 1.0 / (1.0 + np.exp(-logits.clip(-80.0, 80.0)))  # exp(80) fits in float32
+    if temperature is not None:
+        u = rng.random(logits.shape, dtype=np.float32).clip(1e-10, 1.0 - 1e-7)
+        logits = (logits - np.log(-np.log(u))) / temperature
+    return softmax_np(logits, actor.segments)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import operator
 import zlib
 from collections import deque
 from dataclasses import dataclass, field
@@ -116,6 +117,11 @@ class VectorEnv:
         """`measure`: a task's measures (evaluation.TaskMeasure): called with the env at an
         episode's end, and its `per_step` part after every step, summed over the episode."""
         self.spec = spec
+        self.names = [a.name for a in spec.agents]
+        self.name_set = set(self.names)
+        # A dict's values in spec order, as a tuple (itemgetter of one key gives the value)
+        get = operator.itemgetter(*self.names)
+        self.per_agent = get if len(self.names) > 1 else lambda d: (get(d),)
         self.measure = measure
         self.envs = [make_env(cfg) for _ in seeds]
         self.seeds = seeds
@@ -135,22 +141,26 @@ class VectorEnv:
         return self.obs
 
     def _stack(self, per_env: list[dict[str, Any]]) -> list[np.ndarray]:
+        """Per agent, the envs' observations as one float32 array [K, obs_dim]."""
         return [
-            np.stack([flatten_obs(a, o[a.name]) for o in per_env]).astype(np.float32, copy=False)
+            np.array([o[a.name] for o in per_env], np.float32).reshape(len(per_env), -1)
+            if a.obs_space is None  # a flat Box (MPE): no flattening to do
+            else np.stack([flatten_obs(a, o[a.name]) for o in per_env]).astype(np.float32)
             for a in self.spec.agents
         ]
 
     def step(self, actions: list[np.ndarray]) -> tuple[Transitions, list[Episode]]:
         """One step of every env with stored-form actions: the transitions and the episodes
         that finished with it."""
-        spec = self.spec
+        spec, names = self.spec, self.names
         next_obs, rew, term, trunc = [], [], [], []
         finished: list[Episode] = []
+        rows = [agent.to_env_rows(a) for agent, a in zip(spec.agents, actions, strict=True)]
+        per_env = [dict(zip(names, acts, strict=True)) for acts in zip(*rows, strict=True)]
         for k, env in enumerate(self.envs):
-            act = {agent.name: agent.to_env(actions[i][k]) for i, agent in enumerate(spec.agents)}
-            o, r, te, tr, _ = env.step(act)
-            missing = [a.name for a in spec.agents if a.name not in o]
-            if missing:
+            o, r, te, tr, _ = env.step(per_env[k])
+            if not o.keys() >= self.name_set:
+                missing = [name for name in names if name not in o]
                 raise RuntimeError(
                     f"env {spec.env}: agents {missing} left mid-episode; only envs whose agents "
                     "all stay until the episode ends are supported"
@@ -160,28 +170,31 @@ class VectorEnv:
                 for key, v in self.measure.per_step(env.unwrapped).items():
                     running[key] = running.get(key, 0.0) + v
             next_obs.append(o)
-            rew.append([float(r[a.name]) for a in spec.agents])
-            term.append([bool(te[a.name]) for a in spec.agents])
-            trunc.append(all(bool(tr[a.name]) for a in spec.agents))
+            rew.append(self.per_agent(r))
+            term.append(self.per_agent(te))
+            trunc.append(all(self.per_agent(tr)))
         rew_a = np.asarray(rew, np.float32)
         term_a = np.asarray(term, np.bool_)
         trunc_a = np.asarray(trunc, np.bool_)
         done = term_a.all(axis=1) | trunc_a
         self.returns += rew_a
         self.lengths += 1
+        stacked = self._stack(next_obs)
         t = Transitions(
             obs=tuple(self.obs),
             act=tuple(actions),
             rew=tuple(rew_a[:, i] for i in range(spec.n_agents)),
-            next_obs=tuple(self._stack(next_obs)),
+            next_obs=tuple(stacked),
             term=tuple(term_a[:, i] for i in range(spec.n_agents)),
             trunc=trunc_a,
             version=np.zeros(self.n, np.int64),
             steps=np.ones(self.n, np.uint8),
             policy_index=tuple(np.zeros(self.n, np.uint8) for _ in spec.agents),
         )
-        new_obs = list(next_obs)
-        for j in (int(x) for x in np.flatnonzero(done)):
+        ended = [int(x) for x in np.flatnonzero(done)]
+        if ended:  # the next step starts from the reset envs' first observations
+            stacked = [x.copy() for x in stacked]
+        for j in ended:
             measures = self.measure(self.envs[j].unwrapped) if self.measure else {}
             measures.update(self.running[j])
             self.running[j] = {}
@@ -191,8 +204,10 @@ class VectorEnv:
             )
             self.returns[j] = 0.0
             self.lengths[j] = 0
-            new_obs[j] = self.envs[j].reset()[0]
-        self.obs = self._stack(new_obs)
+            first = self._stack([self.envs[j].reset()[0]])
+            for x, row in zip(stacked, first, strict=True):
+                x[j] = row[0]
+        self.obs = stacked
         return t, finished
 
     def close(self) -> None:
@@ -226,18 +241,21 @@ class NStep:
             idx = np.flatnonzero((m <= self.age) & ((m == self.n) | done))
             if not idx.size:
                 continue
-            first = select(self.window[-m], idx)
+            every = idx.size == len(t)  # the usual case: no copies
+            first = self.window[-m] if every else select(self.window[-m], idx)
+            last = t if every else select(t, idx)
             rew = [np.zeros(idx.size, np.float32) for _ in t.rew]
             for k in range(m):
                 for i, r in enumerate(self.window[-m + k].rew):
-                    rew[i] += np.float32(self.gamma**k) * r[idx]
-            last = select(t, idx)
+                    rew[i] += np.float32(self.gamma**k) * (r if every else r[idx])
             ends = {"next_obs": last.next_obs, "term": last.term, "trunc": last.trunc}
             # the rest (obs, act, version, ...) as the first step's; not _replace: Transitions'
             # own __len__ counts rows, which NamedTuple._make would mistake for fields
             fields: dict[str, Any] = {**first._asdict(), **ends, "rew": tuple(rew)}
             parts.append(Transitions(**{**fields, "steps": np.full(idx.size, m, np.uint8)}))
         self.age[done] = 0
+        if len(parts) == 1:
+            return parts[0]
         return concat(parts) if parts else select(t, slice(0, 0))
 
 

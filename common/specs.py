@@ -58,14 +58,19 @@ class AgentSpec:
 
     def to_env(self, stored: np.ndarray) -> Any:
         """What the env receives for one stored action (a row)."""
+        return self.to_env_rows(stored[None])[0]
+
+    def to_env_rows(self, stored: np.ndarray) -> list[Any]:
+        """What the env receives for each row of stored actions [K, act_dim], in one pass."""
         if self.nvec:
-            return np.array([int(np.argmax(p)) for p in _split(stored, self.nvec)], np.int64)
+            picks = np.stack([np.argmax(p, axis=-1) for p in _split(stored, self.nvec)], axis=1)
+            return list(picks.astype(np.int64))
         if self.discrete:
-            return int(np.argmax(stored))
+            return np.argmax(stored, axis=-1).tolist()
         if self.low:
             low, high = np.asarray(self.low, np.float32), np.asarray(self.high, np.float32)
-            return low + stored * (high - low)
-        return stored
+            return list(low + stored * (high - low))
+        return list(stored)
 
     def from_env(self, action: Any) -> np.ndarray:
         """The stored form of an env action (what scripted policies and humans return)."""

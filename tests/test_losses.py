@@ -407,3 +407,38 @@ def test_straight_through_is_one_hot_forward_and_soft_backward() -> None:
     actions = algo.current_actions(to_batch(random_transitions(16, spec=spec), algo.device))[0]
     assert torch.allclose(actions, actions.round(), atol=1e-6)  # one-hot, up to rounding
     assert torch.allclose(actions.sum(-1), torch.ones(16))
+
+
+def test_acting_in_numpy_follows_the_torch_actor() -> None:
+    """Workers act through ArrayForward and actor_action_np: the same logits as the torch
+    actor (also after new weights load in place), the same deterministic actions, and relaxed
+    samples from the same distributions (the argmax of a Gumbel-softmax sample is a sample of
+    softmax(logits); a binary Concrete sample lies above 1/2 with probability
+    sigmoid(logit))."""
+    from marl_zenoh.networks import ArrayForward, actor_action_np
+
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((6, 7)).astype(np.float32)
+    for head, segments in (("sigmoid", ()), ("softmax", ()), ("softmax", (2, 3))):
+        actor = Actor(7, 5, 16, head, segments=segments, layer_norm=True, obs_norm=True)
+        actor.set_stats(torch.full((7,), 0.5), torch.full((7,), 2.0))
+        fast = ArrayForward(actor)
+        for _ in range(2):
+            with torch.no_grad():
+                logits = actor(torch.from_numpy(x))
+                want = actor.action(logits, None).numpy()
+            assert np.allclose(fast(x), logits.numpy(), atol=1e-5)
+            assert np.allclose(actor_action_np(actor, fast(x), None, rng), want, atol=1e-5)
+            other = Actor(7, 5, 16, head, segments=segments, layer_norm=True, obs_norm=True)
+            actor.load_state_dict(other.state_dict())  # new weights, in place
+
+    logits = np.tile(np.array([[1.0, 0.0, -1.0, 2.0, 0.5]], np.float32), (40_000, 1))
+    actor = Actor(1, 5, 4, "softmax", segments=(3, 2))
+    sample = actor_action_np(actor, logits, 0.7, rng)
+    assert np.allclose(sample[:, :3].sum(-1), 1.0, atol=1e-5)
+    for part, probs in ((sample[:, :3], [0.665, 0.245, 0.090]), (sample[:, 3:], [0.818, 0.182])):
+        freq = np.bincount(part.argmax(-1), minlength=len(probs)) / len(part)
+        assert np.allclose(freq, probs, atol=0.01)
+    bern = actor_action_np(Actor(1, 5, 4, "sigmoid"), logits, 0.7, rng)
+    assert ((bern >= 0) & (bern <= 1)).all() and bern.dtype == np.float32
+    assert np.allclose((bern > 0.5).mean(0), 1 / (1 + np.exp(-logits[0])), atol=0.01)

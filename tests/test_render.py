@@ -57,7 +57,8 @@ def test_eval_renders_the_first_episode_as_a_gif(trained_checkpoint: Path, tmp_p
         assert image.info["duration"] == 100  # mpe2's 10 frames per second
         image.seek(13)
         pixels = np.asarray(image.convert("RGB"))
-    assert (pixels < 200).any(axis=2).mean() > 0.005  # agents and landmarks drawn, not blank
+    drawn = (pixels < 200).any(axis=2)  # agents and landmarks, not a blank frame
+    assert drawn.mean() > 0.001 and len(np.unique(pixels[drawn], axis=0)) >= 3
 
 
 def test_eval_json_has_per_agent_and_per_team_figures(trained_checkpoint: Path) -> None:

@@ -218,6 +218,12 @@ class TeamLearner(ABC):
         pass
 
 
+def adam(params: Any, lr: float) -> torch.optim.Adam:
+    """Adam with its fused step (one kernel per parameter tensor, CPU and CUDA): the same
+    update as the per-op one, a few percent faster per learner update (docs/speed.md)."""
+    return torch.optim.Adam(params, lr=lr, fused=True)
+
+
 def arrays_of(modules: Sequence[torch.nn.Module]) -> Params:
     """Module parameters and buffers as float32 arrays, one dict per module."""
     return [

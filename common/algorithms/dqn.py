@@ -34,6 +34,7 @@ from marl_zenoh.algorithms.base import (
     Params,
     TeamLearner,
     TeamPolicy,
+    adam,
     arrays_of,
     one_hot,
     uniform_actions,
@@ -165,8 +166,7 @@ class DQN(TeamLearner):
         self.pos = {i: p for p, i in enumerate(self.members)}
         # One optimiser per group's network, so a shared network steps once per update.
         self.opts = [
-            torch.optim.Adam(self.q[self.pos[g[0]]].parameters(), lr=cfg.critic_lr)
-            for g in self.groups
+            adam(self.q[self.pos[g[0]]].parameters(), lr=cfg.critic_lr) for g in self.groups
         ]
         self.labels = ["+".join(spec.agents[i].name for i in g) for g in self.groups]
         self.scale = lr_scale(cfg, self.updates)

@@ -42,14 +42,17 @@ from marl_zenoh.algorithms.base import (
     Params,
     TeamLearner,
     TeamPolicy,
+    adam,
     arrays_of,
     stored,
 )
 from marl_zenoh.config import AlgoConfig, ConfigError
 from marl_zenoh.networks import (
     Actor,
+    ArrayForward,
     Normalised,
     RunningMoments,
+    actor_action_np,
     agent_groups,
     as_actors,
     critic_inputs,
@@ -396,12 +399,12 @@ class MADDPG(TeamLearner):
         self.pos = {i: p for p, i in enumerate(self.members)}
         # One optimiser per group's network, so a shared network steps once per update.
         self.sub_opts = [
-            [torch.optim.Adam(actors[g[0]].parameters(), lr=cfg.actor_lr) for g in self.groups]
+            [adam(actors[g[0]].parameters(), lr=cfg.actor_lr) for g in self.groups]
             for actors in self.sub_of
         ]
         self.actor_opts = self.sub_opts[0]
         self.critic_opts = [
-            [torch.optim.Adam(self._critic(c, g[0]).parameters(), lr=cfg.critic_lr)
+            [adam(self._critic(c, g[0]).parameters(), lr=cfg.critic_lr)
              for g in self.groups]
             for c in critic_groups(self.critics)
         ]  # fmt: skip
@@ -436,9 +439,7 @@ class MADDPG(TeamLearner):
         self.target_inferred = copy.deepcopy(self.inferred).requires_grad_(False)
         self.infer_of = dict(zip(self.pairs, as_inferred(self.inferred), strict=True))
         self.target_infer_of = dict(zip(self.pairs, as_inferred(self.target_inferred), strict=True))
-        self.infer_opt = (
-            torch.optim.Adam(self.inferred.parameters(), lr=cfg.actor_lr) if self.pairs else None
-        )
+        self.infer_opt = adam(self.inferred.parameters(), lr=cfg.actor_lr) if self.pairs else None
 
     def _critic(self, critics: nn.ModuleList, agent: int) -> nn.Module:
         return critics[self.pos[agent]]
@@ -784,8 +785,7 @@ class DeterministicActors(TeamPolicy):
         self.actors.requires_grad_(False)
         self.networks = self.actors
         self.heads = as_actors(self.actors)  # the same modules, typed; weights load in place
-        self.generator = torch.Generator()
-        self.generator.manual_seed(seed)
+        self.sample_rng = np.random.default_rng([seed, 2])  # the relaxed samples' draws
         self.ou: list[exploration.OrnsteinUhlenbeck] = []
         self.ensemble = algo.ensemble
         self.sub_heads = [self.heads]  # [k][p]: member p's sub-policy k
@@ -798,6 +798,8 @@ class DeterministicActors(TeamPolicy):
                 nn.ModuleList(actors[p] for actors in lists) for p in range(len(self.agents))
             )
             self.sub_heads = [as_actors(actors) for actors in lists]
+        # Acting runs the actors in numpy (ArrayForward); the torch modules hold the weights.
+        self.forward = [[ArrayForward(h) for h in heads] for heads in self.sub_heads]
         self.index: np.ndarray | None = None  # [rows, members]: each row's sub-policies
         self.fixed: int | None = None
         self.index_rng = np.random.default_rng([seed, 1])  # not self.rng: noise draws stay
@@ -843,18 +845,23 @@ class DeterministicActors(TeamPolicy):
         relaxed = explore and self.process == "relaxed"
         if self.ensemble > 1 and obs and (self.index is None or len(self.index) != len(obs[0])):
             self.index = self._draw(len(obs[0]))  # new rows: each draws its sub-policies
-        with torch.no_grad():
-            for p, (actor, o) in enumerate(zip(self.heads, obs, strict=True)):
-                temperature = self.temperature if relaxed else None
-                if self.ensemble == 1:
-                    logits = actor(torch.from_numpy(o))
-                    a = actor.action(logits, temperature, self.generator).numpy()
-                else:
-                    a = self._ensemble_act(p, o, temperature)
-                if explore and not relaxed:
-                    a = exploration.noisy(a, self._noise(p, a.shape))
-                out.append(stored(self.agents[p], a))
+        temperature = self.temperature if relaxed else None
+        for p, o in enumerate(obs):
+            if self.ensemble == 1:
+                a = self._head_act(0, p, o, temperature)
+            else:
+                a = self._ensemble_act(p, o, temperature)
+            if explore and not relaxed:
+                a = exploration.noisy(a, self._noise(p, a.shape))
+            out.append(stored(self.agents[p], a))
         return out
+
+    def _head_act(self, k: int, member: int, obs: np.ndarray, temperature: float | None
+                  ) -> np.ndarray:  # fmt: skip
+        """Sub-policy k of the member acting on these rows."""
+        logits = self.forward[k][member](obs)
+        actor = self.sub_heads[k][member]
+        return actor_action_np(actor, logits, temperature, self.sample_rng).astype(np.float32)
 
     def _ensemble_act(self, member: int, obs: np.ndarray, temperature: float | None) -> np.ndarray:
         """Each row's action from the sub-policy it acts with."""
@@ -863,9 +870,7 @@ class DeterministicActors(TeamPolicy):
         out = np.empty((len(obs), self.agents[member].act_dim), np.float32)
         for k in np.unique(index):
             rows = index == k
-            head = self.sub_heads[int(k)][member]
-            logits = head(torch.from_numpy(np.ascontiguousarray(obs[rows])))
-            out[rows] = head.action(logits, temperature, self.generator).numpy()
+            out[rows] = self._head_act(int(k), member, obs[rows], temperature)
         return out
 
     def _noise(self, member: int, shape: tuple[int, ...]) -> np.ndarray:

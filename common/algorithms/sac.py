@@ -31,6 +31,7 @@ from marl_zenoh.algorithms.base import (
     Params,
     TeamLearner,
     TeamPolicy,
+    adam,
     arrays_of,
 )
 from marl_zenoh.algorithms.maddpg import (
@@ -339,14 +340,14 @@ class SAC(TeamLearner):
         self.target_entropy = [target_entropy(spec, g[0], scale) for g in self.groups]
         # One optimiser per group's network, so a shared network steps once per update.
         self.actor_opts = [
-            torch.optim.Adam(self.actor_of[g[0]].parameters(), lr=cfg.actor_lr) for g in self.groups
+            adam(self.actor_of[g[0]].parameters(), lr=cfg.actor_lr) for g in self.groups
         ]
         self.critic_opts = [
-            [torch.optim.Adam(self._critic(c, g[0]).parameters(), lr=cfg.critic_lr)
+            [adam(self._critic(c, g[0]).parameters(), lr=cfg.critic_lr)
              for g in self.groups]
             for c in critic_groups(self.critics)
         ]  # fmt: skip
-        self.alpha_opts = [torch.optim.Adam([la], lr=cfg.alpha_lr) for la in self.log_alphas]
+        self.alpha_opts = [adam([la], lr=cfg.alpha_lr) for la in self.log_alphas]
         self.labels = ["+".join(spec.agents[i].name for i in g) for g in self.groups]
         self.scale = 1.0
 
