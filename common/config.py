@@ -95,6 +95,11 @@ class AlgoConfig:
     softmax(Q / T) with T = `temperature`, so an agent explores more where its values are close
     and its exploration depends on what it observes; "" the kind's default (sac explores by
     sampling its stochastic policy and takes nothing else)."""
+    exploration_hold: str = "step"
+    """dqn: how long an exploration draw lasts: "step", drawn anew every step; "episode", drawn
+    once per env at each episode's start and held to its end (boltzmann: the same Gumbel
+    perturbation of Q / T; epsilon: whether the episode explores, and its random action), so an
+    agent whose observation barely changes explores with one consistent choice per episode."""
     noise_sigma: float = 0.2
     """Scale of OU and Gaussian noise, on actions in [0, 1] ..."""
     noise_sigma_final: float = 0.0
@@ -113,6 +118,11 @@ class AlgoConfig:
     """... reached after this many env steps of the whole run ..."""
     epsilon_decay: str = "linear"
     """... along a "linear" or "exponential" path."""
+    hysteresis: float = 1.0
+    """dqn: the weight, relative to 1, of the loss terms whose target lies below the current
+    Q value (hysteretic Q-learning, Matignon et al., 2007; Omidshafiei et al., 2017): below 1 an
+    independent learner lowers its values slowly, so an action that failed while its teammates
+    were still exploring or adapting is not written off at once. 1: plain DQN."""
     double_q: bool = True
     """dqn: the online network picks the next action, the target network values it (van
     Hasselt et al., 2016); False: the target network's max."""
@@ -307,6 +317,7 @@ _CHOICES = {
     "algo.name": TRAINABLE_KINDS,
     "algo.exploration": ("", "relaxed", "ou", "gaussian", "epsilon", "boltzmann"),
     "algo.epsilon_decay": ("linear", "exponential"),
+    "algo.exploration_hold": ("step", "episode"),
     "algo.critic_input": ("all", "own"),
     "algo.discrete_relaxation": ("soft", "straight_through"),
     "learner.precision": ("auto", "fp32", "bf16"),
@@ -342,7 +353,7 @@ def _check_value(name: str, value: Any, hint: Any, choices_of: str = "") -> Any:
         raise ConfigError(f"{name} must be > 0, got {value!r}")
     if key in _NON_NEGATIVE and value < 0:
         raise ConfigError(f"{name} must be >= 0, got {value!r}")
-    if key in ("tau", "gamma", "ou_theta", "epsilon_start", "epsilon_final") and not (
+    if key in ("tau", "gamma", "ou_theta", "epsilon_start", "epsilon_final", "hysteresis") and not (
         0 <= value <= 1
     ):
         raise ConfigError(f"{name} must be in [0, 1], got {value!r}")

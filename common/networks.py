@@ -314,7 +314,7 @@ class ArrayForward:
         net = getattr(module, "net", None)
         if not isinstance(net, nn.Sequential):
             raise TypeError(f"{type(module).__name__} has no MLP to run in numpy")
-        self.module = module
+        self.module, self.net = module, net
         self.tensors = [*module.parameters(), *module.buffers()]
         self.key: tuple[int, ...] = ()
         self.ops: list[Callable[[np.ndarray], np.ndarray]] = []
@@ -328,8 +328,7 @@ class ArrayForward:
         if module.normalised:
             ops.append(functools.partial(_standardise, mean=arr(module.in_mean),
                                          std=arr(module.in_std)))  # fmt: skip
-        net = getattr(module, "net")  # noqa: B009 (checked in __init__)
-        for layer in net:
+        for layer in self.net:
             if isinstance(layer, nn.Linear):
                 w = np.ascontiguousarray(arr(layer.weight).T)
                 ops.append(functools.partial(_affine, w=w, b=arr(layer.bias)))

@@ -19,7 +19,7 @@ import torch
 
 from marl_zenoh import config
 from marl_zenoh.algorithms.base import Batch, to_batch, uniform_actions
-from marl_zenoh.algorithms.dqn import DQN, GreedyQ, td_target
+from marl_zenoh.algorithms.dqn import DQN, GreedyQ, q_loss, td_target
 from marl_zenoh.algorithms.kinds import learner_for, policy_for
 from marl_zenoh.config import ConfigError
 from marl_zenoh.evaluation import evaluate
@@ -281,6 +281,47 @@ def test_boltzmann_samples_softmax_of_q_over_t(temperature: float) -> None:
         assert np.allclose(got, want, atol=0.01), (got, want)
     greedy = policy.act(many, explore=False)[2]
     assert (greedy == greedy[0]).all()  # without exploration: the argmax, every row
+
+
+def test_hysteresis_slows_only_the_falls() -> None:
+    """algo.hysteresis = b: a Q value above its target moves b times as far; one below it, as in
+    plain DQN; and the team's update passes the setting on."""
+    q = torch.tensor([[1.0, 3.0], [2.0, -1.0]], requires_grad=True)  # one component of 2
+    act = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+    y = torch.tensor([[0.5], [0.0]])  # row 0: Q 1.0 above 0.5; row 1: Q -1.0 below 0.0
+    grads = []
+    for b in (1.0, 0.25):
+        (g,) = torch.autograd.grad(q_loss(q, act, y, (2,), hysteresis=b)[0], q)
+        grads.append(g)
+    assert grads[1][0, 0] == pytest.approx(0.25 * grads[0][0, 0].item()) and grads[0][0, 0] > 0
+    assert grads[1][1, 1] == pytest.approx(grads[0][1, 1].item()) and grads[0][1, 1] < 0
+    plain, hysteretic = make(seed=0), make(seed=0, hysteresis=0.25)
+    batch = batch_of(32, seed=3)
+    assert hysteretic.loss(0, batch)[0] < plain.loss(0, batch)[0]  # some terms weigh less
+
+
+@pytest.mark.parametrize("process", ["epsilon", "boltzmann"])
+def test_held_exploration_lasts_an_episode(process: str) -> None:
+    """exploration_hold = "episode": on a constant observation each row keeps the action its
+    episode's draws gave it; rows whose episode ended draw again, the others keep theirs."""
+    team = dqn_team(exploration=process, exploration_hold="episode", epsilon_final=1.0,
+                    epsilon_start=1.0, temperature=100.0)  # fmt: skip
+    policy = GreedyQ(SPEC, team, seed=0)
+    obs = [np.zeros((64, a.obs_dim), np.float32) for a in policy.agents]
+    first = policy.act(obs, explore=True)
+    for _ in range(3):
+        assert all(np.array_equal(a, b) for a, b in zip(policy.act(obs, True), first, strict=True))
+    ended = np.zeros(64, np.bool_)
+    ended[:32] = True
+    policy.episodes_ended(ended)
+    after = policy.act(obs, explore=True)
+    for a, b in zip(after, first, strict=True):
+        assert np.array_equal(a[32:], b[32:])  # still in their episode
+        assert not np.array_equal(a[:32], b[:32])  # new episodes, new draws
+    stepwise = GreedyQ(SPEC, dqn_team(exploration=process, epsilon_final=1.0, epsilon_start=1.0,
+                                      temperature=100.0), seed=0)  # fmt: skip
+    a, b = stepwise.act(obs, True), stepwise.act(obs, True)
+    assert not all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
 
 
 def test_state_dict_round_trip_restores_outputs_and_optimisers() -> None:

@@ -44,7 +44,7 @@ from marl_zenoh.config import AlgoConfig, ConfigError
 from marl_zenoh.networks import agent_groups, mlp
 from marl_zenoh.replay import Transitions
 from marl_zenoh.roster import Team
-from marl_zenoh.specs import EnvSpec
+from marl_zenoh.specs import AgentSpec, EnvSpec
 
 
 def check_supported(spec: EnvSpec, team: Team) -> None:
@@ -126,16 +126,26 @@ def td_target(
 
 
 def q_loss(
-    q: torch.Tensor, act: torch.Tensor, y: torch.Tensor, segments: Sequence[int]
+    q: torch.Tensor,
+    act: torch.Tensor,
+    y: torch.Tensor,
+    segments: Sequence[int],
+    hysteresis: float = 1.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Huber(Q_c(o, a_c) - y_c) (delta 1), averaged over the batch and the components.
 
     Huber rather than the square, as in DQN (Mnih et al., 2015): early targets are far off and
     a squared error's gradient grows with them; within 1 of the target it is the square's.
-    `y` enters as a constant: the loss moves only the online network.
+    `y` enters as a constant: the loss moves only the online network. With `hysteresis` < 1,
+    the terms whose target lies below Q weigh that much (hysteretic Q-learning: Matignon et
+    al., 2007; Omidshafiei et al., 2017): values fall slowly and rise at full speed.
     """
     q_a = taken(q, act, segments)
-    loss = F.smooth_l1_loss(q_a, y.detach())
+    y = y.detach()
+    per = F.smooth_l1_loss(q_a, y, reduction="none")
+    if hysteresis != 1.0:
+        per = per * torch.where(y < q_a.detach(), hysteresis, 1.0)
+    loss = per.mean()
     return loss, {"q_loss": loss.item(), "q": q_a.mean().item(), "target": y.mean().item()}
 
 
@@ -216,7 +226,7 @@ class DQN(TeamLearner):
                 segments,
             )
         q = self.online(lead)(stacked(batch.obs, members))
-        return q_loss(q, stacked(batch.act, members), y, segments)
+        return q_loss(q, stacked(batch.act, members), y, segments, self.cfg.hysteresis)
 
     def update(
         self, batch: Batch, next_actions: Sequence[torch.Tensor], current: CurrentActions
@@ -267,6 +277,8 @@ class GreedyQ(TeamPolicy):
         self.q = nn.ModuleList(q_network(spec, i, self.cfg) for i in team.members)
         self.q.requires_grad_(False)
         self.networks = self.q
+        # exploration_hold = "episode": per member, the draws of each row's current episode.
+        self.held: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     def exploration(self) -> dict[str, float]:
         if self.cfg.exploration == "boltzmann":
@@ -275,21 +287,51 @@ class GreedyQ(TeamPolicy):
 
     def act(self, obs: Sequence[np.ndarray], explore: bool) -> list[np.ndarray]:
         """Stored one-hot actions [K, act_dim_i] per member: greedy, or with exploration each
-        row replaced by a uniform random action with probability epsilon."""
+        row replaced by a uniform random action with probability epsilon (or drawn from
+        softmax(Q / T)), the draws new every step or held for the episode
+        (algo.exploration_hold)."""
         eps = exploration.epsilon(self.cfg, self.env_steps)
         out = []
         with torch.no_grad():
-            for net, agent, o in zip(self.q, self.agents, obs, strict=True):
+            for p, (net, agent, o) in enumerate(zip(self.q, self.agents, obs, strict=True)):
                 q = net(torch.as_tensor(o, dtype=torch.float32)).numpy()
-                if explore and self.cfg.exploration == "boltzmann":
+                if not explore:
+                    out.append(one_hot(agent, q))
+                    continue
+                held = self._held(p, len(o)) if self.cfg.exploration_hold == "episode" else None
+                if self.cfg.exploration == "boltzmann":
                     # argmax of Gumbel-perturbed Q / T: an exact sample of softmax(Q / T)
-                    gumbel = self.rng.gumbel(size=q.shape).astype(np.float32)
+                    gumbel = held[0] if held else self.rng.gumbel(size=q.shape).astype(np.float32)
                     out.append(one_hot(agent, q / self.cfg.temperature + gumbel))
                     continue
                 a = one_hot(agent, q)
-                if explore:
-                    random = self.rng.random(len(o)) < eps
-                    if random.any():
-                        a[random] = uniform_actions(agent, int(random.sum()), self.rng)
+                random = (held[1] if held else self.rng.random(len(o))) < eps
+                if random.any():
+                    a[random] = (
+                        held[2][random]
+                        if held
+                        else uniform_actions(agent, int(random.sum()), self.rng)
+                    )
                 out.append(a)
         return out
+
+    def _held(self, member: int, rows: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """exploration_hold = "episode": the member's draws for each row's current episode,
+        Gumbel noise [rows, act_dim], a uniform number per row (the episode explores where it
+        is below epsilon) and a random action per row; drawn for new rows."""
+        held = self.held.get(member)
+        if held is None or len(held[1]) != rows:
+            held = self.held[member] = self._draw(self.agents[member], rows)
+        return held
+
+    def _draw(self, agent: AgentSpec, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        gumbel = self.rng.gumbel(size=(n, agent.act_dim)).astype(np.float32)
+        return gumbel, self.rng.random(n), uniform_actions(agent, n, self.rng)
+
+    def episodes_ended(self, envs: np.ndarray) -> None:
+        """Held draws: the rows whose episode ended draw anew."""
+        for member, held in self.held.items():
+            if len(held[1]) == len(envs) and envs.any():
+                for kept, new in zip(held, self._draw(self.agents[member], int(envs.sum())),
+                                     strict=True):  # fmt: skip
+                    kept[envs] = new
