@@ -799,7 +799,7 @@ class DeterministicActors(TeamPolicy):
             )
             self.sub_heads = [as_actors(actors) for actors in lists]
         # Acting runs the actors in numpy (ArrayForward); the torch modules hold the weights.
-        self.forward = [[ArrayForward(h) for h in heads] for heads in self.sub_heads]
+        self.numpy_nets = [[ArrayForward(h) for h in heads] for heads in self.sub_heads]
         self.index: np.ndarray | None = None  # [rows, members]: each row's sub-policies
         self.fixed: int | None = None
         self.index_rng = np.random.default_rng([seed, 1])  # not self.rng: noise draws stay
@@ -859,7 +859,7 @@ class DeterministicActors(TeamPolicy):
     def _head_act(self, k: int, member: int, obs: np.ndarray, temperature: float | None
                   ) -> np.ndarray:  # fmt: skip
         """Sub-policy k of the member acting on these rows."""
-        logits = self.forward[k][member](obs)
+        logits = self.numpy_nets[k][member](obs)
         actor = self.sub_heads[k][member]
         return actor_action_np(actor, logits, temperature, self.sample_rng).astype(np.float32)
 
