@@ -583,28 +583,21 @@ def test_acl_forged_weights_are_what_the_check_above_would_see_without_acl(
         assert got == ["payload"]
 
 
-def router_subscribers(router: zenoh.Session) -> dict[str, set[str]] | None:
-    """The router's own table of subscriptions (its admin space, read locally): key expression
-    -> the zids of the clients subscribed to it; None if the query never completed."""
-    prefix = f"@/{router.zid()}/router/subscriber/"
-    replies = query(router, prefix + "**")
-    if replies is None:
-        return None
-    return {
-        key[len(prefix) :]: set(json.loads(payload).get("clients", [])) for key, payload in replies
-    }
-
-
-def wait_subscribed(router: zenoh.Session, key: str, client: zenoh.Session) -> dict:
-    """Poll the router's table until `client`'s subscription to `key` is in it. Declarations
-    from one session are handled in order, so every one made before it has been decided."""
+def probe_until(sender: zenoh.Session, key: str, *recorders: Recorder, before=()) -> None:
+    """Put `before`'s keys, then `key`, until every recorder has `key`. One session's
+    declarations take effect in order and one sender's puts arrive in order, so by then every
+    subscription its holder declared earlier is decided, and each of the last round's `before`
+    probes that could reach it has. (Not the router's admin space: a router session's get of
+    its own admin space can block for ever, and did, in about one run in three.)"""
+    block = zenoh.CongestionControl.BLOCK
     deadline = time.monotonic() + TIMEOUT_S
     while True:
-        table = router_subscribers(router)
-        if table is not None and str(client.zid()) in table.get(key, set()):
-            return table
-        assert time.monotonic() < deadline, f"the router never took {client.zid()}'s {key}"
-        time.sleep(0.01)
+        for earlier in before:
+            sender.put(earlier, "probe", congestion_control=block)
+        sender.put(key, "probe", congestion_control=block)
+        if all(r.event(key).wait(0.05) for r in recorders):
+            return
+        assert time.monotonic() < deadline, f"{key} never reached every subscriber"
 
 
 def hostile_put(client: zenoh.Session, key: str, value: str) -> None:
@@ -649,8 +642,7 @@ def test_acl_no_credential_writes_another_runs_keys(two_runs, user: str, key: st
         other_learner = stack.enter_context(session(auth_client(endpoint, "learner@other")))
         stack.enter_context(observer.declare_subscriber("marl/**", observed))
         stack.enter_context(other_learner.declare_subscriber("marl/other/**", theirs))
-        wait_subscribed(router, "marl/**", observer)
-        wait_subscribed(router, "marl/other/**", other_learner)
+        probe_until(router, "marl/other/probe", observed, theirs)  # both subscriptions taken
 
         forger = stack.enter_context(session(auth_client(endpoint, user)))
         hostile_put(forger, key, "forged")
@@ -665,6 +657,19 @@ def test_acl_no_credential_writes_another_runs_keys(two_runs, user: str, key: st
         assert observed.got(key) == theirs.got(key) == ["payload"]
 
 
+# A key each subscription of the read test matches and its case's allowed one does not.
+PROBES = {
+    "marl/other/**": "marl/other/probe",
+    "marl/**": "marl/elsewhere/probe",
+    "marl/*/weights": "marl/other/weights",
+    "marl/other/weights": "marl/other/weights",
+    f"{P}/transitions/*": f"{P}/transitions/probe",
+    f"{P}/**": f"{P}/metrics/probe",
+    "@/**": "@/probe",
+    f"{P}/weights": f"{P}/weights",
+}
+
+
 @pytest.mark.parametrize(
     ("user", "refused", "allowed"),
     [
@@ -675,15 +680,18 @@ def test_acl_no_credential_writes_another_runs_keys(two_runs, user: str, key: st
     ids=["learner", "worker", "monitor"],
 )
 def test_acl_no_credential_reads_another_runs_keys(two_runs, user, refused, allowed) -> None:
-    """A subscription is taken only when a rule's key includes it: another run's keys, or all
-    runs at once, are refused (and a worker may not read the transitions of its own run)."""
+    """Nothing reaches a subscription outside the user's rules: another run's keys, or all runs
+    at once, are refused (and a worker may not read the transitions of its own run). The router
+    puts a key that only each refused subscription matches, then one the allowed subscription
+    matches, until the latter arrives: by then none of the former may have."""
     endpoint, router = two_runs
+    got = Recorder()
     with session(auth_client(endpoint, user)) as client:
         for key in [*refused, allowed]:
-            client.declare_subscriber(key, lambda sample: None)  # undeclared at close
-        table = wait_subscribed(router, allowed, client)
-        taken = {key for key, zids in table.items() if str(client.zid()) in zids}
-        assert taken == {allowed}
+            client.declare_subscriber(key, got)  # undeclared at close
+        probes = [PROBES[key] for key in refused]
+        probe_until(router, PROBES[allowed], got, before=probes)
+        assert [key for key in probes if got.got(key)] == []
 
 
 class Tokens:
