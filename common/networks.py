@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from marl_zenoh.specs import EnvSpec
+from marl_zenoh.specs import EnvSpec, split_segments
 
 
 class MLP(nn.Sequential):
@@ -371,7 +371,7 @@ def _relu(x: np.ndarray) -> np.ndarray:
 
 def softmax_np(x: np.ndarray, segments: tuple[int, ...] = ()) -> np.ndarray:
     """softmax over the last axis, or over each segment of it."""
-    parts = np.split(x, np.cumsum(segments)[:-1], axis=-1) if segments else [x]
+    parts = split_segments(x, segments) if segments else [x]
     out = []
     for p in parts:
         e = np.exp(p - p.max(axis=-1, keepdims=True))

@@ -63,7 +63,8 @@ class AgentSpec:
     def to_env_rows(self, stored: np.ndarray) -> list[Any]:
         """What the env receives for each row of stored actions [K, act_dim], in one pass."""
         if self.nvec:
-            picks = np.stack([np.argmax(p, axis=-1) for p in _split(stored, self.nvec)], axis=1)
+            parts = split_segments(stored, self.nvec)
+            picks = np.stack([np.argmax(p, axis=-1) for p in parts], axis=1)
             return list(picks.astype(np.int64))
         if self.discrete:
             return np.argmax(stored, axis=-1).tolist()
@@ -111,7 +112,8 @@ class AgentSpec:
         return d
 
 
-def _split(x: np.ndarray, sizes: tuple[int, ...]) -> list[np.ndarray]:
+def split_segments(x: np.ndarray, sizes: tuple[int, ...]) -> list[np.ndarray]:
+    """The last axis cut into consecutive parts of these sizes."""
     return np.split(x, np.cumsum(sizes)[:-1], axis=-1)
 
 
