@@ -12,6 +12,7 @@ the team "all".
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -27,6 +28,48 @@ if TYPE_CHECKING:
     from marl_zenoh.algorithms.base import TeamPolicy
 
 FORMAT = 2
+
+
+def tensor_digest(state: Any) -> str:
+    """SHA-256 over every tensor in a checkpoint's state (its place, dtype, shape and bytes):
+    written beside them, so damaged bytes inside an intact file are refused on load instead of
+    acting as NaN or garbage weights."""
+    h = hashlib.sha256()
+
+    def walk(obj: Any, where: str) -> None:
+        if isinstance(obj, torch.Tensor):
+            t = obj.detach().cpu().contiguous().reshape(-1)
+            h.update(f"{where}|{t.dtype}|{tuple(obj.shape)}|".encode())
+            h.update(t.view(torch.uint8).numpy().tobytes())
+        elif isinstance(obj, dict):
+            for k in sorted(obj, key=str):
+                walk(obj[k], f"{where}/{k}")
+        elif isinstance(obj, list | tuple):
+            for i, v in enumerate(obj):
+                walk(v, f"{where}/{i}")
+
+    walk({k: v for k, v in state.items() if k != "digest"}, "")
+    return h.hexdigest()
+
+
+def _check_tensors(path: Path, state: dict[str, Any]) -> None:
+    """A one-line ConfigError for a checkpoint whose tensors do not match their digest, or
+    (checkpoints written before the digest) whose acting parameters are not finite."""
+    if "digest" in state:
+        if state["digest"] != tensor_digest(state):
+            raise ConfigError(f"{path}: a damaged checkpoint (its tensors fail their checksum)")
+        return
+    for team, members in dict(state.get("policies", {})).items():
+        for member in members:
+            for name, value in member.items():
+                if (
+                    isinstance(value, torch.Tensor)
+                    and value.is_floating_point()
+                    and not bool(torch.isfinite(value).all())
+                ):
+                    raise ConfigError(
+                        f"{path}: a damaged checkpoint (team {team}'s {name} is not finite)"
+                    )
 
 
 def spec_from_dict(d: dict[str, Any]) -> EnvSpec:
@@ -73,8 +116,11 @@ def load(path: str | Path) -> dict[str, Any]:
     if not isinstance(state, dict) or state.get("format") not in (1, FORMAT):
         raise ConfigError(f"{path}: not a checkpoint of this program (format {FORMAT})")
     try:
+        _check_tensors(path, state)
         return _upgrade(state)
     except (KeyError, TypeError, ValueError, AttributeError) as e:
+        if isinstance(e, ConfigError):
+            raise
         raise ConfigError(f"{path}: a damaged checkpoint ({type(e).__name__}: {e})") from None
 
 
@@ -85,11 +131,30 @@ def saved_run(path: Path, state: dict[str, Any]) -> tuple[RunConfig, EnvSpec, li
     return cfg, spec, resolve(cfg, spec)
 
 
+def spec_difference(saved: dict[str, Any], spec: EnvSpec) -> str:
+    """One line on how a checkpoint's env spec differs from this run's."""
+    if saved.get("env") != spec.env:
+        return f"a checkpoint of env {saved.get('env')}, and this run is on {spec.env}"
+    theirs = {a["name"]: a for a in saved.get("agents", [])}
+    ours = {a["name"]: a for a in spec.to_dict()["agents"]}
+    if theirs.keys() != ours.keys():
+        return (
+            f"a checkpoint of {spec.env} with agents {', '.join(theirs)}; this run has "
+            f"{', '.join(ours)}"
+        )
+    differ = [n for n in ours if theirs[n] != ours[n]]
+    if differ:
+        return (
+            f"a checkpoint of {spec.env} whose agents {', '.join(differ)} observe or act otherwise"
+        )
+    return f"a checkpoint of {spec.env} with another episode length ({saved.get('max_cycles')})"
+
+
 def check_fits(path: Path, state: dict[str, Any], spec: EnvSpec, teams: list[Team]) -> None:
     """A checkpoint resumes only into the same env spec and roster, and weights only into
     networks of the same architecture: else a one-line ConfigError saying what differs."""
     if state["spec"] != spec.to_dict():
-        raise ConfigError(f"{path}: checkpoint is for env spec {state['spec']}, not this run's")
+        raise ConfigError(f"{path}: {spec_difference(state['spec'], spec)}")
     _, _, saved = saved_run(path, state)
     by_name = {t.name: t for t in saved}
     if set(by_name) != {t.name for t in teams}:
@@ -130,6 +195,51 @@ def policy_arrays(state: dict[str, Any], team: str) -> list[dict[str, np.ndarray
     return [{k: v.numpy() for k, v in member.items()} for member in state["policies"][team]]
 
 
+def check_shapes(
+    path: Path, team: str, saved: list[dict[str, np.ndarray]], want: list[dict[str, Any]]
+) -> None:
+    """A one-line ConfigError naming the first tensor of a team's saved acting parameters that
+    is missing or shaped otherwise than the networks that will hold it."""
+    if len(saved) != len(want):
+        raise ConfigError(f"{path}: team {team} holds {len(saved)} policies, this run {len(want)}")
+    for m, (have, need) in enumerate(zip(saved, want, strict=True)):
+        for name, shape in need.items():
+            if name not in have:
+                raise ConfigError(f"{path}: a damaged checkpoint (team {team} lacks {m}.{name})")
+            if tuple(have[name].shape) != tuple(shape):
+                raise ConfigError(
+                    f"{path}: team {team}'s {m}.{name} has shape {tuple(have[name].shape)}, "
+                    f"its network here {tuple(shape)}"
+                )
+
+
+def code_in(state: dict[str, Any]) -> list[str]:
+    """What a checkpoint's stored config would import or open: a 'module:factory' env,
+    scripted teams' functions. A checkpoint is data; running code
+    named in one needs its user's consent."""
+    cfg = state.get("config")
+    if not isinstance(cfg, dict):
+        return []
+    found = []
+    env = cfg.get("env")
+    if isinstance(env, dict) and ":" in str(env.get("name", "")):
+        found.append(f"env.name = {env['name']!r}")
+    roster = cfg.get("roster")
+    for name, team in roster.items() if isinstance(roster, dict) else []:
+        if isinstance(team, dict) and team.get("function"):
+            found.append(f"roster.{name}.function = {team['function']!r}")
+    return found
+
+
+def refuse_code(path: Path, state: dict[str, Any], flag: str) -> None:
+    code = code_in(state)
+    if code:
+        raise ConfigError(
+            f"{path} names code to import ({'; '.join(code)}): pass {flag} if you trust where "
+            "the checkpoint came from"
+        )
+
+
 def frozen_policy(
     checkpoint: str, source: str, agent: AgentSpec, where: str, seed: int = 0
 ) -> TeamPolicy:
@@ -160,5 +270,6 @@ def frozen_policy(
     solo = dataclasses.replace(team, members=(index,))
     policy = policy_for(spec, solo, seed)
     params = policy_arrays(state, team.name)[team.members.index(index)]
+    check_shapes(path, team.name, [params], policy.shapes())
     policy.load([params])
     return policy

@@ -255,6 +255,7 @@ class LearnerCore:
             "rng": self.rng.bit_generator.state,
             "extra": extra or {},
         }
+        state["digest"] = checkpoint.tensor_digest(state)
         tmp = path.with_suffix(".tmp")
         torch.save(state, tmp)
         tmp.replace(path)  # never leave a half-written checkpoint under the real name
@@ -265,7 +266,16 @@ class LearnerCore:
         state = checkpoint.load(path)
         checkpoint.check_fits(path, state, self.spec, self.teams)
         for learner in self.learners:
-            learner.load_state_dict(state["teams"][learner.team.name])
+            try:
+                learner.load_state_dict(state["teams"][learner.team.name])
+            except (RuntimeError, KeyError, ValueError, IndexError) as e:
+                # torch names the tensor, over several lines: keep the first that does
+                lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+                detail = lines[-1] if lines else ""
+                raise ConfigError(
+                    f"{path}: team {learner.team.name}'s saved state does not fit its networks "
+                    f"here ({type(e).__name__}: {detail[:300]})"
+                ) from None
         c = state["counters"]
         self.inserted, self.version = c["inserted"], c["version"]
         self.updates = c["updates"]
@@ -332,6 +342,8 @@ def policy_from_checkpoint(path: Path) -> tuple[RunConfig, EnvSpec, JointPolicy]
         raise ConfigError(f"{path}: the env's spec changed since this checkpoint was written")
     policy = JointPolicy(spec, teams, cfg.seed)
     arrays = {name: checkpoint.policy_arrays(state, name) for name in policy.trainable}
+    for name, shapes in policy.shapes().items():
+        checkpoint.check_shapes(path, name, arrays[name], shapes)
     policy.load(arrays, state["counters"]["version"])
     return cfg, spec, policy
 

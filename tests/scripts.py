@@ -23,3 +23,16 @@ def bad_action(obs: np.ndarray) -> str:
 
 
 raise_on_import = None
+
+
+def noop_box(obs: np.ndarray) -> np.ndarray:
+    """Box(5) and wider movers: no force (the first component is MPE's no-op)."""
+    return np.eye(5, dtype=np.float32)[0]
+
+
+def first_discrete(obs: np.ndarray) -> int:
+    return 0
+
+
+def first_multidiscrete(obs: np.ndarray) -> list[int]:
+    return [0, 0]

@@ -184,8 +184,8 @@ class FixedLearner(TeamLearner):
         if self.team.kind in ("scripted", "frozen"):
             return lambda: action
         if self.team.kind == "random" and spec.discrete:
-            sizes = torch.tensor(spec.segments, device=action.device, dtype=action.dtype)
-            uniform = torch.repeat_interleave(1.0 / sizes, sizes)
+            sizes = torch.tensor(spec.segments, device=action.device)
+            uniform = torch.repeat_interleave(1.0 / sizes.to(action.dtype), sizes)
             return lambda: uniform.expand_as(action)
         return None
 
