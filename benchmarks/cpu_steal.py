@@ -54,3 +54,17 @@ def recorded(record: Path) -> float | None:
         return json.loads(record.read_text())["cpu_steal"]
     except (OSError, ValueError, KeyError):
         return None
+
+
+def versions() -> dict[str, str]:
+    """The releases a result depends on (the env package's above all: mpe2 renames and
+    changes scenarios between releases), recorded beside every benchmark's figures."""
+    from importlib import metadata
+
+    out = {}
+    for name in ("mpe2", "pettingzoo", "torch", "numpy", "eclipse-zenoh"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "absent"
+    return out

@@ -127,7 +127,8 @@ def main() -> int:
         {"command": " ".join(sys.argv), "scenario": a.scenario, "seed": a.seed,
          "minutes": a.minutes, "ensemble": a.ensemble, "singles": str(singles),
          "cpu_steal": cpu_steal.recorded(out / run_label(BOTH) / "host.json"),
-         "pairings": rows, "summary": summary}, indent=2))  # fmt: skip
+         "versions": cpu_steal.versions(), "pairings": rows, "summary": summary},
+        indent=2))  # fmt: skip
     with (out / "results.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()

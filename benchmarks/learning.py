@@ -170,6 +170,7 @@ def main() -> int:
         "steps": last["transitions"], "updates": last["updates"],
         "samples_per_insert": last["samples_per_insert"], "wall_s": last["elapsed_s"],
         "gaps": last["gaps"], "rejected": last["rejected"],
+        "versions": cpu_steal.versions(),
         "cpu_steal": cpu_steal.recorded(out / "host.json"),
     }  # fmt: skip
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

@@ -213,7 +213,7 @@ def main() -> int:
                "sides": {side_a: measure_a, side_b: measure_b},
                "cpu_steal": {run_label(k): cpu_steal.recorded(out / run_label(k) / "host.json")
                              for k in runs},
-               "pairings": rows}  # fmt: skip
+               "versions": cpu_steal.versions(), "pairings": rows}  # fmt: skip
     (out / "matches.json").write_text(json.dumps(summary, indent=2))
     with (out / "matches.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))

@@ -17,9 +17,11 @@ under `marl up`, and a checkpoint moves freely between the two.
 from __future__ import annotations
 
 import collections
+import difflib
 import inspect
 import re
 import sys
+import typing
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any, ClassVar
@@ -59,6 +61,16 @@ class Agent:
 
     def __init__(self, agents: str | Iterable[str] | None = None, **settings: Any):
         self.agents = [agents] if isinstance(agents, str) else list(agents or [])
+        hints = typing.get_type_hints(config_mod.AlgoConfig)
+        for key, value in settings.items():
+            where = f"{type(self).__name__}({key}=...)"
+            if key in config_mod.RUN_WIDE:
+                raise ConfigError(
+                    f"{where}: {key} holds for the whole run; pass MARL(algo={{{key!r}: ...}})"
+                )
+            if key not in hints or key == "name":
+                raise ConfigError(f"{where}: unknown setting{_suggest(key, set(hints) - {'name'})}")
+            config_mod.check_value(where, value, hints[key], f"algo.{key}")
         self.settings = settings
 
     def table(self) -> dict[str, Any]:
@@ -139,13 +151,42 @@ class Frozen(Agent):
         return {**out, "source": self.source} if self.source else out
 
 
+# Keywords of the package this API grew from (marl: DQNAgent(model, obs_s, act_s, ...),
+# MARL(agents_list=[...]).learn(env, nb_timesteps=...)), and what says the same here.
+_FORMER = {
+    "name": "a team's name is its key in MARL(agents={name: kind})",
+    "model": "the networks are built from the spaces; hidden=N sets their width",
+    "lr": "use actor_lr= and critic_lr=",
+    "experience": "replay is the run's: MARL(replay={'capacity': N})",
+    "obs_s": "spaces are read off the env",
+    "act_s": "spaces are read off the env",
+    "agents_list": "pass agents={agent name or pattern: kind}",
+    "nb_timesteps": "learn(total_timesteps=N)",
+    "nb_episodes": "test(episodes=N)",
+}
+
+
+def _suggest(key: str, known: Iterable[str]) -> str:
+    """': did you mean ...?' for an unknown keyword, or what replaced a former one."""
+    if key in _FORMER:
+        return f" ({_FORMER[key]})"
+    close = difflib.get_close_matches(key, sorted(known), n=3, cutoff=0.6)
+    return f"; did you mean {' or '.join(close)}?" if close else ""
+
+
 def function_path(fn: Callable[..., Any]) -> str:
     """'module:function' of a function importable by that name; a ConfigError otherwise."""
     module, name = getattr(fn, "__module__", None), getattr(fn, "__qualname__", "")
     if not callable(fn) or not module or not name.isidentifier():
         raise ConfigError(
-            f"a scripted agent must be a function defined at the top level of a module, script "
-            f"or notebook (checkpoints and workers find it by name), got {fn!r}"
+            f"a scripted agent or env factory must be a function defined at the top level of a "
+            f"module (checkpoints, workers and marl eval find it by name), got {fn!r}"
+        )
+    if module == "__main__":
+        raise ConfigError(
+            f"{name} is defined in the script or notebook being run (__main__), which workers, "
+            f"checkpoints and marl eval in other processes cannot import: move it into a module "
+            f"beside the script (e.g. mine.py) and use it as mine.{name}"
         )
     return f"{module}:{name}"
 
@@ -159,7 +200,7 @@ def env_config(env: Any) -> dict[str, Any]:
         if hasattr(env, "agent_iter") or hasattr(env, "last"):
             raise ConfigError(
                 "env is a PettingZoo AEC env: give its parallel form (e.g. "
-                "mpe2.simple_spread_v3.parallel_env())"
+                "mpe2.simple_speaker_listener_v4.parallel_env())"
             )
         raw = getattr(env, "unwrapped", env)
         name = getattr(env, "metadata", {}).get("name", "")
@@ -186,8 +227,9 @@ def env_config(env: Any) -> dict[str, Any]:
     if callable(env):
         return {"name": function_path(env)}
     raise ConfigError(
-        "env must be a PettingZoo ParallelEnv (e.g. mpe2.simple_spread_v3.parallel_env()), an "
-        f"mpe2 scenario name, or a function returning a ParallelEnv; got {type(env).__name__}"
+        "env must be a PettingZoo ParallelEnv (e.g. mpe2.simple_speaker_listener_v4"
+        ".parallel_env()), an mpe2 scenario name, or a function returning a ParallelEnv; got "
+        f"{type(env).__name__}"
     )
 
 
@@ -264,10 +306,15 @@ class MARL:
             data["roster"] = roster(agents)
         if seed is not None:
             data["seed"] = seed
+        known = ("algo", "learner", "replay", "worker", "eval")
         for section, values in sections.items():
-            if section in ("env", "roster", "seed") or not isinstance(values, Mapping):
-                known = "algo, learner, replay, worker, eval"
-                raise ConfigError(f"MARL({section}=...): expected one of {known} as a dict")
+            if section not in known:
+                raise ConfigError(
+                    f"MARL({section}=...): unknown argument{_suggest(section, known)} (sections: "
+                    f"{', '.join(known)}, each a dict)"
+                )
+            if not isinstance(values, Mapping):
+                raise ConfigError(f"MARL({section}=...): expected a dict of [{section}] keys")
             data[section] = {**data.get(section, {}), **values}
         self._start(config_mod.from_dict(data))
 
@@ -292,10 +339,15 @@ class MARL:
         return self._latest[1]
 
     @classmethod
-    def load(cls, path: str | Path) -> MARL:
-        """A system from a checkpoint: one saved here, or a run's checkpoint.pt."""
+    def load(cls, path: str | Path, allow_code: bool = False) -> MARL:
+        """A system from a checkpoint: one saved here, or a run's checkpoint.pt. One whose
+        config names code to import (a 'module:factory' env, scripted functions) is refused
+        unless `allow_code=True`: a checkpoint is data, and may come from anyone."""
         p = Path(path)
-        cfg, _, _ = checkpoint.saved_run(p, checkpoint.load(p))
+        state = checkpoint.load(p)
+        if not allow_code:
+            checkpoint.refuse_code(p, state, "allow_code=True")
+        cfg, _, _ = checkpoint.saved_run(p, state)
         system = cls.__new__(cls)
         system._start(cfg, resume=p)
         return system
@@ -318,14 +370,21 @@ class MARL:
 
     def learn(
         self,
-        total_timesteps: int,
+        total_timesteps: int | None = None,
         progress: bool = True,
         callback: Callable[[MARL, dict[str, float]], None] | None = None,
+        **unknown: Any,
     ) -> MARL:
         """Train until `total_timesteps` joint transitions have been collected in all (counting
         earlier calls and a loaded checkpoint's), holding the config's replay ratio. `progress`
         shows a bar with every team's recent return; `callback(system, losses)` runs after each
         update."""
+        _no_unknown("learn", unknown, ("total_timesteps", "progress", "callback"))
+        if hasattr(total_timesteps, "possible_agents") or hasattr(total_timesteps, "step"):
+            raise ConfigError(
+                "learn(env, ...): the env is given once, to MARL(env, agents=...); learn takes "
+                "total_timesteps"
+            )
         if not isinstance(total_timesteps, int) or total_timesteps < 0:
             raise ConfigError(
                 f"total_timesteps must be a whole number >= 0, got {total_timesteps!r}"
@@ -348,10 +407,16 @@ class MARL:
                 bar.close()
         return self
 
-    def test(self, episodes: int = 100, seed: int | None = None) -> dict[str, Any]:
+    def test(self, episodes: int = 100, seed: int | None = None, **unknown: Any) -> dict[str, Any]:
         """Evaluation without exploration on `episodes` fixed seeds (the config's eval seed by
         default): the summed return's mean and std, each agent's and team's mean return, and
         the task's measures (e.g. reach on speaker-listener)."""
+        _no_unknown("test", unknown, ("episodes", "seed"))
+        if hasattr(episodes, "possible_agents") or hasattr(episodes, "step"):
+            raise ConfigError(
+                "test(env, ...): the env is given once, to MARL(env, agents=...); test takes "
+                "episodes"
+            )
         if not isinstance(episodes, int) or episodes < 1:
             raise ConfigError(f"episodes must be a whole number >= 1, got {episodes!r}")
         start = self.config.eval.seed if seed is None else seed
@@ -401,6 +466,11 @@ class MARL:
         names = self.spec.names
         teams = ", ".join(f"{t.name}: {t.kind} {[names[i] for i in t.members]}" for t in self.teams)
         return f"MARL({self.spec.env}, {teams}, {self.timesteps} timesteps)"
+
+
+def _no_unknown(method: str, unknown: Mapping[str, Any], known: Iterable[str]) -> None:
+    for key in unknown:
+        raise ConfigError(f"{method}({key}=...): unknown argument{_suggest(key, known)}")
 
 
 class _Progress:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import tomllib
 import types
 import typing
@@ -349,7 +350,7 @@ _CHOICES = {
 }
 
 
-def _check_value(name: str, value: Any, hint: Any, choices_of: str = "") -> Any:
+def check_value(name: str, value: Any, hint: Any, choices_of: str = "") -> Any:
     """`name` is the dotted key (e.g. algo.actor_lr) used in messages; `choices_of` the key whose
     choices apply, where it is not `name` (a roster team's algo keys)."""
     key = name.rsplit(".", 1)[-1]
@@ -371,6 +372,8 @@ def _check_value(name: str, value: Any, hint: Any, choices_of: str = "") -> Any:
     if not ok:
         want = getattr(hint, "__name__", str(hint))
         raise ConfigError(f"{name} must be {want}, got {value!r}")
+    if hint is float and not math.isfinite(value):
+        raise ConfigError(f"{name} must be a finite number, got {value!r}")
     if key in _POSITIVE and value <= 0:
         raise ConfigError(f"{name} must be > 0, got {value!r}")
     if key in _NON_NEGATIVE and value < 0:
@@ -385,7 +388,8 @@ def _check_value(name: str, value: Any, hint: Any, choices_of: str = "") -> Any:
         raise ConfigError(f"{name} must be at most {MAX_ENSEMBLE}, got {value!r}")
     choices = _CHOICES.get(choices_of or name)
     if choices and value not in choices:
-        raise ConfigError(f"{name} must be one of {', '.join(choices)}, got {value!r}")
+        shown = ", ".join(c if c else '"" (the default)' for c in choices)
+        raise ConfigError(f"{name} must be one of {shown}, got {value!r}")
     return value
 
 
@@ -405,7 +409,7 @@ def _build_team(name: str, data: Any) -> TeamConfig:
     own: dict[str, Any] = {}
     for key in ("function", "checkpoint", "source"):
         if key in data:
-            own[key] = _check_value(f"{where}.{key}", data.pop(key), str)
+            own[key] = check_value(f"{where}.{key}", data.pop(key), str)
     if kind == "scripted" and not own.get("function"):
         raise ConfigError(f"{where}: a scripted team needs function = 'package.module:function'")
     if kind == "frozen" and not own.get("checkpoint"):
@@ -424,7 +428,7 @@ def _build_team(name: str, data: Any) -> TeamConfig:
                 {"agents", "kind", "function", "checkpoint", "source", *hints} - {"name"}
             )
             raise ConfigError(f"unknown key '{where}.{key}' (known: {', '.join(known)})")
-        algo[key] = _check_value(f"{where}.{key}", value, hints[key], f"algo.{key}")
+        algo[key] = check_value(f"{where}.{key}", value, hints[key], f"algo.{key}")
     return TeamConfig(tuple(agents), kind, algo=types.MappingProxyType(algo), **own)
 
 
@@ -449,7 +453,7 @@ def _build(cls: type, data: Mapping[str, Any], section: str) -> Any:
                 raise ConfigError(f"[{name}] must be a table, got {value!r}")
             kwargs[key] = _build(hint, value, name)  # type: ignore[arg-type]
         else:
-            kwargs[key] = _check_value(name, value, hint)
+            kwargs[key] = check_value(name, value, hint)
     return cls(**kwargs)
 
 

@@ -150,7 +150,10 @@ def evaluate(
 
     All episodes run in lockstep, one env each, so the result depends only on the policies.
     """
-    venv = VectorEnv(cfg, spec, [seed + i for i in range(episodes)], task_measure(cfg.name))
+    venv = VectorEnv(cfg, spec, [seed + i for i in range(episodes)])
+    # By the scenario's own name, so an mpe2 env made by a 'module:factory' is measured too.
+    own = str(getattr(venv.envs[0], "metadata", {}).get("name", ""))
+    venv.measure = task_measure(cfg.name) or task_measure(own)
     try:
         venv.reset()
         first: dict[int, Episode] = {}  # the first episode of each env: the one on its seed

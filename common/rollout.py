@@ -16,7 +16,7 @@ from marl_zenoh.algorithms.kinds import policy_for
 from marl_zenoh.config import ConfigError, EnvConfig
 from marl_zenoh.replay import Transitions, concat, select
 from marl_zenoh.roster import Team
-from marl_zenoh.specs import EnvSpec, flatten_obs, make_env
+from marl_zenoh.specs import EnvSpec, flatten_obs, left_mid_episode, make_env
 
 
 def team_seed(seed: int, index: int) -> int:
@@ -171,11 +171,7 @@ class VectorEnv:
         for k, env in enumerate(self.envs):
             o, r, te, tr, _ = env.step(per_env[k])
             if not o.keys() >= self.name_set:
-                missing = [name for name in names if name not in o]
-                raise RuntimeError(
-                    f"env {spec.env}: agents {missing} left mid-episode; only envs whose agents "
-                    "all stay until the episode ends are supported"
-                )
+                raise left_mid_episode(spec.env, [n for n in names if n not in o], self.lengths[k])
             if self.measure is not None:
                 running = self.running[k]
                 if self.measure.per_step is not None:

@@ -40,6 +40,15 @@ def space_kind(agent: AgentSpec) -> str:
     return "discrete" if agent.discrete else "box"
 
 
+def fits(kind: str, spec: EnvSpec, agent: int) -> bool:
+    """Beyond the space's kind: a human drives MPE movement only (through `marl play`)."""
+    if kind != "human":
+        return True
+    a = spec.agents[agent]
+    mpe = ":" not in spec.env
+    return mpe and not a.nvec and (a.act_dim == 5 if a.discrete else a.act_dim >= 5)
+
+
 @dataclass(frozen=True)
 class Team:
     name: str
@@ -98,7 +107,7 @@ def resolve(cfg: RunConfig, spec: EnvSpec) -> list[Team]:
         for i in members[name]:
             space = space_kind(spec.agents[i])
             if space not in SPACES[entry.kind]:
-                able = [k for k, s in SPACES.items() if space in s]
+                able = [k for k, s in SPACES.items() if space in s and fits(k, spec, i)]
                 raise ConfigError(
                     f"agent {spec.agents[i].name}: kind {entry.kind} (team {name}) cannot act in "
                     f"{spec.agents[i].space_name}; kinds that can: {', '.join(able)}"

@@ -157,8 +157,10 @@ def make_env(cfg: EnvConfig) -> Any:
         kwargs.setdefault("max_cycles", cfg.max_cycles)
         try:
             env = factory(**kwargs)
-        except TypeError as e:
-            raise ConfigError(f"env {name!r}: {e}") from None
+        except Exception as e:  # the factory is the user's code: any failure is theirs to see
+            raise ConfigError(
+                f"env {name!r}: the factory failed ({type(e).__name__}: {e})"
+            ) from None
         if not all(hasattr(env, k) for k in ("possible_agents", "reset", "step", "action_space")):
             raise ConfigError(f"env {name!r}: the factory did not return a PettingZoo ParallelEnv")
         return env
@@ -170,12 +172,39 @@ def make_env(cfg: EnvConfig) -> Any:
     try:
         module = importlib.import_module(f"mpe2.{name}")
     except ImportError:
-        raise ConfigError(f"unknown env {name!r}: mpe2 has no scenario by that name") from None
+        raise ConfigError(f"unknown env {name!r}: {_other_versions(name)}") from None
     kwargs.setdefault("continuous_actions", True)
     try:
         return module.parallel_env(max_cycles=cfg.max_cycles, **kwargs)
     except TypeError as e:
         raise ConfigError(f"env.options for {name!r}: {e}") from None
+
+
+def _other_versions(name: str) -> str:
+    """What the installed mpe2 has in place of a scenario it lacks, and the mpe2 releases this
+    package's configs and results were made on (its declared requirement)."""
+    import pkgutil
+    from importlib import metadata
+
+    import mpe2
+
+    base = name.rsplit("_v", 1)[0]
+    have = sorted(
+        m.name for m in pkgutil.iter_modules(mpe2.__path__) if m.name.rsplit("_v", 1)[0] == base
+    )
+    try:
+        version = metadata.version("mpe2")
+        wanted = next(
+            (r for r in metadata.requires("marl-zenoh") or [] if r.startswith("mpe2")), "mpe2"
+        )
+    except metadata.PackageNotFoundError:  # pragma: no cover - run from a source tree
+        version, wanted = "?", "mpe2"
+    if not have:
+        return f"mpe2 {version} has no scenario by that name"
+    return (
+        f"mpe2 {version} has {', '.join(have)} instead; this project's configs and results are "
+        f"made for {wanted} (pip install '{wanted}')"
+    )
 
 
 def _obs_layout(name: str, space: Any) -> tuple[int, dict[str, Any] | None]:
@@ -243,9 +272,33 @@ def spec_from_env(env: Any, cfg: EnvConfig) -> EnvSpec:
     return EnvSpec(cfg.name, cfg.max_cycles, tuple(agents))
 
 
+def left_mid_episode(env: str, gone: list[str], step: int) -> ConfigError:
+    return ConfigError(
+        f"env {env}: agent(s) {', '.join(gone)} left the episode at step {int(step) + 1}; "
+        "every agent must stay until the episode ends (all truncated or terminated together)"
+    )
+
+
+def _probe_episode(env: Any, spec: EnvSpec) -> None:
+    """One episode of uniform actions, so an env whose agents leave mid-episode (which the
+    joint replay cannot hold) is refused before anything starts, not after minutes."""
+    names = set(spec.names)
+    env.reset(seed=0)
+    for step in range(spec.max_cycles):
+        actions = {a.name: env.action_space(a.name).sample() for a in spec.agents}
+        obs, _, term, trunc, _ = env.step(actions)
+        if not obs.keys() >= names:
+            raise left_mid_episode(spec.env, [n for n in spec.names if n not in obs], step)
+        if all(term.get(n, False) or trunc.get(n, False) for n in names):
+            return
+
+
 def env_spec(cfg: EnvConfig) -> EnvSpec:
+    """The spec of the env `cfg` makes, after one probe episode that checks it fits."""
     env = make_env(cfg)
     try:
-        return spec_from_env(env, cfg)
+        spec = spec_from_env(env, cfg)
+        _probe_episode(env, spec)
+        return spec
     finally:
         env.close()

@@ -80,3 +80,30 @@ class Matching(ParallelEnv):  # type: ignore[misc]
 
 def matching(max_cycles: int = 10) -> Matching:
     return Matching(max_cycles)
+
+
+class Leaving(Matching):
+    """Matching, except that pointer_0 leaves the episode after `leave_at` steps (it is done
+    and gone from the dicts, as PettingZoo envs whose agents die do)."""
+
+    def __init__(self, max_cycles: int = 10, leave_at: int = 3):
+        super().__init__(max_cycles)
+        self.leave_at = leave_at
+
+    def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        out = super().step(actions)
+        if self.t >= self.leave_at:
+            self.agents = ["matcher_0"]
+            return tuple({k: v for k, v in d.items() if k in self.agents} for d in out)  # type: ignore[return-value]
+        return out
+
+
+def leaving(max_cycles: int = 10) -> Leaving:
+    return Leaving(max_cycles)
+
+
+def speaker_listener(max_cycles: int = 25) -> Any:
+    """An mpe2 scenario made by a factory, as a user wraps one."""
+    import mpe2.simple_speaker_listener_v4 as sl
+
+    return sl.parallel_env(max_cycles=max_cycles, continuous_actions=False)

@@ -183,8 +183,8 @@ def test_teams_by_pattern_and_default_maddpg() -> None:
             "kind dqn (team speaker_0) cannot act in Box",
         ),
         (lambda: MARL(discrete_env(), agents={"speaker_0": lambda o: 0}), "top level of a module"),
-        (lambda: MARL(discrete_env(), agents={"speaker_0": DQN(lr=3)}), "unknown key"),
-        (lambda: MARL(discrete_env(), algo=3), "expected one of algo"),
+        (lambda: MARL(discrete_env(), agents={"speaker_0": DQN(lr=3)}), "unknown setting"),
+        (lambda: MARL(discrete_env(), algo=3), "expected a dict of [algo] keys"),
         (lambda: MARL(discrete_env(), agents=["speaker_0"]), "agents must map"),
         (lambda: MARL.load("/nonexistent/sl.pt"), "not found"),
     ],
@@ -220,3 +220,66 @@ def test_any_parallel_env_by_its_factory() -> None:
     assert system.updates > 0 and np.isfinite(system.test(episodes=2)["return"])
     with pytest.raises(ConfigError, match="pass the function that makes it"):
         MARL(matching(max_cycles=5))
+
+
+def test_a_function_of_the_running_script_is_refused_where_it_is_given() -> None:
+    """Workers, checkpoints and `marl eval` in other processes cannot import __main__."""
+
+    def policy(obs: np.ndarray) -> int:
+        return 0
+
+    def make(max_cycles: int = 25):
+        return discrete_env()
+
+    policy.__module__ = make.__module__ = "__main__"  # as a function of a script or notebook
+    policy.__qualname__, make.__qualname__ = "policy", "make"
+    for build in (lambda: MARL(discrete_env(), agents={"speaker_0": policy}),
+                  lambda: MARL(make)):  # fmt: skip
+        with pytest.raises(ConfigError, match=r"\(__main__\).*move it into a module") as err:
+            build()
+        assert "\n" not in str(err.value)
+
+
+def test_an_mpe2_env_from_a_factory_keeps_its_task_measures() -> None:
+    from tests.envs import speaker_listener
+
+    system = MARL(speaker_listener, agents={"speaker_0": Random(), "listener_0": Random()},
+                  **TINY)  # fmt: skip
+    result = system.test(episodes=3)
+    assert {"reach", "distance"} <= result.keys()
+
+
+def test_an_env_whose_agents_leave_is_refused_before_training() -> None:
+    from tests.envs import leaving
+
+    with pytest.raises(ConfigError, match=r"pointer_0 left the episode at step 3") as err:
+        MARL(leaving, **TINY)
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (
+            lambda: DQN(name="speaker"),
+            r"DQN\(name=...\): unknown setting \(a team's name is its key",
+        ),
+        (lambda: DQN(model=object()), r"hidden=N sets their width"),
+        (lambda: DQN(lr=1e-3), r"use actor_lr= and critic_lr="),
+        (lambda: MADDPG(actr_lr=1e-3), r"did you mean actor_lr"),
+        (lambda: MADDPG(actor_lr="fast"), r"actor_lr=...\) must be float"),
+        (lambda: MADDPG(gamma=0.9), r"whole run; pass MARL\(algo=\{'gamma': ...\}\)"),
+        (lambda: MARL(discrete_env(), agents_list=[DQN()]), r"pass agents=\{agent name"),
+        (lambda: MARL(discrete_env(), learnr={}), r"did you mean learner\?"),
+        (
+            lambda: two_kinds().learn(discrete_env(), nb_timesteps=10),
+            r"nb_timesteps.*total_timesteps",
+        ),
+        (lambda: two_kinds().learn(discrete_env()), r"the env is given once, to MARL"),
+        (lambda: two_kinds().test(nb_episodes=3), r"test\(episodes=N\)"),
+    ],
+)
+def test_keywords_of_the_original_package_fail_where_written(make, message) -> None:
+    with pytest.raises(ConfigError, match=message) as err:
+        make()
+    assert "\n" not in str(err.value)

@@ -79,5 +79,30 @@ def test_unknown_env_is_a_clear_error() -> None:
 
     with pytest.raises(ConfigError, match="unknown env 'cartpole'"):
         env_spec(config.from_dict({"env": {"name": "cartpole"}}).env)
-    with pytest.raises(ConfigError, match="mpe2 has no scenario"):
+    with pytest.raises(ConfigError, match=r"mpe2 [\d.]+ has no scenario"):
         env_spec(config.from_dict({"env": {"name": "simple_nothing_v1"}}).env)
+
+
+def test_an_empty_choice_is_shown_as_the_default() -> None:
+    with pytest.raises(ConfigError, match=r'must be one of "" \(the default\), relaxed, ou'):
+        config.from_dict({"algo": {"exploration": "soft"}})
+
+
+def test_a_scenario_version_the_installed_mpe2_lacks_names_the_one_it_has() -> None:
+    """mpe2 renames scenarios between releases (simple_spread_v3 became _v4 in 1.2)."""
+    from importlib import metadata
+
+    from marl_zenoh.specs import make_env
+
+    have = "simple_spread_v3" if metadata.version("mpe2") < "1.2" else "simple_spread_v4"
+    other = "simple_spread_v4" if have == "simple_spread_v3" else "simple_spread_v3"
+    with pytest.raises(ConfigError, match=rf"mpe2 [\d.]+ has {have} instead; .* made for mpe2"):
+        make_env(config.EnvConfig(name=other))
+
+
+@pytest.mark.parametrize("key", ["learner.samples_per_insert", "learner.max_seconds",
+                                 "algo.actor_lr", "algo.tau", "algo.noise_sigma"])  # fmt: skip
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf"])
+def test_non_finite_numbers_are_refused(key: str, value: str) -> None:
+    with pytest.raises(ConfigError, match=rf"{key} must be a finite number, got -?(nan|inf)"):
+        config.from_dict({}, [f"{key}={value}"])

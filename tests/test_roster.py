@@ -264,3 +264,24 @@ def test_per_team_figures_in_evaluation() -> None:
     assert r["teams"]["good"] == pytest.approx(r["agents"]["agent_0"] + r["agents"]["agent_1"])
     assert r["return"] == pytest.approx(sum(r["agents"].values()))
     assert {"good_success", "adversary_success"} <= set(r)
+
+
+def test_kinds_that_can_act_leave_out_a_human_where_marl_play_cannot_drive() -> None:
+    from tests.envs import matching
+
+    cfg = run({"env": {"name": "tests.envs:matching"},
+               "roster": {"m": {"agents": "matcher_0", "kind": "maddpg"},
+                          "p": {"agents": "pointer_0", "kind": "dqn"}}})  # fmt: skip
+    with pytest.raises(ConfigError, match=r"pointer_0: kind dqn .* kinds that can: (?!.*human)"):
+        resolve(cfg, env_spec(cfg.env))
+    assert matching  # the env the config names
+
+
+def test_resuming_a_checkpoint_of_another_env_names_the_two_envs(tmp_path: Path) -> None:
+    sl = run({"env": {"name": "simple_speaker_listener_v4"}, "algo": {"hidden": 8}})
+    path = tmp_path / "sl.pt"
+    LearnerCore(sl, env_spec(sl.env)).save(path)
+    adv = run({**ADVERSARY, "algo": {"hidden": 8}})
+    with pytest.raises(ConfigError, match=r"a checkpoint of env simple_speaker_listener_v4, and "
+                                          r"this run is on simple_adversary_v3$"):  # fmt: skip
+        LearnerCore(adv, env_spec(adv.env)).load(path)
