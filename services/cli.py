@@ -5,9 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import queue
+import secrets
 import socket
 import sys
+import time
 from pathlib import Path
+from typing import Any
 
 from marl_zenoh import config as config_mod
 from marl_zenoh.bus import BusError, Link
@@ -131,6 +135,12 @@ def parser() -> argparse.ArgumentParser:
     p = sub.add_parser("scale", help="ask a running `marl up` for N workers")
     p.add_argument("workers", type=int)
     _add_bus(p)
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=5.0,
+        help="seconds to wait for the launcher's answer (default 5)",
+    )
     return ap
 
 
@@ -200,20 +210,90 @@ def _dispatch(a: argparse.Namespace) -> int:
 
         return play.run_cli(config_mod.load(a.config, a.set), a.human, a.checkpoint, a.episodes)
     if a.cmd == "scale":
-        from marl_zenoh import bus, wire
-        from marl_zenoh.services.runtime import load_secret
-
-        signer = wire.Signer(load_secret())
-        session = bus.open_client(_link(a))
-        try:
-            key = bus.Keys(a.run).ctl("scale")
-            data = wire.encode_json({"workers": a.workers})
-            bus.put(bus.request_publisher(session, key), data, signer.tag(key, data))
-        finally:
-            session.close()
-        print(f"asked run {a.run!r} for {a.workers} workers")
-        return 0
+        return _scale(a)
     raise AssertionError(a.cmd)
+
+
+def scale_answer(data: bytes, request: str) -> dict[str, Any] | None:
+    """A launcher's answer on ctl/scale_ack to `request`, its fields checked: {"workers": N,
+    "was": M} or {"refused": reason, "detail": ...}; None for an answer to another request."""
+    from marl_zenoh import wire
+
+    obj = wire.decode_json(data, wire.MAX_CTL_BYTES)
+    if obj.get("request") != request:
+        return None
+    if "refused" in obj:
+        if not (isinstance(obj["refused"], str) and isinstance(obj.get("detail"), str)):
+            raise wire.WireError("bad_type", "refused and detail must be strings")
+        return {"refused": obj["refused"][:64], "detail": obj["detail"][:200]}
+    counts = [obj.get("workers"), obj.get("was")]
+    if not all(isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= 1024 for n in counts):
+        raise wire.WireError("bad_type", "workers and was must be counts")
+    return {"workers": obj["workers"], "was": obj["was"]}
+
+
+def _scale(a: argparse.Namespace) -> int:
+    """`marl scale N`: put the request on ctl/scale, then wait for the launcher's answer on
+    ctl/scale_ack; 0 once it scaled, 1 (with one line saying why) when none did."""
+    from marl_zenoh import bus, wire
+    from marl_zenoh.services.runtime import load_secret
+
+    if a.timeout <= 0:
+        raise ConfigError(f"--timeout must be > 0, got {a.timeout}")
+    signer = wire.Signer(load_secret())
+    keys = bus.Keys(a.run)
+    request = secrets.token_hex(8)
+    answers: queue.Queue[tuple[str, bytes, bytes | None]] = queue.Queue()
+    got: dict[str, Any] | None = None
+    unverified = ""  # why an answer heard was not taken: its signature, or malformed
+    session = bus.open_client(_link(a))
+    try:
+        # Subscribed before the request goes out, so no answer can come before it listens.
+        sub = bus.subscribe_signed(
+            session, keys.ctl("scale_ack"), lambda k, d, t: answers.put((k, d, t))
+        )
+        key = keys.ctl("scale")
+        data = wire.encode_json({"workers": a.workers, "request": request})
+        bus.put(bus.request_publisher(session, key), data, signer.tag(key, data))
+        deadline = time.monotonic() + a.timeout
+        while got is None and (left := deadline - time.monotonic()) > 0:
+            try:
+                ack_key, ack, tag = answers.get(timeout=left)
+            except queue.Empty:
+                break
+            try:
+                answer = scale_answer(ack, request)
+                if answer is not None:
+                    signer.check(ack_key, ack, tag)
+                    got = answer
+            except wire.WireError as e:
+                unverified = f"{e.reason}: {e.detail}"
+        del sub
+    finally:
+        session.close()
+    if got is not None and "refused" not in got:
+        print(f"run {a.run!r} now has {got['workers']} workers (was {got['was']})")
+        return 0
+    if got is not None:
+        why = f"the launcher of run {a.run!r} refused it ({got['refused']}: {got['detail']})"
+        if got["refused"] == "bad_signature" and not signer.enabled:
+            why += (
+                f"; this command has no run secret: set {wire.SECRET_FILE_ENV}=<run-dir>/run.secret"
+                f" as `marl up` printed (or {wire.SECRET_ENV})"
+            )
+    elif unverified:
+        why = (
+            f"an answer came for run {a.run!r} that this command cannot accept ({unverified}), "
+            f"and no other within {a.timeout:g} s: is this command's run secret the run's, as "
+            "`marl up` printed?"
+        )
+    else:
+        why = (
+            f"no launcher of run {a.run!r} answered within {a.timeout:g} s: is `marl up --run "
+            f"{a.run}` running behind {', '.join(a.connect)}?"
+        )
+    print(f"marl scale: error: {why}", file=sys.stderr)
+    return 1
 
 
 def code_in_checkpoint(state: dict[str, object]) -> list[str]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import queue
 import secrets
 import signal
 import socket
@@ -141,9 +142,11 @@ class Launcher:
                 args += ["--envs", str(self.envs)]
             self.workers.append(Child(name, args, self.log_dir, self.env))
             log.info("started worker %s (pid %d)", name, self.workers[-1].proc.pid)
-        while len(self.workers) > n:
-            w = self.workers.pop()
-            w.signal(signal.SIGTERM)
+        stopping = []
+        while len(self.workers) > n:  # all told at once, so scaling down takes one stop's time
+            stopping.append(self.workers.pop())
+            stopping[-1].signal(signal.SIGTERM)
+        for w in stopping:
             w.wait(20)
             log.info("stopped worker %s", w.name)
 
@@ -200,6 +203,16 @@ def progress_line(st: dict[str, Any], ev: dict[str, Any] | None) -> str:
     return line
 
 
+def request_id(data: bytes) -> str:
+    """The id a ctl/scale request carries (`marl scale` sends one), echoed in the answer so the
+    asker knows the answer is to its request; "" when there is none."""
+    try:
+        ident = wire.decode_json(data, wire.MAX_CTL_BYTES).get("request")
+    except wire.WireError:
+        return ""
+    return ident if isinstance(ident, str) and wire.valid_name(ident) else ""
+
+
 def run(
     config_args: list[str],
     workers: int,
@@ -232,13 +245,28 @@ def run(
         latest: dict[str, Any] = {}
 
         refused = OncePerReason("scale request")
+        # Scale requests, in order, for the main thread (which starts and stops workers): (id,
+        # workers) or (id, WireError) for a refused one; bounded, so a flood cannot grow it.
+        scale_requests: queue.Queue[tuple[str, int | wire.WireError]] = queue.Queue(64)
+        # Each request is answered on ctl/scale_ack, signed: `marl scale` waits for it. DROP
+        # like all control, so no stalled asker can block this loop.
+        ack_key = keys.ctl("scale_ack")
+        ack_pub = bus.control_publisher(session, ack_key)
 
         def on_scale(key: str, data: bytes, tag: bytes | None) -> None:
+            request: int | wire.WireError
             try:  # an operator's, signed with the run secret like everything else in the run
                 signer.check(key, data, tag)
-                latest["scale"] = wire.decode_scale(data)
+                request = wire.decode_scale(data)
             except wire.WireError as e:
                 refused(e.reason, e.detail)
+                request = e
+            with contextlib.suppress(queue.Full):
+                scale_requests.put_nowait((request_id(data), request))
+
+        def answer(ident: str, body: dict[str, Any]) -> None:
+            data = wire.encode_json({"request": ident, **body})
+            bus.put(ack_pub, data, signer.tag(ack_key, data))
 
         def on_eval(_key: str, data: bytes) -> None:
             with contextlib.suppress(wire.WireError):
@@ -255,10 +283,15 @@ def run(
         while not stop.wait(0.2):
             if not learner.alive():
                 break
-            if "scale" in latest:
-                n = latest.pop("scale")
-                print(f"scaling to {n} workers", flush=True)
-                launcher.scale(n)
+            while not scale_requests.empty():
+                ident, request = scale_requests.get_nowait()
+                if isinstance(request, wire.WireError):
+                    answer(ident, {"refused": request.reason, "detail": request.detail})
+                    continue
+                was = sum(w.alive() for w in launcher.workers)
+                print(f"scaling to {request} workers", flush=True)
+                launcher.scale(request)
+                answer(ident, {"workers": len(launcher.workers), "was": was})
             for w in [w for w in launcher.workers if not w.alive()]:
                 print(f"worker {w.name} exited with {w.proc.returncode}: {w.tail(2)}", flush=True)
                 launcher.workers.remove(w)

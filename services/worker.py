@@ -143,7 +143,22 @@ class Credit:
         self.sent = 0  # in the current epoch
         self.received = Received("credit message")
         self.refused = self.received.refused
+        # Credit came signed while this worker has no secret: the learner refuses everything it
+        # sends (bad_signature), so waiting for credit waits forever.
+        self.no_secret_for_signed_run = False
         trust.on_gone.append(self.void)
+
+    def _signed_run(self) -> None:
+        with self.cond:
+            first, self.no_secret_for_signed_run = not self.no_secret_for_signed_run, True
+        if first:
+            log.error(
+                "the learner signs its messages but this worker has no run secret: its "
+                "transitions are refused (bad_signature); give it the run's secret (%s=FILE as "
+                "`marl up` printed, <run-dir>/run.secret, or %s)",
+                wire.SECRET_FILE_ENV,
+                wire.SECRET_ENV,
+            )
 
     def void(self, learner: str) -> None:
         """The learner's token went (it died, or the link to the router did): its credit buys
@@ -154,11 +169,18 @@ class Credit:
                 self.limit = self.sent
 
     def offer(self, key: str, data: bytes, tag: bytes | None = None) -> None:
+        if tag is not None and not self.trust.signer.enabled:
+            self._signed_run()
         try:
             self.trust.signer.check(key, data, tag)
             learner, mine = wire.decode_credit(data, self.worker)
         except wire.WireError as e:
             self.refused(e.reason, e.detail)
+            return
+        if not self.trust.learner:
+            # Not yet acting with any learner's weights (a worker joining a running run hears
+            # credit first): nothing to spend it on, nor anyone to prefer; the learner re-sends.
+            self.received.count("before_weights")
             return
         if learner != self.trust.learner:  # only the learner whose weights we act with
             self.refused("other_learner", f"credit from {learner}")
@@ -393,7 +415,10 @@ def _loop(
             "return_recent": rets,
             "exploration": rollout.policy.exploration(),
             "received": {name: r.snapshot() for name, r in received.items()},
-        }
+            # "missing": the learner signs, this worker cannot, so all it sends is refused
+            "secret": "missing" if credit.no_secret_for_signed_run else
+                      "held" if signer.enabled else "none",
+        }  # fmt: skip
         metrics_pub.put(wire.encode_json(record))
         last_report, steps_at_report = now, rollout.steps
 
@@ -414,8 +439,12 @@ def _loop(
                     load_weights(rollout.policy, msg)
                 report()
                 if time.monotonic() - last_log > 2 * WAIT_LOG_S:
-                    log.info("no credit from the learner for %.0f s: waiting (is it running?)",
-                             time.monotonic() - since)  # fmt: skip
+                    why = "(is it running?)"
+                    if credit.no_secret_for_signed_run:
+                        why = ("(the learner signs its messages and this worker has no run "
+                               "secret: its transitions are refused)")  # fmt: skip
+                    log.info("no credit from the learner for %.0f s: waiting %s",
+                             time.monotonic() - since, why)  # fmt: skip
                     last_log = time.monotonic()
             continue
         if not pending_n:
