@@ -195,8 +195,14 @@ def _dispatch(a: argparse.Namespace) -> int:
             raise ConfigError(f"--workers must be >= 0, got {a.workers}")
         from marl_zenoh.services.worker import acting_policy
 
-        acting_policy(config_mod.load(a.config, a.set), 0)  # fail here, not in every child
+        cfg = config_mod.load(a.config, a.set)
+        policy = acting_policy(cfg, 0)  # fail here, not in every child
         run_dir = Path(a.run_dir or f"runs/{a.run}")
+        if a.resume and (run_dir / "checkpoint.pt").exists():  # before anything starts
+            from marl_zenoh import checkpoint
+
+            path = run_dir / "checkpoint.pt"
+            checkpoint.check_fits(path, checkpoint.load(path), policy.spec, policy.teams)
         if not a.resume and (run_dir / "checkpoint.pt").exists():
             raise ConfigError(
                 f"{run_dir} already holds a run: pass --resume to continue it, or "
@@ -296,23 +302,6 @@ def _scale(a: argparse.Namespace) -> int:
     return 1
 
 
-def code_in_checkpoint(state: dict[str, object]) -> list[str]:
-    """What a checkpoint's stored config would import: a 'module:factory' env, scripted teams'
-    functions. A checkpoint is data; running code named in one needs the user's consent."""
-    cfg = state.get("config")
-    if not isinstance(cfg, dict):
-        return []
-    found = []
-    env = cfg.get("env")
-    if isinstance(env, dict) and ":" in str(env.get("name", "")):
-        found.append(f"env.name = {env['name']!r}")
-    roster = cfg.get("roster")
-    for name, team in roster.items() if isinstance(roster, dict) else []:
-        if isinstance(team, dict) and team.get("function"):
-            found.append(f"roster.{name}.function = {team['function']!r}")
-    return found
-
-
 def _eval(a: argparse.Namespace) -> int:
     if a.checkpoint:
         return _eval_checkpoint(a)
@@ -338,12 +327,9 @@ def _eval_checkpoint(a: argparse.Namespace) -> int:
     if a.episodes is not None and a.episodes < 1:
         raise ConfigError(f"--episodes must be >= 1, got {a.episodes}")
     gif = check_gif_path(a.render) if a.render else None  # before a long evaluation
-    code = code_in_checkpoint(checkpoint.load(Path(a.checkpoint)))
-    if code and not a.allow_code:
-        raise ConfigError(
-            f"{a.checkpoint} names code to import ({'; '.join(code)}): pass --allow-code "
-            "if you trust where the checkpoint came from"
-        )
+    if not a.allow_code:
+        checkpoint.refuse_code(Path(a.checkpoint), checkpoint.load(Path(a.checkpoint)),
+                               "--allow-code")  # fmt: skip
 
     cfg, spec, policy = policy_from_checkpoint(Path(a.checkpoint))
     if gif is not None:
