@@ -444,15 +444,61 @@ MAX_CTL_BYTES = 1 << 16
 MAX_CREDIT_BYTES = 1 << 18
 
 
+# What a JSON record (metrics, status, eval) may hold: anything a reader formats or adds up
+# stays finite and fits a float; strings fit one line of a log or a table.
+MAX_JSON_INT = 1 << 62
+MAX_JSON_FLOAT = 1e18
+MAX_JSON_STR = 1024
+
+
+def _json_int(text: str) -> int:
+    if len(text) > 20 or abs(value := int(text)) > MAX_JSON_INT:
+        raise WireError("bad_value", f"integer {text[:24]}... out of range")
+    return value
+
+
+def _json_float(text: str) -> float:
+    value = float(text)
+    if not abs(value) <= MAX_JSON_FLOAT:
+        raise WireError("bad_value", f"number {text[:24]} out of range")
+    return value
+
+
+def _json_constant(text: str) -> float:
+    raise WireError("bad_value", f"{text} is not a finite number")
+
+
+def _json_strings(obj: Any) -> None:
+    if isinstance(obj, str):
+        if len(obj) > MAX_JSON_STR:
+            raise WireError("bad_value", f"a string of {len(obj)} characters")
+    elif isinstance(obj, dict):
+        for k, v in obj.items():
+            _json_strings(k)
+            _json_strings(v)
+    elif isinstance(obj, list):
+        for v in obj:
+            _json_strings(v)
+
+
 def decode_json(data: bytes, max_bytes: int = 1 << 20) -> dict[str, Any]:
+    """A JSON object from the bus, every number finite and in range and every string short,
+    so whoever formats it cannot fail on what a client sent."""
     if len(data) > max_bytes:
         raise WireError("too_large", f"{len(data)} bytes > {max_bytes}")
     try:
-        obj = json.loads(data)
+        obj = json.loads(data, parse_int=_json_int, parse_float=_json_float,
+                         parse_constant=_json_constant)  # fmt: skip
+    except WireError:
+        raise
     except (ValueError, UnicodeDecodeError, RecursionError) as e:
         raise WireError("not_json", str(e)[:120]) from None
     if not isinstance(obj, dict):
         raise WireError("bad_type", "JSON message is not an object")
+    try:
+        _json_strings(obj)
+    except RecursionError:
+        raise WireError("not_json", "nested too deeply") from None
     return obj
 
 

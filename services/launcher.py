@@ -245,6 +245,7 @@ def run(
         latest: dict[str, Any] = {}
 
         refused = OncePerReason("scale request")
+        bad_eval = OncePerReason("eval record")
         # Scale requests, in order, for the main thread (which starts and stops workers): (id,
         # workers) or (id, WireError) for a refused one; bounded, so a flood cannot grow it.
         scale_requests: queue.Queue[tuple[str, int | wire.WireError]] = queue.Queue(64)
@@ -269,8 +270,10 @@ def run(
             bus.put(ack_pub, data, signer.tag(ack_key, data))
 
         def on_eval(_key: str, data: bytes) -> None:
-            with contextlib.suppress(wire.WireError):
+            try:  # from any client: a record that cannot be shown is counted, not shown
                 latest["eval"] = wire.decode_json(data)
+            except wire.WireError as e:
+                bad_eval(e.reason, e.detail)
 
         entities = [
             bus.subscribe_signed(session, keys.ctl("scale"), on_scale),

@@ -33,3 +33,56 @@ def test_resuming_another_envs_checkpoint_is_refused_before_anything_starts(
         "run is on simple_speaker_listener_v4"
     ]
     assert "router" not in out.stdout  # nothing was started
+
+
+@pytest.mark.parametrize(
+    ("data", "reason"),
+    [
+        (b'{"return": 1' + b"0" * 400 + b"}", "bad_value"),
+        (b'{"steps_per_s": NaN}', "bad_value"),
+        (b'{"return": -Infinity}', "bad_value"),
+        (b'{"return": 1e400}', "bad_value"),
+        (b'{"name": "' + b"x" * 5000 + b'"}', "bad_value"),
+        (b'{"a": ' + b"[" * 100_000 + b"]" * 100_000 + b"}", "not_json"),
+    ],
+)
+def test_json_records_from_the_bus_hold_only_what_can_be_formatted(data, reason) -> None:
+    from marl_zenoh import wire
+
+    with pytest.raises(wire.WireError) as err:
+        wire.decode_json(data)
+    assert err.value.reason == reason
+    assert wire.decode_json(b'{"return": -12.5, "steps": 4000, "teams": {"a": 1}}')["steps"] == 4000
+
+
+def test_a_number_too_large_for_a_float_never_reaches_the_progress_line() -> None:
+    from marl_zenoh.services.launcher import progress_line
+
+    st = {"elapsed_s": 1.0, "state": "training", "transitions": 10, "transitions_per_s": 1.0,
+          "updates": 1, "updates_per_s": 1.0, "version": 1, "samples_per_insert": 1.0,
+          "workers": {}, "rejected": {}}  # fmt: skip
+    assert "| eval" not in progress_line(st, {"return": "x", "teams": 3})  # wrong types: no eval
+
+
+@pytest.mark.process
+def test_an_outsiders_eval_record_cannot_stop_marl_up(procs, small_config, tmp_path) -> None:
+    from marl_zenoh import bus
+    from tests.conftest import free_port, wait_for
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    up = procs("up", ["up", "--config", str(small_config), "--run-dir", str(tmp_path / "run"),
+                      "--listen", endpoint, "--workers", "1", "--every", "0.5",
+                      "--set", "learner.max_seconds=14"])  # fmt: skip
+    wait_for(lambda: "training" in up.output(), 60, "marl up's first progress line")
+    session = bus.open_client(bus.Link((endpoint,), wait_s=10))
+    try:
+        pub = bus.metrics_publisher(session, bus.Keys("default").metrics("eval"))
+        for body in (b'{"return": 1' + b"0" * 400 + b"}", b'{"return": NaN}', b"[]"):
+            bus.put(pub, body)
+        lines = up.output().count("training")
+        wait_for(lambda: up.output().count("training") > lines + 1, 30, "progress lines after")
+    finally:
+        session.close()
+    assert up.wait(60) == 0, up.output()[-2000:]
+    assert "eval record refused (bad_value)" in up.output()
+    assert "Traceback" not in up.output()
