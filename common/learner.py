@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import io
 import math
 import os
 import threading
@@ -257,8 +258,17 @@ class LearnerCore:
         }
         state["digest"] = checkpoint.tensor_digest(state)
         tmp = path.with_suffix(".tmp")
-        torch.save(state, tmp)
-        tmp.replace(path)  # never leave a half-written checkpoint under the real name
+        buffer = io.BytesIO()  # serialised first: a write error is then a plain OSError
+        torch.save(state, buffer)
+        try:
+            with tmp.open("wb") as f:
+                f.write(buffer.getbuffer())
+                f.flush()
+                os.fsync(f.fileno())
+            tmp.replace(path)  # never leave a half-written checkpoint under the real name
+        except BaseException:  # a full disk, say: the last good checkpoint stays as it was
+            tmp.unlink(missing_ok=True)
+            raise
         if self.cfg.learner.save_replay:
             self.replay.save(path.with_suffix(".replay.npz"))
 

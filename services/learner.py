@@ -3,6 +3,7 @@ versioned actor weights, grants workers credit, answers status queries."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import queue
 import threading
@@ -83,6 +84,8 @@ class Learner:
         self.refused_ids = OncePerReason("worker id")
         self.signer = wire.Signer(load_secret())
         self.non_finite = 0  # non-finite numbers in metrics, reported as null
+        self.write_errors = 0  # metrics, events or checkpoints the disk refused
+        self.write_refused = OncePerReason("disk write")
         self.messages_in = 0  # transitions messages taken from the inbox, good or bad
         self.last_weights = 0.0
         self.teams = self.core.teams
@@ -440,10 +443,17 @@ class Learner:
         record, bad = wire.sanitize(record)  # a NaN loss is reported as null and counted
         self.non_finite += bad
         record["non_finite_metrics"] = self.non_finite
-        metrics_file.write(json.dumps(record, allow_nan=False) + "\n")
-        metrics_file.flush()
+        record["write_errors"] = self.write_errors
+        try:  # a full disk costs the record on disk, not the run
+            metrics_file.write(json.dumps(record, allow_nan=False) + "\n")
+            metrics_file.flush()
+        except OSError as e:
+            self.write_failed("metrics.jsonl", e)
         self.metrics_pub.put(wire.encode_json(record))
-        self.record_tensorboard(record, st)
+        try:
+            self.record_tensorboard(record, st)
+        except OSError as e:
+            self.write_failed("TensorBoard events", e)
         self.loss_sums, self.loss_count = {}, 0
         self.last_rates = (st["updates_per_s"], st["transitions_per_s"])
         self.rates = {
@@ -471,8 +481,19 @@ class Learner:
         scalars = tblog.learner_scalars(record, st["workers"], reports, rates)
         self.tb.scalars(scalars, st["transitions"])
 
-    def checkpoint(self) -> None:
-        self.core.save(self.run_dir / "checkpoint.pt", {"elapsed_s": self.elapsed()})
+    def write_failed(self, what: str, e: OSError) -> None:
+        self.write_errors += 1
+        self.write_refused(type(e).__name__, f"writing {what}: {e}")
+
+    def checkpoint(self) -> bool:
+        """Write the checkpoint; on a write error (a full disk) warn, count, and keep the last
+        good one, which the atomic write leaves untouched."""
+        try:
+            self.core.save(self.run_dir / "checkpoint.pt", {"elapsed_s": self.elapsed()})
+        except OSError as e:
+            self.write_failed("the checkpoint", e)
+            return False
+        return True
 
     # --- the loop -------------------------------------------------------------------------
     def budget_reached(self) -> str:
@@ -490,18 +511,27 @@ class Learner:
         try:
             with metrics_path.open("a") as metrics_file:
                 self._loop(stop, metrics_file)
-        finally:  # every exit path, exceptions included, leaves the final checkpoint
-            self.tb.close()
-            self.checkpoint()
+        except BaseException as e:
+            self.done_reason = self.done_reason or f"learner failed: {type(e).__name__}: {e}"
+            raise
+        finally:  # every exit path, exceptions included, leaves the final checkpoint ...
+            with contextlib.suppress(OSError):
+                self.tb.close()
+            if not self.checkpoint():
+                log.error("the final checkpoint could not be written; the last good one stays")
+            self.send_stop()  # ... and tells the workers, whose credit would never come
+        return self.done_reason
+
+    def send_stop(self) -> None:
         # ctl/stop is DROP like all control (no stalled worker may hold the learner), so it goes
         # out STOP_REPEATS times over about a second: a queue full for a moment loses one copy,
         # not the message. Workers take the first and ignore the rest.
-        stop_msg = wire.encode_json({"reason": self.done_reason, "learner": self.incarnation})
+        stop_msg = wire.encode_json({"reason": self.done_reason or "stopped",
+                                     "learner": self.incarnation})  # fmt: skip
         for i in range(STOP_REPEATS):
             if i:
                 time.sleep(STOP_EVERY_S)
             self.put(self.stop_pub, self.keys.ctl("stop"), stop_msg)
-        return self.done_reason
 
     def _loop(self, stop: StopFlag, metrics_file: Any) -> None:
         lc = self.cfg.learner

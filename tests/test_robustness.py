@@ -86,3 +86,27 @@ def test_an_outsiders_eval_record_cannot_stop_marl_up(procs, small_config, tmp_p
     assert up.wait(60) == 0, up.output()[-2000:]
     assert "eval record refused (bad_value)" in up.output()
     assert "Traceback" not in up.output()
+
+
+def test_a_checkpoint_the_disk_refuses_leaves_the_last_good_one(tmp_path: Path) -> None:
+    """A real write error from the kernel (the file-size limit: EFBIG, as a full disk's
+    ENOSPC): the save fails, no partial file stays, the earlier checkpoint still loads."""
+    import resource
+
+    from marl_zenoh import checkpoint
+
+    cfg = config.from_dict({"algo": {"hidden": 8}})
+    core = LearnerCore(cfg, env_spec(cfg.env), device="cpu")
+    path = tmp_path / "checkpoint.pt"
+    core.save(path)
+    good = path.read_bytes()
+    core.updates = 7
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (len(good) // 2, hard))
+    try:
+        with pytest.raises(OSError):
+            core.save(path)
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+    assert path.read_bytes() == good and not path.with_suffix(".tmp").exists()
+    assert checkpoint.load(path)["counters"]["updates"] == 0
