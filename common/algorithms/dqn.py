@@ -39,7 +39,7 @@ from marl_zenoh.algorithms.base import (
     one_hot,
     uniform_actions,
 )
-from marl_zenoh.algorithms.maddpg import lr_scale, optimizer_step, soft_update, stacked
+from marl_zenoh.algorithms.training import lr_scale, optimizer_step, soft_update, stacked
 from marl_zenoh.config import AlgoConfig, ConfigError
 from marl_zenoh.networks import agent_groups, mlp
 from marl_zenoh.replay import Transitions

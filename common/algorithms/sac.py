@@ -34,7 +34,7 @@ from marl_zenoh.algorithms.base import (
     adam,
     arrays_of,
 )
-from marl_zenoh.algorithms.maddpg import (
+from marl_zenoh.algorithms.training import (
     critic_groups,
     critic_loss,
     critic_view,

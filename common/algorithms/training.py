@@ -1,0 +1,82 @@
+"""Training helpers every learning kind (maddpg, ddpg, matd3, dqn, sac) shares: a group's
+tensors on one batch axis, a critic's inputs and squared-error loss, the soft target update,
+the learning-rate schedule and one clipped optimiser step.
+
+Owned by no kind: a kind's module imports these, and this module imports no kind's.
+"""
+
+from __future__ import annotations
+
+import typing
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import torch
+from torch import nn
+
+from marl_zenoh.algorithms.base import Batch
+from marl_zenoh.config import AlgoConfig
+
+
+def stacked(per_agent: Sequence[torch.Tensor], members: Sequence[int]) -> torch.Tensor:
+    """The members' tensors on one batch axis: a group's networks run once for all of them."""
+    return torch.cat([per_agent[i] for i in members])
+
+
+def critic_view(
+    members: Sequence[int],
+    seen: Mapping[int, Sequence[int]],
+    pick: Callable[[int, int], torch.Tensor],
+) -> list[torch.Tensor]:
+    """A critic's inputs for every member, stacked: position j holds pick(member, agent seen at
+    j by that member)."""
+    return [torch.cat([pick(i, seen[i][j]) for i in members]) for j in range(len(seen[members[0]]))]
+
+
+def critic_loss(
+    members: Sequence[int],
+    batch: Batch,
+    critic: nn.Module,
+    y: torch.Tensor,
+    seen: Mapping[int, Sequence[int]],
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """(Q_i(x, a) - y_i)^2 on the actions that were taken, averaged over the members."""
+    x = critic_view(members, seen, lambda _i, k: batch.obs[k])
+    q = critic(x, critic_view(members, seen, lambda _i, k: batch.act[k]))
+    loss = torch.mean((q - y) ** 2)
+    return loss, {"critic_loss": loss.item(), "q": q.mean().item(), "target": y.mean().item()}
+
+
+def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
+    """theta' <- tau * theta + (1 - tau) * theta'."""
+    with torch.no_grad():
+        targets: list[torch.Tensor] = list(target.parameters())
+        onlines: list[torch.Tensor] = list(online.parameters())
+        if len(targets) != len(onlines):
+            raise ValueError("soft update of networks of different shapes")
+        torch._foreach_lerp_(targets, onlines, tau)
+
+
+def lr_scale(cfg: AlgoConfig, updates: int) -> float:
+    """Linear decay from 1 to lr_final_fraction over lr_decay_updates, a function of the step."""
+    if cfg.lr_decay_updates <= 0:
+        return 1.0
+    progress = min(updates / cfg.lr_decay_updates, 1.0)
+    return 1.0 + (cfg.lr_final_fraction - 1.0) * progress
+
+
+def critic_groups(critics: nn.ModuleList) -> list[nn.ModuleList]:
+    """The per-agent critic lists held in a ModuleList (one per twin)."""
+    return [typing.cast(nn.ModuleList, group) for group in critics]
+
+
+def optimizer_step(
+    opt: torch.optim.Optimizer, loss: torch.Tensor, params: Any, clip: float
+) -> float:
+    """One step of `opt` on `loss`, its gradient clipped to norm `clip` (0: unclipped); the norm
+    before clipping."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    norm = nn.utils.clip_grad_norm_(params, clip if clip > 0 else float("inf"))
+    opt.step()
+    return float(norm)
