@@ -41,7 +41,7 @@ import cpu_steal  # noqa: E402  (benchmarks/, beside this script)
 from marl_zenoh import config as config_mod  # noqa: E402
 from marl_zenoh.config import ConfigError  # noqa: E402
 from marl_zenoh.evaluation import evaluate  # noqa: E402
-from marl_zenoh.rollout import JointPolicy  # noqa: E402
+from marl_zenoh.rollout import EVALUATE, joint_policy  # noqa: E402
 from marl_zenoh.roster import resolve  # noqa: E402
 from marl_zenoh.specs import env_spec  # noqa: E402
 
@@ -128,7 +128,7 @@ def pairing(
                                 "checkpoint": str(run / "checkpoint.pt")}  # fmt: skip
     cfg = config_mod.from_dict(data)
     spec = env_spec(cfg.env)
-    policy = JointPolicy(spec, resolve(cfg, spec), cfg.seed, sub_policy=a.sub_policy)
+    policy = joint_policy(cfg.seed, spec, resolve(cfg, spec), EVALUATE, a.sub_policy)
     episodes = a.episodes or cfg.eval.episodes
     return evaluate(policy, cfg.env, spec, episodes, cfg.eval.seed)
 

@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 from marl_zenoh import config as config_mod  # noqa: E402
 from marl_zenoh import wire  # noqa: E402
 from marl_zenoh.replay import concat  # noqa: E402
-from marl_zenoh.rollout import JointPolicy, Rollout, VectorEnv, env_seeds  # noqa: E402
+from marl_zenoh.rollout import EVALUATE, Rollout, VectorEnv, env_seeds, joint_policy  # noqa: E402
 from marl_zenoh.roster import resolve  # noqa: E402
 from marl_zenoh.specs import env_spec, make_env  # noqa: E402
 
@@ -65,7 +65,7 @@ class Worker:
 
     def __init__(self, cfg: config_mod.RunConfig, k: int):
         spec = env_spec(cfg.env)
-        policy = JointPolicy(spec, resolve(cfg, spec), 0)
+        policy = joint_policy(0, spec, resolve(cfg, spec), EVALUATE)
         policy.version = 1
         venv = VectorEnv(cfg.env, spec, env_seeds(0, "w", k))
         self.rollout = Rollout(venv, policy, cfg.algo.n_step, cfg.algo.gamma)

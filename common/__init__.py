@@ -6,7 +6,9 @@ imported on first use, so the services importing this package do not pay for it.
 
 from typing import Any
 
-_API = ("MARL", "Agent", "MADDPG", "DDPG", "MATD3", "DQN", "SAC", "Random", "Scripted", "Frozen")
+from marl_zenoh.algorithms import registry
+
+_API = ("MARL", "Agent", *(k.api for k in registry.kinds() if k.api))
 __all__ = [*_API, "ConfigError"]
 
 

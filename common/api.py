@@ -30,24 +30,14 @@ import numpy as np
 
 from marl_zenoh import checkpoint
 from marl_zenoh import config as config_mod
+from marl_zenoh.algorithms import registry
 from marl_zenoh.config import ConfigError, RunConfig
 from marl_zenoh.evaluation import evaluate
 from marl_zenoh.learner import LocalRun
-from marl_zenoh.rollout import Episode, JointPolicy
+from marl_zenoh.rollout import EVALUATE, Episode, JointPolicy, joint_policy
 from marl_zenoh.specs import flatten_obs
 
-__all__ = [
-    "DDPG",
-    "DQN",
-    "MADDPG",
-    "MARL",
-    "MATD3",
-    "SAC",
-    "Agent",
-    "Frozen",
-    "Random",
-    "Scripted",
-]
+__all__ = ["MARL", "Agent", *(k.api for k in registry.kinds() if k.api)]
 
 
 class Agent:
@@ -80,43 +70,6 @@ class Agent:
     def __repr__(self) -> str:
         args = [repr(a) for a in self.agents[:1]] + [f"{k}={v!r}" for k, v in self.settings.items()]
         return f"{type(self).__name__}({', '.join(args)})"
-
-
-class MADDPG(Agent):
-    """Decentralised actors, one centralised critic per agent (Lowe et al., 2017)."""
-
-    kind = "maddpg"
-
-
-class DDPG(Agent):
-    """Independent DDPG: each critic sees only its own agent's observation and action."""
-
-    kind = "ddpg"
-
-
-class MATD3(Agent):
-    """MADDPG with twin critics, clipped double-Q targets and delayed actor updates."""
-
-    kind = "matd3"
-
-
-class DQN(Agent):
-    """Independent double DQN with a target network and epsilon-greedy exploration, for
-    Discrete and MultiDiscrete actions."""
-
-    kind = "dqn"
-
-
-class SAC(Agent):
-    """Soft actor-critic, temperature tuned automatically; centralised or local critic."""
-
-    kind = "sac"
-
-
-class Random(Agent):
-    """Uniform over the agent's action space; never trains."""
-
-    kind = "random"
 
 
 class Scripted(Agent):
@@ -172,6 +125,18 @@ def _suggest(key: str, known: Iterable[str]) -> str:
         return f" ({_FORMER[key]})"
     close = difflib.get_close_matches(key, sorted(known), n=3, cutoff=0.6)
     return f"; did you mean {' or '.join(close)}?" if close else ""
+
+
+def agent_class(kind: registry.Kind) -> type[Agent]:
+    """A registered kind's class in this API: MADDPG(), DQN(actor_lr=...), ..."""
+    return type(kind.api, (Agent,), {"kind": kind.name, "__doc__": kind.summary,
+                                     "__module__": __name__})  # fmt: skip
+
+
+# Every registered kind with an API name that needs no constructor of its own.
+for _kind in registry.kinds():
+    if _kind.api and _kind.api not in globals():
+        globals()[_kind.api] = agent_class(_kind)
 
 
 def function_path(fn: Callable[..., Any]) -> str:
@@ -333,7 +298,7 @@ class MARL:
         updates, as workers do."""
         core = self.run.core
         if self._latest is None or self._latest[0] != core.updates:
-            policy = JointPolicy(self.spec, self.teams, self.config.seed)
+            policy = joint_policy(self.config.seed, self.spec, self.teams, EVALUATE)
             policy.load(core.policy_arrays(), core.version)
             self._latest = (core.updates, policy)
         return self._latest[1]

@@ -1,4 +1,5 @@
-"""Checkpoints: reading them safely, checking they fit a run, and the policies they hold.
+"""Checkpoints: reading them safely, checking they fit a run (the policies they hold are built
+by the frozen kind, algorithms/frozen.py, and by learner.policy_from_checkpoint).
 
 A checkpoint holds only tensors, numbers, strings and containers: torch.load with
 weights_only=True reads it back, so loading one cannot run code. Format 2 keeps one state per
@@ -11,10 +12,9 @@ the team "all".
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
@@ -23,9 +23,6 @@ from marl_zenoh import config as config_mod
 from marl_zenoh.config import ConfigError, RunConfig
 from marl_zenoh.roster import DEFAULT_TEAM, Team, resolve
 from marl_zenoh.specs import AgentSpec, EnvSpec
-
-if TYPE_CHECKING:
-    from marl_zenoh.algorithms.base import TeamPolicy
 
 FORMAT = 2
 
@@ -214,9 +211,9 @@ def check_shapes(
 
 
 def code_in(state: dict[str, Any]) -> list[str]:
-    """What a checkpoint's stored config would import or open: a 'module:factory' env,
-    scripted teams' functions. A checkpoint is data; running code
-    named in one needs its user's consent."""
+    """What a checkpoint's stored config would import: a 'module:factory' env, scripted
+    teams' functions, kinds of other packages. A checkpoint is data; running code named in one
+    needs its user's consent."""
     cfg = state.get("config")
     if not isinstance(cfg, dict):
         return []
@@ -228,6 +225,8 @@ def code_in(state: dict[str, Any]) -> list[str]:
     for name, team in roster.items() if isinstance(roster, dict) else []:
         if isinstance(team, dict) and team.get("function"):
             found.append(f"roster.{name}.function = {team['function']!r}")
+        if isinstance(team, dict) and ":" in str(team.get("kind", "")):
+            found.append(f"roster.{name}.kind = {team['kind']!r}")
     return found
 
 
@@ -238,38 +237,3 @@ def refuse_code(path: Path, state: dict[str, Any], flag: str) -> None:
             f"{path} names code to import ({'; '.join(code)}): pass {flag} if you trust where "
             "the checkpoint came from"
         )
-
-
-def frozen_policy(
-    checkpoint: str, source: str, agent: AgentSpec, where: str, seed: int = 0
-) -> TeamPolicy:
-    """Agent `source`'s policy from a checkpoint (a policy of one member: act on [obs] without
-    exploration) for `agent`, who must observe and act alike; a one-line ConfigError
-    otherwise. `seed` draws an ensemble's sub-policies."""
-    from marl_zenoh.algorithms.kinds import policy_for
-
-    path = Path(checkpoint)
-    state = load(path)
-    _, spec, teams = saved_run(path, state)
-    if source not in spec.names:
-        raise ConfigError(
-            f"{where}: {path} has no agent {source!r} (it has {', '.join(spec.names)}): "
-            "a checkpoint for another env? set source = 'AGENT'"
-        )
-    index = spec.names.index(source)
-    theirs = spec.agents[index]
-    if (theirs.obs_dim, theirs.space_name) != (agent.obs_dim, agent.space_name):
-        raise ConfigError(
-            f"{where}: {path}'s {source} observes {theirs.obs_dim} values and acts in "
-            f"{theirs.space_name}; {agent.name} here observes {agent.obs_dim} and acts in "
-            f"{agent.space_name}: a checkpoint for another env"
-        )
-    team = next(t for t in teams if index in t.members)
-    if not team.trainable:
-        raise ConfigError(f"{where}: {source} in {path} is of kind {team.kind}, not a trained one")
-    solo = dataclasses.replace(team, members=(index,))
-    policy = policy_for(spec, solo, seed)
-    params = policy_arrays(state, team.name)[team.members.index(index)]
-    check_shapes(path, team.name, [params], policy.shapes())
-    policy.load([params])
-    return policy

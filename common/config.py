@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from marl_zenoh.algorithms import registry
+
 
 class ConfigError(ValueError):
     """A configuration problem, with a message meant for the person who wrote the file."""
@@ -248,9 +250,6 @@ MAX_ENSEMBLE = 64
 
 # One replay, one batch and one n-step fold (with one discount) serve every team.
 RUN_WIDE = ("n_step", "batch_size", "gamma", "infer_window")
-TRAINABLE_KINDS = ("maddpg", "ddpg", "matd3", "dqn", "sac")
-FIXED_KINDS = ("random", "scripted", "frozen", "human")
-KINDS = TRAINABLE_KINDS + FIXED_KINDS
 
 
 @dataclass(frozen=True)
@@ -260,7 +259,8 @@ class TeamConfig:
     agents: tuple[str, ...]
     """Agent names or shell-style patterns (adversary_*), matched against the env's agents."""
     kind: str
-    """One of KINDS."""
+    """A registered kind (algorithms/registry.py), or "package.module:kind" for another
+    package's."""
     function: str = ""
     """scripted: 'package.module:function', called with one observation, returning one action
     as the env takes it (an int for Discrete, a vector for Box)."""
@@ -288,7 +288,7 @@ class RunConfig:
 
 def team_algo(run: RunConfig, team: TeamConfig) -> AlgoConfig:
     """A team's settings: [algo] with the team's own keys on top, and its kind as the name."""
-    name = team.kind if team.kind in TRAINABLE_KINDS else run.algo.name
+    name = team.kind if registry.get(team.kind).trainable else run.algo.name
     return dataclasses.replace(run.algo, **{**team.algo, "name": name})
 
 
@@ -337,7 +337,6 @@ _NON_NEGATIVE = {
     "infer_window",
 }
 _CHOICES = {
-    "algo.name": TRAINABLE_KINDS,
     "algo.exploration": ("", "relaxed", "ou", "gaussian", "epsilon", "boltzmann", "parameter"),
     "algo.epsilon_decay": ("linear", "exponential"),
     "algo.exploration_hold": ("step", "episode"),
@@ -386,7 +385,11 @@ def check_value(name: str, value: Any, hint: Any, choices_of: str = "") -> Any:
         raise ConfigError(f"{name} must be at most 255, got {value!r}")
     if key == "ensemble" and value > MAX_ENSEMBLE:
         raise ConfigError(f"{name} must be at most {MAX_ENSEMBLE}, got {value!r}")
-    choices = _CHOICES.get(choices_of or name)
+    choices = (
+        registry.names(trainable=True)
+        if (choices_of or name) == "algo.name"
+        else _CHOICES.get(choices_of or name)
+    )
     if choices and value not in choices:
         shown = ", ".join(c if c else '"" (the default)' for c in choices)
         raise ConfigError(f"{name} must be one of {shown}, got {value!r}")
@@ -404,8 +407,10 @@ def _build_team(name: str, data: Any) -> TeamConfig:
     if not agents or not all(isinstance(a, str) and a for a in agents):
         raise ConfigError(f"{where}.agents must be a name, a pattern or a list of them")
     kind = data.pop("kind", None)
-    if kind not in KINDS:
-        raise ConfigError(f"{where}.kind must be one of {', '.join(KINDS)}, got {kind!r}")
+    try:
+        registry.get(kind if isinstance(kind, str) else repr(kind))
+    except registry.UnknownKind as e:
+        raise ConfigError(f"{where}.kind {e}") from None
     own: dict[str, Any] = {}
     for key in ("function", "checkpoint", "source"):
         if key in data:

@@ -28,7 +28,17 @@ from marl_zenoh.algorithms.base import Batch, Params, TeamLearner, to_batch
 from marl_zenoh.algorithms.kinds import learner_for
 from marl_zenoh.config import ConfigError, LearnerConfig, RunConfig
 from marl_zenoh.replay import JointReplay, Transitions
-from marl_zenoh.rollout import Episode, JointPolicy, Rollout, VectorEnv, env_seeds, team_seed
+from marl_zenoh.rollout import (
+    EVALUATE,
+    LOCAL,
+    Episode,
+    JointPolicy,
+    Rollout,
+    VectorEnv,
+    env_seeds,
+    joint_policy,
+    team_seed,
+)
 from marl_zenoh.roster import Team, digest, resolve
 from marl_zenoh.specs import EnvSpec, env_spec
 
@@ -299,6 +309,33 @@ class LearnerCore:
         return dict(state["extra"])
 
 
+class Schedule:
+    """When a learner updates, hands out new weights and stops: the one rule of the in-process
+    run (LocalRun) and the learner service. An update whenever the replay ratio allows one
+    (LearnerCore.ready); new weights every `learner.publish_every` updates; the run's budget
+    of env steps or seconds."""
+
+    def __init__(self, core: LearnerCore):
+        self.core = core
+        self.lc = core.cfg.learner
+
+    def update_due(self) -> bool:
+        return self.core.ready()
+
+    def update(self) -> tuple[dict[str, float], bool]:
+        """One update's metrics, and whether new weights are due after it."""
+        metrics = self.core.update()
+        return metrics, self.core.updates % self.lc.publish_every == 0
+
+    def budget_reached(self, elapsed_s: float) -> str:
+        """Why the run is over ("" while it is not)."""
+        if self.lc.max_env_steps and self.core.inserted >= self.lc.max_env_steps:
+            return f"step budget of {self.lc.max_env_steps} transitions reached"
+        if self.lc.max_seconds and elapsed_s >= self.lc.max_seconds:
+            return f"time budget of {self.lc.max_seconds:.0f} s reached"
+        return ""
+
+
 def joint_update(
     learners: list[TeamLearner],
     sample: Transitions,
@@ -350,7 +387,7 @@ def policy_from_checkpoint(path: Path) -> tuple[RunConfig, EnvSpec, JointPolicy]
     cfg, spec, teams = checkpoint.saved_run(path, state)
     if env_spec(cfg.env).to_dict() != state["spec"]:
         raise ConfigError(f"{path}: the env's spec changed since this checkpoint was written")
-    policy = JointPolicy(spec, teams, cfg.seed)
+    policy = joint_policy(cfg.seed, spec, teams, EVALUATE)
     arrays = {name: checkpoint.policy_arrays(state, name) for name in policy.trainable}
     for name, shapes in policy.shapes().items():
         checkpoint.check_shapes(path, name, arrays[name], shapes)
@@ -376,10 +413,10 @@ def local_config(cfg: RunConfig) -> RunConfig:
 
 class LocalRun:
     """The learner and a rollout worker in this process: the same LearnerCore, JointPolicy,
-    VectorEnv and Rollout as `marl learner` and `marl worker`, with the bus replaced by direct
-    hand-over (transitions into the core, versioned weights into the policy), alternating
-    deterministically: a rollout step whenever the replay ratio allows one, otherwise an
-    update. Runs in pieces: `run(until)` continues where the last call stopped."""
+    VectorEnv and Rollout as `marl learner` and `marl worker`, and the same Schedule, with the
+    bus replaced by direct hand-over (transitions into the core, versioned weights into the
+    policy), alternating deterministically: an update whenever the schedule has one due,
+    otherwise a rollout step. Runs in pieces: `run(until)` continues where the last call stopped."""
 
     def __init__(self, cfg: RunConfig, envs: int | None = None, resume: Path | None = None):
         cfg = local_config(cfg)
@@ -387,9 +424,10 @@ class LocalRun:
         self.cfg = cfg
         self.spec = env_spec(cfg.env)
         self.core = LearnerCore(cfg, self.spec)
+        self.schedule = Schedule(self.core)
         if resume is not None:
             self.core.load(resume)
-        self.policy = JointPolicy(self.spec, self.core.teams, cfg.seed + 3)
+        self.policy = joint_policy(cfg.seed, self.spec, self.core.teams, LOCAL)
         version, arrays = self.core.next_weights()
         self.policy.load(arrays, version)
         self.policy.set_progress(self.core.inserted)
@@ -405,13 +443,13 @@ class LocalRun:
         on_episodes: Callable[[list[Episode]], None] | None = None,
     ) -> None:
         """Train until the replay has had `until` transitions inserted in all."""
-        core, policy = self.core, self.policy
+        core, policy, schedule = self.core, self.policy, self.schedule
         start = time.perf_counter()
         try:
             while core.inserted < until:
-                if core.ready():
-                    metrics = core.update()
-                    if core.updates % self.cfg.learner.publish_every == 0:
+                if schedule.update_due():
+                    metrics, publish = schedule.update()
+                    if publish:
                         version, arrays = core.next_weights()
                         policy.load(arrays, version)
                         policy.set_progress(core.inserted)

@@ -24,6 +24,34 @@ def team_seed(seed: int, index: int) -> int:
     return seed + 7919 * index
 
 
+LOCAL = "local"
+"""The rollout of an in-process run (LocalRun), beside its learner."""
+EVALUATE = "evaluate"
+"""Acting without training: the evaluator, `marl eval`, `marl play`, the library API's policy."""
+
+
+def acting_seeds(run_seed: int, role: str) -> tuple[int, int]:
+    """(own seed, shared seed) of a joint policy acting in `role`: LOCAL, EVALUATE or a worker's
+    id. The own seed draws exploration noise and sub-policies; the shared one is what every
+    worker of the run has alike (e.g. dqn's parameter noise, the same on all of them). Workers
+    get distinct own seeds from their ids; the in-process rollout one apart from the
+    learner's."""
+    if role == EVALUATE:
+        return run_seed, run_seed
+    if role == LOCAL:
+        return run_seed + 3, run_seed + 3
+    return run_seed * 7919 + zlib.crc32(role.encode()) % 100_000, run_seed
+
+
+def joint_policy(
+    run_seed: int, spec: EnvSpec, teams: list[Team], role: str, sub_policy: int | None = None
+) -> JointPolicy:
+    """Every team's policy for a process acting in `role` (see acting_seeds): the one way
+    every role builds its joint policy."""
+    own, shared = acting_seeds(run_seed, role)
+    return JointPolicy(spec, teams, own, sub_policy=sub_policy, run_seed=shared)
+
+
 class JointPolicy:
     """Every team's policy, acting together for all agents; weight swaps by version.
 

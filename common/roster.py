@@ -11,24 +11,11 @@ import hashlib
 import json
 from dataclasses import dataclass
 
-from marl_zenoh.config import FIXED_KINDS, AlgoConfig, ConfigError, RunConfig, TeamConfig, team_algo
+from marl_zenoh.algorithms import registry
+from marl_zenoh.config import AlgoConfig, ConfigError, RunConfig, TeamConfig, team_algo
 from marl_zenoh.specs import AgentSpec, EnvSpec
 
 DEFAULT_TEAM = "all"
-
-# Which action spaces each kind can act in: "box", "discrete" (one categorical) or
-# "multidiscrete" (one categorical per component).
-SPACES: dict[str, tuple[str, ...]] = {
-    "maddpg": ("box", "discrete", "multidiscrete"),
-    "ddpg": ("box", "discrete", "multidiscrete"),
-    "matd3": ("box", "discrete", "multidiscrete"),
-    "dqn": ("discrete", "multidiscrete"),
-    "sac": ("box", "discrete"),
-    "random": ("box", "discrete", "multidiscrete"),
-    "scripted": ("box", "discrete", "multidiscrete"),
-    "frozen": ("box", "discrete", "multidiscrete"),
-    "human": ("box", "discrete"),
-}
 
 # The algo keys that fix what a team's weights mean: a checkpoint or a worker must agree on them.
 ARCHITECTURE = ("name", "hidden", "box_head", "share_params", "layer_norm", "obs_norm", "ensemble")
@@ -40,11 +27,14 @@ def space_kind(agent: AgentSpec) -> str:
     return "discrete" if agent.discrete else "box"
 
 
-def fits(kind: str, spec: EnvSpec, agent: int) -> bool:
-    """Beyond the space's kind: a human drives MPE movement only (through `marl play`)."""
-    if kind != "human":
-        return True
+def can_act(kind: registry.Kind, spec: EnvSpec, agent: int) -> bool:
+    """Whether a kind can act for this agent: in its space, and for a person (through `marl
+    play`) only MPE movement."""
     a = spec.agents[agent]
+    if space_kind(a) not in kind.spaces:
+        return False
+    if not kind.interactive:
+        return True
     mpe = ":" not in spec.env
     return mpe and not a.nvec and (a.act_dim == 5 if a.discrete else a.act_dim >= 5)
 
@@ -62,7 +52,7 @@ class Team:
 
     @property
     def trainable(self) -> bool:
-        return self.kind not in FIXED_KINDS
+        return registry.get(self.kind).trainable
 
     def describe(self) -> dict[str, object]:
         """What must agree between a learner, its workers and its checkpoints."""
@@ -104,10 +94,10 @@ def resolve(cfg: RunConfig, spec: EnvSpec) -> list[Team]:
         )
     teams = []
     for name, entry in roster.items():
+        kind = registry.get(entry.kind)
         for i in members[name]:
-            space = space_kind(spec.agents[i])
-            if space not in SPACES[entry.kind]:
-                able = [k for k, s in SPACES.items() if space in s and fits(k, spec, i)]
+            if space_kind(spec.agents[i]) not in kind.spaces:
+                able = [k.name for k in registry.kinds() if can_act(k, spec, i)]
                 raise ConfigError(
                     f"agent {spec.agents[i].name}: kind {entry.kind} (team {name}) cannot act in "
                     f"{spec.agents[i].space_name}; kinds that can: {', '.join(able)}"

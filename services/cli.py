@@ -193,10 +193,11 @@ def _dispatch(a: argparse.Namespace) -> int:
 
         if a.workers < 0:
             raise ConfigError(f"--workers must be >= 0, got {a.workers}")
+        from marl_zenoh.rollout import EVALUATE
         from marl_zenoh.services.worker import acting_policy
 
         cfg = config_mod.load(a.config, a.set)
-        policy = acting_policy(cfg, 0)  # fail here, not in every child
+        policy = acting_policy(cfg, EVALUATE)  # fail here, not in every child
         run_dir = Path(a.run_dir or f"runs/{a.run}")
         if a.resume and (run_dir / "checkpoint.pt").exists():  # before anything starts
             from marl_zenoh import checkpoint

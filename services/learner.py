@@ -19,7 +19,7 @@ import torch
 from marl_zenoh import bus, tblog, wire
 from marl_zenoh import config as config_mod
 from marl_zenoh.config import ConfigError, RunConfig
-from marl_zenoh.learner import LearnerCore, torch_threads
+from marl_zenoh.learner import LearnerCore, Schedule, torch_threads
 from marl_zenoh.services.runtime import OncePerReason, StopFlag, incarnation, load_secret, log
 from marl_zenoh.specs import env_spec
 
@@ -76,6 +76,7 @@ class Learner:
         self.session = session
         self.spec = env_spec(cfg.env)
         self.core = LearnerCore(cfg, self.spec)
+        self.schedule = Schedule(self.core)
         self.incarnation = incarnation()
         self.workers: dict[str, WorkerInfo] = {}
         self.lock = threading.Lock()  # guards self.workers against the liveliness callback
@@ -496,14 +497,6 @@ class Learner:
         return True
 
     # --- the loop -------------------------------------------------------------------------
-    def budget_reached(self) -> str:
-        lc = self.cfg.learner
-        if lc.max_env_steps and self.core.inserted >= lc.max_env_steps:
-            return f"step budget of {lc.max_env_steps} transitions reached"
-        if lc.max_seconds and self.elapsed() >= lc.max_seconds:
-            return f"time budget of {lc.max_seconds:.0f} s reached"
-        return ""
-
     def run(self, stop: StopFlag) -> str:
         self.publish_weights()
         metrics_path = self.run_dir / "metrics.jsonl"
@@ -537,19 +530,21 @@ class Learner:
         lc = self.cfg.learner
         last_credit = last_heartbeat = last_metrics = last_ckpt = time.monotonic()
         while not stop:
-            reason = self.budget_reached()
+            reason = self.schedule.budget_reached(self.elapsed())
             if reason:
                 self.done_reason = reason
                 break
-            # Updates first when the ratio allows, a slice at a time so data keeps flowing.
+            # Updates first when the schedule has them due, a slice at a time so data keeps
+            # flowing.
             did = 0
             slice_end = time.monotonic() + 0.02
-            while self.core.ready() and time.monotonic() < slice_end:
-                for k, v in self.core.update().items():
+            while self.schedule.update_due() and time.monotonic() < slice_end:
+                metrics, publish = self.schedule.update()
+                for k, v in metrics.items():
                     self.loss_sums[k] = self.loss_sums.get(k, 0.0) + v
                 self.loss_count += 1
                 did += 1
-                if self.core.updates % lc.publish_every == 0:
+                if publish:
                     self.publish_weights()
             self.drain(0 if did else 0.01)
             now = time.monotonic()

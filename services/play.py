@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 
 from marl_zenoh import checkpoint as ckpt
-from marl_zenoh.algorithms.fixed import HumanPolicy
+from marl_zenoh.algorithms.human import HumanPolicy
 from marl_zenoh.config import ConfigError, RunConfig, TeamConfig
-from marl_zenoh.rollout import JointPolicy
+from marl_zenoh.rollout import EVALUATE, JointPolicy, joint_policy
 from marl_zenoh.roster import Team, resolve
 from marl_zenoh.services.runtime import StopFlag
 from marl_zenoh.specs import EnvSpec, env_spec, flatten_obs, make_env
@@ -77,7 +77,7 @@ def run(
     stop = StopFlag().install()
     spec = env_spec(cfg.env)
     teams = with_human(spec, resolve(cfg, spec), agent)
-    policy = JointPolicy(spec, teams, cfg.seed)
+    policy = joint_policy(cfg.seed, spec, teams, EVALUATE)
     if checkpoint is not None:
         load_others(policy, checkpoint)
     human = next(p for p in policy.policies if isinstance(p, HumanPolicy))

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import threading
 import time
-import zlib
 from collections import deque
 from collections.abc import Callable
 from pathlib import Path
@@ -16,10 +15,11 @@ import numpy as np
 import torch
 
 from marl_zenoh import bus, tblog, wire
+from marl_zenoh.algorithms import registry
 from marl_zenoh.config import ConfigError, RunConfig
 from marl_zenoh.evaluation import evaluate, summary
 from marl_zenoh.replay import Transitions, concat
-from marl_zenoh.rollout import JointPolicy, Rollout, VectorEnv, env_seeds
+from marl_zenoh.rollout import EVALUATE, JointPolicy, Rollout, VectorEnv, env_seeds, joint_policy
 from marl_zenoh.roster import Team, digest, resolve
 from marl_zenoh.services.runtime import OncePerReason, StopFlag, incarnation, load_secret, log
 from marl_zenoh.specs import EnvSpec, env_spec
@@ -213,27 +213,24 @@ class Credit:
                 self.sent += n
 
 
-def worker_seed(cfg: RunConfig, worker: str) -> int:
-    return cfg.seed * 7919 + zlib.crc32(worker.encode()) % 100_000
-
-
 def acting_teams(cfg: RunConfig, spec: EnvSpec) -> list[Team]:
     """The run's teams, for a process that acts without a person at the keyboard."""
     teams = resolve(cfg, spec)
     for team in teams:
-        if team.kind == "human":
+        if registry.get(team.kind).interactive:
             raise ConfigError(
-                f"team {team.name} is human: a person plays through `marl play --human AGENT`, "
-                "not in a worker or evaluator"
+                f"team {team.name} is {team.kind}: a person plays through `marl play --human "
+                "AGENT`, not in a worker or evaluator"
             )
     return teams
 
 
-def acting_policy(cfg: RunConfig, seed: int) -> JointPolicy:
-    """Every team's policy for a worker or evaluator: builds (so checks) the env, the roster,
-    scripted functions and frozen checkpoints, each failure a one-line ConfigError."""
+def acting_policy(cfg: RunConfig, role: str) -> JointPolicy:
+    """Every team's policy for a worker (role: its id) or evaluator (EVALUATE): builds (so
+    checks) the env, the roster, scripted functions and frozen checkpoints, each failure a
+    one-line ConfigError."""
     spec = env_spec(cfg.env)
-    return JointPolicy(spec, acting_teams(cfg, spec), seed, run_seed=cfg.seed)
+    return joint_policy(cfg.seed, spec, acting_teams(cfg, spec), role)
 
 
 def load_weights(policy: JointPolicy, msg: wire.WeightsMsg) -> None:
@@ -285,7 +282,7 @@ def run(
     torch.set_num_threads(1)
     stop = StopFlag().install()
     keys = bus.Keys(run_name)
-    policy = acting_policy(cfg, worker_seed(cfg, worker))
+    policy = acting_policy(cfg, worker)
     spec = policy.spec
     trust = Trust(wire.Signer(load_secret()))
     weights = WeightsInbox(spec, policy, trust)
@@ -473,7 +470,7 @@ def run_evaluator(
     torch.set_num_threads(1)
     stop = StopFlag().install()
     keys = bus.Keys(run_name)
-    policy = acting_policy(cfg, cfg.seed)
+    policy = acting_policy(cfg, EVALUATE)
     spec = policy.spec
     trust = Trust(wire.Signer(load_secret()))
     weights = WeightsInbox(spec, policy, trust)

@@ -4,8 +4,8 @@ A worker needs, per team, a TeamPolicy: act on a batch of its members' observati
 or not), load new parameters, say whether it trains. The learner needs, per team, a
 TeamLearner: its members' next actions a' for every centralised critic's target, its current
 actions for the others' actor losses, an update from a joint batch, its state for checkpoints,
-and the parameters its workers' policies load. Every kind implements both; `kinds.py` maps a
-kind's name to its two classes.
+and the parameters its workers' policies load. Every kind implements both and registers them
+in `registry.py`.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from typing import Any, ClassVar, NamedTuple
 import numpy as np
 import torch
 
+from marl_zenoh.algorithms import registry
 from marl_zenoh.config import ConfigError
 from marl_zenoh.replay import Transitions
 from marl_zenoh.roster import Team
@@ -98,17 +99,10 @@ def uniform_actions(agent: AgentSpec, n: int, rng: np.random.Generator) -> np.nd
     return out
 
 
-ENSEMBLE_KINDS = ("maddpg", "ddpg", "matd3")
-"""The kinds that keep K sub-policies per agent (algo.ensemble) ..."""
-INFER_KINDS = ("maddpg", "matd3")
-"""... and those that infer the others' policies (algo.infer_policies): a critic that sees the
-others; ddpg's sees only its own agent."""
-
-
 def check_options(team: Team) -> None:
-    """algo.ensemble and algo.infer_policies only for the kinds that have them: a one-line
-    ConfigError otherwise. The kinds that never train ignore [algo], not their own roster
-    entry."""
+    """algo.ensemble and algo.infer_policies only for the kinds that support them (their
+    registry entry): a one-line ConfigError otherwise. The kinds that never train ignore
+    [algo], not their own roster entry."""
     if team.trainable:
         ensemble, infer = team.algo.ensemble, team.algo.infer_policies
     else:
@@ -116,13 +110,11 @@ def check_options(team: Team) -> None:
         ensemble, infer = own.get("ensemble", 1), own.get("infer_policies", False)
     where = f"team {team.name} (kind {team.kind})"
     hint = "set it in the [roster.<team>] entries of the kinds that have it"
-    if ensemble != 1 and team.kind not in ENSEMBLE_KINDS:
-        raise ConfigError(f"{where}: algo.ensemble is for {', '.join(ENSEMBLE_KINDS)}; {hint}")
-    if infer and team.kind not in INFER_KINDS:
-        why = "its critic sees only its own agent" if team.kind == "ddpg" else "no such option"
-        raise ConfigError(
-            f"{where}: algo.infer_policies is for {', '.join(INFER_KINDS)} ({why}); {hint}"
-        )
+    for option, on in (("ensemble", ensemble != 1), ("infer_policies", infer)):
+        if on and option not in registry.get(team.kind).options:
+            able = ", ".join(k.name for k in registry.kinds() if option in k.options)
+            why = " (its critic sees only its own agent)" if team.kind == "ddpg" else ""
+            raise ConfigError(f"{where}: algo.{option} is for {able}{why}; {hint}")
 
 
 class TeamPolicy(ABC):

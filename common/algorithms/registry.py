@@ -1,0 +1,226 @@
+"""Every kind of agent, registered once: its two classes, what it can act in, what it supports.
+
+A kind is one module (its TeamPolicy and TeamLearner, see base.py) and one `register` line.
+The classes are named by "module:Class" and imported on first use, so this module imports no
+kind, and every table that lists kinds (config choices, the spaces a roster may give a kind,
+the options a team may set, the library API's classes) is read from here.
+
+Kinds of this package are registered at the bottom. Another package's kind registers itself
+when its module is imported; a roster names it as "package.module:kind", which imports that
+module in every process that reads the config (so a checkpoint naming one is code to run, and
+`marl eval` and `MARL.load` ask before importing it).
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from typing import Any
+
+SPACES = ("box", "discrete", "multidiscrete")
+"""The action spaces a kind can act in: a Box, one categorical, one categorical per part."""
+OPTIONS = ("ensemble", "infer_policies")
+"""The paper's extensions a kind may support: policy ensembles, inferred policies."""
+
+
+class UnknownKind(LookupError):
+    """A kind that is not registered (or a 'module:kind' whose module does not register it)."""
+
+
+@dataclass(frozen=True)
+class Kind:
+    name: str
+    policy: str
+    """Its TeamPolicy, as "package.module:Class"."""
+    learner: str
+    """Its TeamLearner, as "package.module:Class"."""
+    trainable: bool
+    """Whether it learns (and publishes weights); the others only act and answer for a'."""
+    spaces: tuple[str, ...]
+    """Of SPACES: the action spaces it can act in."""
+    options: tuple[str, ...] = ()
+    """Of OPTIONS: what a team of this kind may turn on."""
+    extras: tuple[str, ...] = ()
+    """Per-agent fields its policy records at acting time beyond the base transition
+    (replay.FIELDS): e.g. "policy_index", the sub-policy that acted."""
+    api: str = ""
+    """Its class in the library API (marl_zenoh.MADDPG, ...); "" for none."""
+    summary: str = ""
+    """One line on what it is (the API class's docstring)."""
+    interactive: bool = False
+    """Played by a person through `marl play` (MPE movement only), never by a worker."""
+
+    def classes(self) -> tuple[type, type]:
+        """(policy class, learner class), imported now."""
+        return _load(self.policy), _load(self.learner)
+
+
+_KINDS: dict[str, Kind] = {}
+
+
+def register(kind: Kind) -> Kind:
+    """Add a kind; a second kind of the same name is an error (two modules would disagree)."""
+    unknown = [s for s in kind.spaces if s not in SPACES] + [
+        o for o in kind.options if o not in OPTIONS
+    ]
+    if unknown or not kind.spaces:
+        raise ValueError(f"kind {kind.name}: spaces from {SPACES}, options from {OPTIONS}")
+    old = _KINDS.get(kind.name)
+    if old is not None and old != kind:
+        raise ValueError(f"kind {kind.name!r} is registered twice, differently")
+    _KINDS[kind.name] = kind
+    return kind
+
+
+def get(name: str) -> Kind:
+    """The kind of this name; "package.module:kind" imports that module first. UnknownKind
+    (one line, naming the known kinds) otherwise."""
+    if ":" in name:
+        module, _, short = name.partition(":")
+        try:
+            importlib.import_module(module)
+        except Exception as e:  # importing runs the module's code: any failure is its own
+            why = f"{type(e).__name__}: {e}"
+            raise UnknownKind(f"{name!r}: cannot import {module} ({why})") from None
+        if short not in _KINDS:
+            raise UnknownKind(f"{name!r}: {module} registers no kind {short!r}")
+        return _KINDS[short]
+    if name not in _KINDS:
+        raise UnknownKind(f"must be one of {', '.join(_KINDS)}, got {name!r}")
+    return _KINDS[name]
+
+
+def kinds() -> tuple[Kind, ...]:
+    """Every registered kind, in registration order."""
+    return tuple(_KINDS.values())
+
+
+def names(trainable: bool | None = None) -> tuple[str, ...]:
+    return tuple(k.name for k in _KINDS.values() if trainable is None or k.trainable == trainable)
+
+
+def _load(path: str) -> Any:
+    module, _, name = path.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+_ALGO = "marl_zenoh.algorithms"
+_ALL = SPACES
+register(
+    Kind(
+        "maddpg",
+        f"{_ALGO}.maddpg:DeterministicActors",
+        f"{_ALGO}.maddpg:MADDPG",
+        True,
+        _ALL,
+        OPTIONS,
+        ("policy_index",),
+        "MADDPG",
+        "Decentralised actors, one centralised critic per agent (Lowe et al., 2017).",
+    )
+)
+register(
+    Kind(
+        "ddpg",
+        f"{_ALGO}.maddpg:DeterministicActors",
+        f"{_ALGO}.maddpg:MADDPG",
+        True,
+        _ALL,
+        ("ensemble",),
+        ("policy_index",),
+        "DDPG",
+        "Independent DDPG: each critic sees only its own agent's observation and action.",
+    )
+)
+register(
+    Kind(
+        "matd3",
+        f"{_ALGO}.maddpg:DeterministicActors",
+        f"{_ALGO}.maddpg:MADDPG",
+        True,
+        _ALL,
+        OPTIONS,
+        ("policy_index",),
+        "MATD3",
+        "MADDPG with twin critics, clipped double-Q targets and delayed actor updates.",
+    )
+)
+register(
+    Kind(
+        "dqn",
+        f"{_ALGO}.dqn:GreedyQ",
+        f"{_ALGO}.dqn:DQN",
+        True,
+        ("discrete", "multidiscrete"),
+        (),
+        (),
+        "DQN",
+        "Independent double DQN with a target network, for Discrete and MultiDiscrete actions.",
+    )
+)
+register(
+    Kind(
+        "sac",
+        f"{_ALGO}.sac:StochasticActors",
+        f"{_ALGO}.sac:SAC",
+        True,
+        ("box", "discrete"),
+        (),
+        (),
+        "SAC",
+        "Soft actor-critic, temperature tuned automatically; centralised or local critic.",
+    )
+)
+register(
+    Kind(
+        "random",
+        f"{_ALGO}.random:RandomPolicy",
+        f"{_ALGO}.fixed:FixedLearner",
+        False,
+        _ALL,
+        (),
+        (),
+        "Random",
+        "Uniform over the agent's action space; never trains.",
+    )
+)
+register(
+    Kind(
+        "scripted",
+        f"{_ALGO}.scripted:ScriptedPolicy",
+        f"{_ALGO}.fixed:FixedLearner",
+        False,
+        _ALL,
+        (),
+        (),
+        "Scripted",
+        "A Python function of one observation returning one action; never trains.",
+    )
+)
+register(
+    Kind(
+        "frozen",
+        f"{_ALGO}.frozen:FrozenPolicy",
+        f"{_ALGO}.fixed:FixedLearner",
+        False,
+        _ALL,
+        (),
+        ("policy_index",),
+        "Frozen",
+        "An agent's actor from a checkpoint of this project, played and never trained.",
+    )
+)
+register(
+    Kind(
+        "human",
+        f"{_ALGO}.human:HumanPolicy",
+        f"{_ALGO}.fixed:FixedLearner",
+        False,
+        ("box", "discrete"),
+        (),
+        (),
+        "",
+        "A person at the keyboard, through marl play.",
+        interactive=True,
+    )
+)
