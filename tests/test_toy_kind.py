@@ -98,17 +98,21 @@ registry.register(registry.Kind("toy", f"{HERE}:ToyPolicy", f"{HERE}:ToyLearner"
 
 
 @pytest.mark.process
-def test_a_kind_defined_here_trains_beside_maddpg_through_marl_up(procs, small_config: Path,
-                                                                  tmp_path: Path) -> None:  # fmt: skip
+def test_a_kind_defined_here_trains_beside_maddpg_through_marl_up(
+    procs, small_config: Path, tmp_path: Path
+) -> None:
     config = tmp_path / "toy.toml"
-    config.write_text(small_config.read_text() + '''
+    config.write_text(
+        small_config.read_text()
+        + """
 [roster.speaker]
 agents = "speaker_0"
 kind = "tests.test_toy_kind:toy"
 [roster.listener]
 agents = "listener_0"
 kind = "maddpg"
-''')
+"""
+    )
     run_dir = tmp_path / "run"
     up = procs("up", ["up", "--config", str(config), "--run-dir", str(run_dir), "--workers", "1",
                       "--set", "learner.max_env_steps=3000"])  # fmt: skip
