@@ -32,6 +32,10 @@ class EnvConfig:
     """Episode length; episodes end by truncation here."""
     options: Mapping[str, Any] = field(default_factory=dict)
     """Extra keyword arguments for the env constructor (e.g. N = 3 for simple_spread)."""
+    obs_bound: float = 1e6
+    """Observations beyond +-this are bad data, like NaN: a worker drops (and counts) the
+    transitions that hold one, the learner refuses a message with one. A finite but huge
+    observation turns every network it reaches non-finite."""
 
 
 @dataclass(frozen=True)
@@ -294,6 +298,7 @@ def team_algo(run: RunConfig, team: TeamConfig) -> AlgoConfig:
 
 _POSITIVE = {
     "max_cycles",
+    "obs_bound",
     "n_step",
     "hidden",
     "actor_lr",

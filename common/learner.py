@@ -22,12 +22,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from marl_zenoh import checkpoint
+from marl_zenoh import checkpoint, wire
 from marl_zenoh import config as config_mod
 from marl_zenoh.algorithms.base import Batch, Params, TeamLearner, to_batch
 from marl_zenoh.algorithms.kinds import learner_for
 from marl_zenoh.config import ConfigError, LearnerConfig, RunConfig
-from marl_zenoh.replay import JointReplay, Transitions
+from marl_zenoh.replay import JointReplay, Transitions, select
 from marl_zenoh.rollout import (
     EVALUATE,
     LOCAL,
@@ -141,6 +141,20 @@ class Prefetcher:
         self.pool.shutdown(wait=True, cancel_futures=True)
 
 
+class NonFinite(RuntimeError):
+    """Training made some acting parameter NaN or infinite."""
+
+
+def finite_params(arrays: dict[str, Params]) -> bool:
+    return all(
+        bool(np.isfinite(v).all()) for params in arrays.values() for m in params for v in m.values()
+    )
+
+
+# Hand-outs in a row whose weights are not finite before a run is stopped as diverged.
+DIVERGED_AFTER = 5
+
+
 class LearnerCore:
     """Replay, every team's learner and the counters. Holds samples-per-insert to
     `learner.samples_per_insert`: `ready()` says whether an update may run now, `insert_limit()`
@@ -166,6 +180,8 @@ class LearnerCore:
         self.rng = np.random.default_rng(cfg.seed + 2)
         self.inserted = 0
         self.updates = 0
+        self.non_finite_weights = 0  # hand-outs skipped: an update left weights non-finite
+        self.bad_streak = 0  # ... of those, in a row
         self.version = 0  # of the actor weights last handed out
         # Where the replay now held began filling: the ratio counts from here. Zero, unless a
         # checkpoint was resumed without its replay, which then refills from scratch.
@@ -245,7 +261,24 @@ class LearnerCore:
         self.version += 1
         return self.version, self.policy_arrays()
 
+    def fresh_weights(self) -> tuple[int, dict[str, Params]] | None:
+        """next_weights, unless an update left some acting parameter non-finite: then None,
+        counted (non_finite_weights, and bad_streak in a row), and what is out stays the last
+        good version."""
+        arrays = self.policy_arrays()
+        if not finite_params(arrays):
+            self.non_finite_weights += 1
+            self.bad_streak += 1
+            return None
+        self.bad_streak = 0
+        self.version += 1
+        return self.version, arrays
+
     def save(self, path: Path, extra: dict[str, Any] | None = None) -> None:
+        """Write a checkpoint atomically; NonFinite (and nothing written) where an acting
+        parameter is not finite, so the last good checkpoint stays."""
+        if not finite_params(self.policy_arrays()):
+            raise NonFinite(f"{path} not written: some actor parameters are not finite")
         path.parent.mkdir(parents=True, exist_ok=True)
         state = {
             "format": checkpoint.FORMAT,
@@ -435,6 +468,7 @@ class LocalRun:
         self.venv = VectorEnv(cfg.env, self.spec, env_seeds(cfg.seed, "local", k))
         self.rollout = Rollout(self.venv, self.policy, cfg.algo.n_step, cfg.algo.gamma)
         self.wall_s = 0.0
+        self.bad_data: dict[str, int] = {}  # transitions of the env's dropped, by reason
 
     def run(
         self,
@@ -449,14 +483,24 @@ class LocalRun:
             while core.inserted < until:
                 if schedule.update_due():
                     metrics, publish = schedule.update()
-                    if publish:
-                        version, arrays = core.next_weights()
-                        policy.load(arrays, version)
+                    fresh = core.fresh_weights() if publish else None
+                    if fresh is not None:
+                        policy.load(*fresh[::-1])
                         policy.set_progress(core.inserted)
+                    if core.bad_streak >= DIVERGED_AFTER:
+                        raise NonFinite(
+                            f"training diverged: the actors' weights stayed non-finite for "
+                            f"{core.bad_streak} hand-outs (update {core.updates})"
+                        )
                     if on_update:
                         on_update(core, metrics)
                 else:
                     t, episodes = self.rollout.step()
+                    good, defects = wire.row_defects(t, self.cfg.env.obs_bound)
+                    if defects:  # the env's bad data: dropped and counted, as workers do
+                        for reason, n in defects.items():
+                            self.bad_data[reason] = self.bad_data.get(reason, 0) + n
+                        t = select(t, good)
                     core.add(t)
                     if episodes and on_episodes:
                         on_episodes(episodes)

@@ -192,6 +192,38 @@ def _array(raw: Any, key: str, dtype: str, shape: tuple[int, ...], finite: bool)
 # Bounds of plausible values: a finite but absurd number poisons the statistics it enters.
 MAX_ABS_REWARD = 1e6
 MAX_ABS_RETURN = 1e9
+MAX_ABS_OBS = 1e6  # the default of env.obs_bound
+
+
+def row_defects(
+    t: Transitions, obs_bound: float = MAX_ABS_OBS
+) -> tuple[np.ndarray, dict[str, int]]:
+    """Which rows a learner takes (a mask), and the rest counted by reason: a non-finite
+    number, an observation beyond obs_bound, a reward beyond MAX_ABS_REWARD, an action outside
+    the stored form's [0, 1]. Workers drop the bad rows before sending; the learner refuses a
+    message holding any."""
+    good = np.ones(len(t), np.bool_)
+    counts: dict[str, int] = {}
+
+    def flag(reason: str, bad: np.ndarray) -> None:
+        new = bad & good
+        if new.any():
+            counts[reason] = counts.get(reason, 0) + int(new.sum())
+            good[new] = False
+
+    for per_agent in (t.obs, t.next_obs, t.act):
+        for x in per_agent:
+            flag("non_finite", ~np.isfinite(x).all(axis=1))
+    for r in t.rew:
+        flag("non_finite", ~np.isfinite(r))
+    for per_agent in (t.obs, t.next_obs):
+        for x in per_agent:
+            flag("obs_bound", (np.abs(x) > obs_bound).any(axis=1))
+    for r in t.rew:
+        flag("rew_bound", np.abs(r) > MAX_ABS_REWARD)
+    for a in t.act:
+        flag("act_range", ((a < 0.0) | (a > 1.0)).any(axis=1))
+    return good, counts
 
 
 def encode_transitions(m: TransitionMsg) -> bytes:
@@ -248,17 +280,17 @@ def max_transitions_bytes(spec: EnvSpec) -> int:
     return min(MAX_MESSAGE_BYTES, MAX_TRANSITIONS * (per + episode) + (1 << 16))
 
 
-def decode_transitions(data: bytes, spec: EnvSpec) -> TransitionMsg:
+def decode_transitions(data: bytes, spec: EnvSpec, obs_bound: float = MAX_ABS_OBS) -> TransitionMsg:
     """Decode and check a transitions message; any defect is a WireError with a reason."""
     try:
-        return _decode_transitions(data, spec)
+        return _decode_transitions(data, spec, obs_bound)
     except WireError:
         raise
     except Exception as e:  # a shape or type no check above foresaw: refused, never a crash
         raise WireError("bad_value", f"{type(e).__name__}: {str(e)[:100]}") from None
 
 
-def _decode_transitions(data: bytes, spec: EnvSpec) -> TransitionMsg:
+def _decode_transitions(data: bytes, spec: EnvSpec, obs_bound: float) -> TransitionMsg:
     obj = _unpack(data, "transitions", max_transitions_bytes(spec))
     worker = _get(obj, "worker", str)
     incarnation = _get(obj, "incarnation", str)
@@ -283,12 +315,16 @@ def _decode_transitions(data: bytes, spec: EnvSpec) -> TransitionMsg:
         else:
             values[f.name] = _field(obj.get(f.name), f, f.name, f.shape(n, None))
     t = Transitions(**values)
-    # Actions are stored in [0, 1] whatever the space (specs.py); rewards of sane size.
+    # Actions are stored in [0, 1] whatever the space (specs.py); rewards and observations of
+    # sane size.
     for a, act, rew in zip(spec.agents, t.act, t.rew, strict=True):
         if act.size and (act.min() < 0.0 or act.max() > 1.0):
             raise WireError("bad_value", f"{a.name}.act outside [0, 1]")
         if rew.size and np.abs(rew).max() > MAX_ABS_REWARD:
             raise WireError("bad_value", f"{a.name}.rew beyond {MAX_ABS_REWARD:g}")
+    for a, obs, nxt in zip(spec.agents, t.obs, t.next_obs, strict=True):
+        if obs.size and max(np.abs(obs).max(), np.abs(nxt).max()) > obs_bound:
+            raise WireError("obs_bound", f"{a.name} observations beyond {obs_bound:g}")
     if t.steps.min(initial=1) < 1:
         raise WireError("bad_value", "steps must be >= 1")
     episodes = []

@@ -19,7 +19,7 @@ import torch
 from marl_zenoh import bus, tblog, wire
 from marl_zenoh import config as config_mod
 from marl_zenoh.config import ConfigError, RunConfig
-from marl_zenoh.learner import LearnerCore, Schedule, torch_threads
+from marl_zenoh.learner import DIVERGED_AFTER, LearnerCore, NonFinite, Schedule, torch_threads
 from marl_zenoh.services.runtime import OncePerReason, StopFlag, incarnation, load_secret, log
 from marl_zenoh.specs import env_spec
 
@@ -87,6 +87,7 @@ class Learner:
         self.non_finite = 0  # non-finite numbers in metrics, reported as null
         self.write_errors = 0  # metrics, events or checkpoints the disk refused
         self.write_refused = OncePerReason("disk write")
+        self.non_finite_refused = OncePerReason("weights hand-out")
         self.messages_in = 0  # transitions messages taken from the inbox, good or bad
         self.last_weights = 0.0
         self.teams = self.core.teams
@@ -103,6 +104,7 @@ class Learner:
         self.rates = {"t": time.monotonic(), "inserted": 0, "updates": 0}  # window start
         self.last_rates = (0.0, 0.0)  # (updates/s, transitions/s) of the last full window
         self.done_reason = ""
+        self.diverged = False
         # Each worker's own latest metrics (metrics/worker/<id>): what TensorBoard shows of it
         # beyond the learner's books. Only ids the learner keeps books for are written.
         self.reports: dict[str, dict[str, Any]] = {}
@@ -250,7 +252,7 @@ class Learner:
     def handle(self, key: str, data: bytes, tag: bytes | None = None) -> None:
         try:
             self.signer.check(key, data, tag)
-            msg = wire.decode_transitions(data, self.spec)
+            msg = wire.decode_transitions(data, self.spec, self.cfg.env.obs_bound)
         except wire.WireError as e:
             self.rejected(e.reason, f"{e.detail} (from {key})")
             return
@@ -368,7 +370,11 @@ class Learner:
 
     # --- data out -------------------------------------------------------------------------
     def publish_weights(self) -> None:
-        version, arrays = self.core.next_weights()
+        fresh = self.core.fresh_weights()
+        if fresh is None:  # workers keep the last good version
+            self.non_finite_refused("non_finite", f"update {self.core.updates}: not published")
+            return
+        version, arrays = fresh
         msg = wire.WeightsMsg(
             version, self.core.updates, self.core.digest, self.incarnation, arrays,
             self.core.inserted,
@@ -419,6 +425,7 @@ class Learner:
             "workers": workers,
             "rejected": {**self.rejected.snapshot(), **self.refused_ids.snapshot()},
             "non_finite_metrics": self.non_finite,
+            "non_finite_weights": core.non_finite_weights,
             "messages_in": self.messages_in,
             "elapsed_s": round(self.elapsed(), 1),
             "env": self.spec.env,
@@ -494,6 +501,9 @@ class Learner:
         except OSError as e:
             self.write_failed("the checkpoint", e)
             return False
+        except NonFinite as e:
+            self.non_finite_refused("checkpoint", str(e))
+            return False
         return True
 
     # --- the loop -------------------------------------------------------------------------
@@ -531,6 +541,14 @@ class Learner:
         last_credit = last_heartbeat = last_metrics = last_ckpt = time.monotonic()
         while not stop:
             reason = self.schedule.budget_reached(self.elapsed())
+            if self.core.bad_streak >= DIVERGED_AFTER:
+                reason = (
+                    f"training diverged: the actors' weights stayed non-finite for "
+                    f"{self.core.bad_streak} hand-outs (update {self.core.updates}); the last "
+                    "good checkpoint stays"
+                )
+                log.error("%s", reason)
+                self.diverged = True
             if reason:
                 self.done_reason = reason
                 break
@@ -640,4 +658,6 @@ def run(
         )
     finally:
         session.close()
-    return 130 if stop.signal is not None else 0
+    if stop.signal is not None:
+        return 130
+    return 1 if learner.diverged else 0

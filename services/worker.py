@@ -4,6 +4,7 @@ batches within the credit the learner grants; `marl eval`: the same actors witho
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 from collections import deque
@@ -18,7 +19,7 @@ from marl_zenoh import bus, tblog, wire
 from marl_zenoh.algorithms import registry
 from marl_zenoh.config import ConfigError, RunConfig
 from marl_zenoh.evaluation import evaluate, summary
-from marl_zenoh.replay import Transitions, concat
+from marl_zenoh.replay import Transitions, concat, select
 from marl_zenoh.rollout import EVALUATE, JointPolicy, Rollout, VectorEnv, env_seeds, joint_policy
 from marl_zenoh.roster import Team, digest, resolve
 from marl_zenoh.services.runtime import OncePerReason, StopFlag, incarnation, load_secret, log
@@ -213,6 +214,26 @@ class Credit:
                 self.sent += n
 
 
+class BadData:
+    """Transitions the env produced that a learner would refuse, dropped before sending and
+    counted by reason; the first of each reason is logged."""
+
+    def __init__(self) -> None:
+        self.counts: dict[str, int] = {}
+
+    def count(self, reason: str, n: int) -> None:
+        if reason not in self.counts:
+            log.warning(
+                "the env produced bad data (%s): %d transition(s) dropped before sending; "
+                "further ones are only counted (worker metrics: bad_data)",
+                reason, n,
+            )  # fmt: skip
+        self.counts[reason] = self.counts.get(reason, 0) + n
+
+    def snapshot(self) -> dict[str, int]:
+        return dict(self.counts)
+
+
 def acting_teams(cfg: RunConfig, spec: EnvSpec) -> list[Team]:
     """The run's teams, for a process that acts without a person at the keyboard."""
     teams = resolve(cfg, spec)
@@ -375,6 +396,8 @@ def _loop(
     last_report = time.monotonic()
     steps_at_report = 0
 
+    bad_data = BadData()
+
     def flush() -> None:
         nonlocal pending, pending_n, episodes, seq
         if not pending_n:
@@ -412,6 +435,7 @@ def _loop(
             "return_recent": rets,
             "exploration": rollout.policy.exploration(),
             "received": {name: r.snapshot() for name, r in received.items()},
+            "bad_data": bad_data.snapshot(),
             # "missing": the learner signs, this worker cannot, so all it sends is refused
             "secret": "missing" if credit.no_secret_for_signed_run else
                       "held" if signer.enabled else "none",
@@ -447,9 +471,17 @@ def _loop(
         if not pending_n:
             pending_credit = epoch
         t, done = rollout.step()
+        good, defects = wire.row_defects(t, cfg.env.obs_bound)
+        if defects:  # the env's own bad data: dropped here, so no credit is spent on refusals
+            for reason, count in defects.items():
+                bad_data.count(reason, count)
+            t = select(t, good)
         pending.append(t)
         pending_n += len(t)
         for e in done:
+            if not all(math.isfinite(r) and abs(r) <= wire.MAX_ABS_RETURN for r in e.agent_returns):
+                bad_data.count("bad_return", 1)
+                continue
             episodes.append((e.length, e.agent_returns))
             for team in teams:
                 recent[team.name].append(sum(e.agent_returns[i] for i in team.members))

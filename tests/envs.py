@@ -107,3 +107,28 @@ def speaker_listener(max_cycles: int = 25) -> Any:
     import mpe2.simple_speaker_listener_v4 as sl
 
     return sl.parallel_env(max_cycles=max_cycles, continuous_actions=False)
+
+
+class Flaky(Matching):
+    """Matching whose matcher sees a NaN at the second step of every 4th episode and, in the
+    3rd episode, one finite but huge value (1e20): an env with a bug, as users' envs have."""
+
+    def __init__(self, max_cycles: int = 10):
+        super().__init__(max_cycles)
+        self.episode = 0
+
+    def reset(self, seed: int | None = None, options: Any = None) -> tuple[dict, dict]:
+        self.episode += 1
+        return super().reset(seed, options)
+
+    def _obs(self) -> dict[str, Any]:
+        obs = super()._obs()
+        if self.t == 2 and self.episode % 4 == 0:
+            obs["matcher_0"][0] = np.nan
+        if self.t == 1 and self.episode == 3:
+            obs["matcher_0"][1] = 1e20
+        return obs
+
+
+def flaky(max_cycles: int = 10) -> Flaky:
+    return Flaky(max_cycles)

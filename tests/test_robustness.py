@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
 from marl_zenoh import config
 from marl_zenoh.learner import LearnerCore
+from marl_zenoh.replay import select
 from marl_zenoh.specs import env_spec
 from tests.conftest import ROOT
 
@@ -110,3 +114,70 @@ def test_a_checkpoint_the_disk_refuses_leaves_the_last_good_one(tmp_path: Path) 
         resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
     assert path.read_bytes() == good and not path.with_suffix(".tmp").exists()
     assert checkpoint.load(path)["counters"]["updates"] == 0
+
+
+def test_bad_rows_are_found_and_told_apart() -> None:
+    from marl_zenoh import wire
+    from marl_zenoh.specs import AgentSpec, EnvSpec
+    from tests.helpers import random_transitions
+
+    spec = EnvSpec("t", 25, (AgentSpec("a", 3, 2, False), AgentSpec("b", 2, 2, False)))
+    t = random_transitions(6, spec)
+    t.obs[0][1, 0] = np.nan
+    t.next_obs[1][2, 1] = 2e6
+    t.rew[1][3] = 5e6
+    good, counts = wire.row_defects(t, obs_bound=1e6)
+    assert good.tolist() == [True, False, False, False, True, True]
+    assert counts == {"non_finite": 1, "obs_bound": 1, "rew_bound": 1}
+    clean = wire.TransitionMsg("w", "i", 0, 0, select(t, good), [], 1, ("", 0))
+    data = wire.encode_transitions(clean)
+    assert len(wire.decode_transitions(data, spec, 1e6).transitions) == 3
+    with pytest.raises(wire.WireError, match=r"observations beyond 0\.5"):
+        wire.decode_transitions(data, spec, obs_bound=0.5)
+
+
+def test_non_finite_weights_are_never_handed_out_or_saved(tmp_path: Path) -> None:
+    from marl_zenoh.learner import NonFinite
+
+    cfg = config.from_dict({"algo": {"hidden": 8}})
+    core = LearnerCore(cfg, env_spec(cfg.env), device="cpu")
+    assert core.fresh_weights() is not None and core.version == 1
+    core.save(tmp_path / "c.pt")
+    with torch.no_grad():
+        next(core.trainable[0].actors[0].parameters()).fill_(float("nan"))  # type: ignore[attr-defined]
+    assert core.fresh_weights() is None and core.version == 1
+    assert (core.non_finite_weights, core.bad_streak) == (1, 1)
+    with pytest.raises(NonFinite):
+        core.save(tmp_path / "c.pt")
+    assert checkpoint_ok(tmp_path / "c.pt")
+
+
+def checkpoint_ok(path: Path) -> bool:
+    from marl_zenoh import checkpoint
+
+    return bool(checkpoint.load(path)["counters"]["version"] == 1)
+
+
+@pytest.mark.process
+def test_a_flaky_env_neither_starves_its_worker_nor_poisons_the_learner(
+    procs, small_config: Path, tmp_path: Path
+) -> None:
+    """NaN observations every 4th episode and one 1e20: the worker drops those transitions and
+    says so, keeps getting credit and training goes on; the learner refuses nothing and its
+    weights stay finite."""
+    config = tmp_path / "flaky.toml"
+    config.write_text(small_config.read_text().replace(
+        'name = "simple_speaker_listener_v4"', 'name = "tests.envs:flaky"'))  # fmt: skip
+    run_dir = tmp_path / "run"
+    up = procs("up", ["up", "--config", str(config), "--run-dir", str(run_dir), "--workers", "1",
+                      "--set", "learner.max_env_steps=6000"])  # fmt: skip
+    assert up.wait(180) == 0, up.output()[-3000:]
+    records = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    last = records[-1]
+    assert last["transitions"] >= 6000 and last["updates"] > 0
+    assert last["rejected"] == {} and last["gaps"] == 0
+    worker_log = (run_dir / "logs" / "w0.log").read_text()
+    assert "the env produced bad data (non_finite)" in worker_log
+    assert "the env produced bad data (obs_bound)" in worker_log
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    assert all(torch.isfinite(v).all() for m in state["policies"]["all"] for v in m.values())
