@@ -52,23 +52,29 @@ class Field:
     """Value for a message or replay file from before the field existed (None: required)."""
     limit: int | None = None
     """Values must be below this (checked on the wire)."""
+    tensor: str | None = None
+    """The torch dtype a learner's Batch holds it in; None: not in the Batch."""
+    extra: bool = False
+    """Recorded at acting time by the kinds that declare it (registry.Kind.extras, filled
+    from TeamPolicy.recorded()), not by the env step; the default where no kind does."""
 
     def shape(self, n: int, agent: AgentSpec | None) -> tuple[int, ...]:
         return (n, self.width(agent)) if self.width is not None and agent is not None else (n,)
 
 
 FIELDS: tuple[Field, ...] = (
-    Field("obs", "<f4", True, lambda a: a.obs_dim, finite=True),
-    Field("act", "<f4", True, lambda a: a.act_dim, finite=True),
-    Field("rew", "<f4", True, finite=True),
-    Field("next_obs", "<f4", True, lambda a: a.obs_dim, finite=True),
-    Field("term", "u1", True, boolean=True),
+    Field("obs", "<f4", True, lambda a: a.obs_dim, finite=True, tensor="float32"),
+    Field("act", "<f4", True, lambda a: a.act_dim, finite=True, tensor="float32"),
+    Field("rew", "<f4", True, finite=True, tensor="float32"),
+    Field("next_obs", "<f4", True, lambda a: a.obs_dim, finite=True, tensor="float32"),
+    Field("term", "u1", True, boolean=True, tensor="float32"),
     Field("trunc", "u1", False, boolean=True),
     Field("version", "<i8", False),
-    Field("steps", "u1", False, default=1),  # 1-step before n-step returns existed
+    # Env steps the transition spans; 1 from senders before n-step returns existed.
+    Field("steps", "u1", False, default=1, tensor="float32"),
     # Which of the agent's sub-policies acted (algo.ensemble; drawn per episode): sub-policy k
     # trains on the rows holding k. 0 for one policy, and from senders before ensembles.
-    Field("policy_index", "u1", True, default=0, limit=MAX_ENSEMBLE),
+    Field("policy_index", "u1", True, default=0, limit=MAX_ENSEMBLE, tensor="int64", extra=True),
 )
 assert tuple(f.name for f in FIELDS) == Transitions._fields, "FIELDS must follow Transitions"
 
@@ -89,9 +95,14 @@ def build(spec: EnvSpec, make: Callable[[Field, AgentSpec | None], np.ndarray]) 
     return Transitions(**values)
 
 
+def blank(f: Field, n: int, agent: AgentSpec | None) -> np.ndarray:
+    """n rows of a field at its default (0 where it has none)."""
+    return np.full(f.shape(n, agent), f.default or 0, dtype=_native(f))
+
+
 def empty(spec: EnvSpec, n: int) -> Transitions:
     """n zeroed transitions (steps 1)."""
-    return build(spec, lambda f, a: np.full(f.shape(n, a), f.default or 0, dtype=_native(f)))
+    return build(spec, lambda f, a: blank(f, n, a))
 
 
 def _map(parts: list[Transitions], fn: Callable[[list[np.ndarray]], np.ndarray]) -> Transitions:

@@ -11,12 +11,12 @@ from typing import Any
 import numpy as np
 
 from marl_zenoh import wire
-from marl_zenoh.algorithms.base import Params, TeamPolicy
+from marl_zenoh.algorithms.base import Params, SubPolicies, TeamPolicy
 from marl_zenoh.algorithms.kinds import policy_for
 from marl_zenoh.config import ConfigError, EnvConfig
-from marl_zenoh.replay import Transitions, concat, select
+from marl_zenoh.replay import Field, Transitions, blank, build, concat, select
 from marl_zenoh.roster import Team
-from marl_zenoh.specs import EnvSpec, flatten_obs, left_mid_episode, make_env
+from marl_zenoh.specs import AgentSpec, EnvSpec, flatten_obs, left_mid_episode, make_env
 
 
 def team_seed(seed: int, index: int) -> int:
@@ -85,19 +85,18 @@ class JointPolicy:
         """Ensemble teams (frozen ones too) act with sub-policy k (None: drawn per episode);
         a one-line ConfigError where a team has fewer. Teams of one policy are unchanged."""
         for policy in self.policies:
-            policy.fix_sub_policy(k)
+            if isinstance(policy, SubPolicies):
+                policy.fix_sub_policy(k)
 
-    def sub_policies(self) -> list[np.ndarray | None] | None:
-        """Per agent, the sub-policy each env row acted with at the last `act` (None for an
-        agent of one policy); None where no team has an ensemble."""
-        chosen = [p.sub_policies() for p in self.policies]
-        if all(c is None for c in chosen):
-            return None
-        out: list[np.ndarray | None] = [None] * self.spec.n_agents
-        for team, indices in zip(self.teams, chosen, strict=True):
-            if indices is not None:
-                for i, index in zip(team.members, indices, strict=True):
-                    out[i] = index
+    def recorded(self) -> dict[str, list[np.ndarray | None]]:
+        """Per extra field some team recorded at the last `act` (TeamPolicy.recorded), per
+        agent the rows it recorded (None for agents of teams that record nothing there)."""
+        out: dict[str, list[np.ndarray | None]] = {}
+        for team, policy in zip(self.teams, self.policies, strict=True):
+            for name, rows in policy.recorded().items():
+                per_agent = out.setdefault(name, [None] * self.spec.n_agents)
+                for i, r in zip(team.members, rows, strict=True):
+                    per_agent[i] = r
         return out
 
     @property
@@ -158,6 +157,7 @@ class VectorEnv:
         self.spec = spec
         self.names = [a.name for a in spec.agents]
         self.name_set = set(self.names)
+        self.index = {name: i for i, name in enumerate(self.names)}
         # A dict's values in spec order, as a tuple (itemgetter of one key gives the value)
         get = operator.itemgetter(*self.names)
         self.per_agent = get if len(self.names) > 1 else lambda d: (get(d),)
@@ -219,17 +219,22 @@ class VectorEnv:
         self.returns += rew_a
         self.lengths += 1
         stacked = self._stack(next_obs)
-        t = Transitions(
-            obs=tuple(self.obs),
-            act=tuple(actions),
-            rew=tuple(rew_a[:, i] for i in range(spec.n_agents)),
-            next_obs=tuple(stacked),
-            term=tuple(term_a[:, i] for i in range(spec.n_agents)),
-            trunc=trunc_a,
-            version=np.zeros(self.n, np.int64),
-            steps=np.ones(self.n, np.uint8),
-            policy_index=tuple(np.zeros(self.n, np.uint8) for _ in spec.agents),
-        )
+        stepped: dict[str, Any] = {
+            "obs": tuple(self.obs),
+            "act": tuple(actions),
+            "rew": tuple(rew_a[:, i] for i in range(spec.n_agents)),
+            "next_obs": tuple(stacked),
+            "term": tuple(term_a[:, i] for i in range(spec.n_agents)),
+            "trunc": trunc_a,
+        }
+
+        def column(f: Field, agent: AgentSpec | None) -> Any:
+            if f.name not in stepped:  # the acting version, span, kinds' extras: Rollout's
+                return blank(f, self.n, agent)
+            value = stepped[f.name]
+            return value[self.index[agent.name]] if agent is not None else value
+
+        t = build(spec, column)
         ended = [int(x) for x in np.flatnonzero(done)]
         if ended:  # the next step starts from the reset envs' first observations
             stacked = [x.copy() for x in stacked]
@@ -311,12 +316,12 @@ class Rollout:
 
     def step(self) -> tuple[Transitions, list[Episode]]:
         actions = self.policy.act(self.venv.obs, explore=True)
-        chosen = self.policy.sub_policies()  # before episodes_ended draws the next ones
+        extras = self.policy.recorded()  # before episodes_ended draws the next sub-policies
         t, episodes = self.venv.step(actions)
-        if chosen is not None:
-            for stored, index in zip(t.policy_index, chosen, strict=True):
-                if index is not None:
-                    stored[:] = index
+        for name, per_agent in extras.items():
+            for column, rows in zip(getattr(t, name), per_agent, strict=True):
+                if rows is not None:
+                    column[:] = rows
         if episodes:
             ended = np.zeros(self.venv.n, np.bool_)
             ended[[e.env for e in episodes]] = True

@@ -205,8 +205,8 @@ def row_defects(
     good = np.ones(len(t), np.bool_)
     counts: dict[str, int] = {}
 
-    def flag(reason: str, bad: np.ndarray) -> None:
-        new = bad & good
+    def flag(reason: str, bad: Any) -> None:
+        new = np.asarray(bad, np.bool_) & good
         if new.any():
             counts[reason] = counts.get(reason, 0) + int(new.sum())
             good[new] = False

@@ -12,14 +12,14 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
-from typing import Any, ClassVar, NamedTuple
+from typing import Any, ClassVar, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 import torch
 
 from marl_zenoh.algorithms import registry
 from marl_zenoh.config import ConfigError
-from marl_zenoh.replay import Transitions
+from marl_zenoh.replay import FIELDS, Transitions
 from marl_zenoh.roster import Team
 from marl_zenoh.specs import AgentSpec, EnvSpec
 
@@ -44,22 +44,32 @@ class Batch(NamedTuple):
     what the approximations learn from."""
 
 
-def to_batch(t: Transitions, device: torch.device) -> Batch:
-    def tt(arrays: tuple[np.ndarray, ...]) -> tuple[torch.Tensor, ...]:
-        return tuple(torch.as_tensor(a, device=device) for a in arrays)
+BATCH_FIELDS = tuple(f for f in FIELDS if f.tensor is not None)
+"""The schema's fields a Batch holds, in its order, each as the dtype its Field names."""
+assert tuple(f.name for f in BATCH_FIELDS) == Batch._fields[: len(BATCH_FIELDS)], (
+    "Batch must hold FIELDS' tensor fields first, in their order"
+)
 
-    return Batch(
-        obs=tt(t.obs),
-        act=tt(t.act),
-        rew=tt(t.rew),
-        next_obs=tt(t.next_obs),
-        term=tuple(torch.as_tensor(a, device=device, dtype=torch.float32) for a in t.term),
-        steps=torch.as_tensor(t.steps, device=device, dtype=torch.float32),
-        policy_index=tuple(
-            torch.as_tensor(a, device=device, dtype=torch.int64) for a in t.policy_index
-        ),
-        next_policy={},
-    )
+
+def to_batch(t: Transitions, device: torch.device) -> Batch:
+    values: dict[str, Any] = {}
+    for f in BATCH_FIELDS:
+        dtype = getattr(torch, str(f.tensor))
+        column = getattr(t, f.name)
+        if f.per_agent:
+            values[f.name] = tuple(torch.as_tensor(a, device=device, dtype=dtype) for a in column)
+        else:
+            values[f.name] = torch.as_tensor(column, device=device, dtype=dtype)
+    return Batch(**values, next_policy={})
+
+
+def select_rows(batch: Batch, rows: torch.Tensor) -> Batch:
+    """The batch's transitions at `rows` (indices), every agent's."""
+    values: dict[str, Any] = {}
+    for f in BATCH_FIELDS:
+        column = getattr(batch, f.name)
+        values[f.name] = tuple(x[rows] for x in column) if f.per_agent else column[rows]
+    return Batch(**values, next_policy={})
 
 
 Params = list[dict[str, np.ndarray]]
@@ -162,16 +172,22 @@ class TeamPolicy(ABC):
         """The exploration schedule's current values, for metrics."""
         return {}
 
-    def sub_policies(self) -> list[np.ndarray] | None:
-        """Per member, the sub-policy each env row acted with at the last `act` (ensembles), or
-        None: one policy per member."""
-        return None
+    def recorded(self) -> dict[str, list[np.ndarray]]:
+        """What the last `act` recorded beside the actions, per extra field the kind declares
+        (registry.Kind.extras), one array of rows per member: e.g. "policy_index", the
+        sub-policy each row acted with. Nothing by default."""
+        return {}
 
-    def choose(self, index: Sequence[np.ndarray]) -> None:  # noqa: B027 (a hook)
+
+@runtime_checkable
+class SubPolicies(Protocol):
+    """A policy of K sub-policies per member (policy ensembles, algo.ensemble)."""
+
+    def choose(self, index: Sequence[np.ndarray]) -> None:
         """Act with these sub-policies (per member, one per row) until the rows change: the
         learner asks a frozen ensemble for the a' of the sub-policy that acted."""
 
-    def fix_sub_policy(self, k: int | None) -> None:  # noqa: B027 (a hook)
+    def fix_sub_policy(self, k: int | None) -> None:
         """Act with sub-policy k only (None: one drawn per episode, the default)."""
 
 

@@ -10,7 +10,7 @@ from collections.abc import Callable
 import torch
 
 from marl_zenoh.algorithms import registry
-from marl_zenoh.algorithms.base import Batch, TeamLearner, TeamPolicy
+from marl_zenoh.algorithms.base import Batch, SubPolicies, TeamLearner, TeamPolicy
 from marl_zenoh.roster import Team
 from marl_zenoh.specs import EnvSpec
 
@@ -50,7 +50,8 @@ class FixedLearner(TeamLearner):
     def _ask(self, batch: Batch, obs: tuple[torch.Tensor, ...]) -> list[torch.Tensor]:
         if self.policy is None:
             return [batch.act[i] for i in self.members]
-        self.policy.choose([batch.policy_index[i].cpu().numpy() for i in self.members])
+        if isinstance(self.policy, SubPolicies):  # the a' of the sub-policy that acted
+            self.policy.choose([batch.policy_index[i].cpu().numpy() for i in self.members])
         actions = self.policy.act([obs[i].cpu().numpy() for i in self.members], explore=False)
         return [torch.as_tensor(a, device=self.device) for a in actions]
 

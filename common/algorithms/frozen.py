@@ -13,7 +13,7 @@ import torch
 
 from marl_zenoh import checkpoint
 from marl_zenoh.algorithms import registry
-from marl_zenoh.algorithms.base import TeamPolicy
+from marl_zenoh.algorithms.base import SubPolicies, TeamPolicy
 from marl_zenoh.algorithms.fixed import FixedPolicy
 from marl_zenoh.config import ConfigError
 from marl_zenoh.roster import Team
@@ -38,20 +38,23 @@ class FrozenPolicy(FixedPolicy):
         for player in self.players:
             player.episodes_ended(envs)
 
-    def sub_policies(self) -> list[np.ndarray] | None:
-        chosen = [player.sub_policies() for player in self.players]
+    def recorded(self) -> dict[str, list[np.ndarray]]:
+        chosen = [player.recorded().get("policy_index") for player in self.players]
         if all(c is None for c in chosen):
-            return None
+            return {}
         rows = next(c[0] for c in chosen if c is not None).shape
-        return [c[0] if c is not None else np.zeros(rows, np.uint8) for c in chosen]
+        return {"policy_index": [c[0] if c is not None else np.zeros(rows, np.uint8)
+                                 for c in chosen]}  # fmt: skip
 
     def choose(self, index: Sequence[np.ndarray]) -> None:
         for player, i in zip(self.players, index, strict=True):
-            player.choose([i])
+            if isinstance(player, SubPolicies):
+                player.choose([i])
 
     def fix_sub_policy(self, k: int | None) -> None:
         for player in self.players:
-            player.fix_sub_policy(k)
+            if isinstance(player, SubPolicies):
+                player.fix_sub_policy(k)
 
     def known(self, member: int, action: torch.Tensor) -> Callable[[], torch.Tensor] | None:
         return lambda: action  # deterministic: the action is the policy at o'

@@ -22,7 +22,7 @@ class DeterministicActors(TeamPolicy):
 
     With an ensemble (algo.ensemble = K) each member holds K actors and each env row acts with
     one of them: drawn uniformly when the rows are first seen and again for a row whose episode
-    ended (episodes_ended), so constant over an episode; sub_policies() says which, for the
+    ended (episodes_ended), so constant over an episode; recorded() says which, for the
     transitions. Evaluation without episodes_ended draws once per env, i.e. per episode on
     evaluate()'s one episode per env; fix_sub_policy(k) plays sub-policy k only."""
 
@@ -72,10 +72,12 @@ class DeterministicActors(TeamPolicy):
         if self.index is not None and len(self.index) == len(envs) and envs.any():
             self.index[envs] = self._draw(int(envs.sum()))
 
-    def sub_policies(self) -> list[np.ndarray] | None:
+    def recorded(self) -> dict[str, list[np.ndarray]]:
         if self.ensemble == 1 or self.index is None:
-            return None
-        return [self.index[:, p].astype(np.uint8) for p in range(len(self.agents))]
+            return {}
+        return {
+            "policy_index": [self.index[:, p].astype(np.uint8) for p in range(len(self.agents))]
+        }
 
     def choose(self, index: Sequence[np.ndarray]) -> None:
         if self.ensemble > 1:

@@ -12,17 +12,7 @@ from collections.abc import Sequence
 
 import torch
 
-from marl_zenoh.algorithms.base import Batch
-
-
-def select_rows(batch: Batch, rows: torch.Tensor) -> Batch:
-    """The batch's transitions at `rows` (indices), every agent's."""
-
-    def pick(per_agent: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
-        return tuple(t[rows] for t in per_agent)
-
-    return Batch(pick(batch.obs), pick(batch.act), pick(batch.rew), pick(batch.next_obs),
-                 pick(batch.term), batch.steps[rows], pick(batch.policy_index), {})  # fmt: skip
+from marl_zenoh.algorithms.base import Batch, select_rows
 
 
 def pick_rows(per_k: Sequence[torch.Tensor], index: torch.Tensor) -> torch.Tensor:
