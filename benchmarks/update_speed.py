@@ -79,7 +79,7 @@ def main() -> int:
         b, n = float(np.median(rates["base"])), float(np.median(rates["new"]))
         now = new.tuner.current if new.tuner else new_threads
         print(f"new path: up to {new_threads} threads ({now} at the end), bf16 {new.bf16}, "
-              f"prefetch {new.prefetcher is not None}, device {new.device}")  # fmt: skip
+              f"prefetch {new.source.prefetcher is not None}, device {new.device}")  # fmt: skip
         print(
             f"RESULT config={Path(a.config).stem} baseline_per_s={b:.1f} new_per_s={n:.1f} "
             f"ratio={n / b:.2f}"

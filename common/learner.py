@@ -9,12 +9,9 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import io
-import math
 import os
-import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -40,6 +37,7 @@ from marl_zenoh.rollout import (
     team_seed,
 )
 from marl_zenoh.roster import Team, digest, resolve
+from marl_zenoh.sources import ReplaySource
 from marl_zenoh.specs import EnvSpec, env_spec
 
 
@@ -114,33 +112,6 @@ def autocast(device: torch.device, enabled: bool) -> contextlib.AbstractContextM
     return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
-Draw = tuple[Transitions, Transitions | None]
-"""One update's rows: the batch, and the latest transitions where a team infers policies."""
-
-
-class Prefetcher:
-    """Samples and prepares the next batch in a thread while an update runs. The replay is
-    locked while a batch is gathered and while transitions are added, so no batch holds a
-    half-written row."""
-
-    def __init__(self, sample: Callable[[], Draw], lock: threading.Lock):
-        self.sample, self.lock = sample, lock
-        self.pool = ThreadPoolExecutor(1, thread_name_prefix="prefetch")
-        self.next: Future[Draw] | None = None
-
-    def _locked(self) -> Draw:
-        with self.lock:
-            return self.sample()
-
-    def take(self) -> Draw:
-        batch = self.next.result() if self.next is not None else self._locked()
-        self.next = self.pool.submit(self._locked)
-        return batch
-
-    def close(self) -> None:
-        self.pool.shutdown(wait=True, cancel_futures=True)
-
-
 class NonFinite(RuntimeError):
     """Training made some acting parameter NaN or infinite."""
 
@@ -156,11 +127,12 @@ DIVERGED_AFTER = 5
 
 
 class LearnerCore:
-    """Replay, every team's learner and the counters. Holds samples-per-insert to
-    `learner.samples_per_insert`: `ready()` says whether an update may run now, `insert_limit()`
-    how many transitions may have been inserted in total so far (what workers are granted as
-    credit). One update samples one joint batch and hands it to every trainable team (the same
-    indices for every agent, as in the paper)."""
+    """Every team's learner, the data source they draw from, and the counters. The source
+    (sources.ReplaySource) holds samples-per-insert to `learner.samples_per_insert`: `ready()`
+    says whether an update may run now, `insert_limit()` how many transitions may have been
+    inserted in total so far (what workers are granted as credit). One update draws one joint
+    batch and hands it to every trainable team (the same indices for every agent, as in the
+    paper)."""
 
     def __init__(self, cfg: RunConfig, spec: EnvSpec, device: str | None = None):
         self.cfg = cfg
@@ -176,29 +148,23 @@ class LearnerCore:
             learner_for(spec, team, team_seed(cfg.seed, j), self.device)
             for j, team in enumerate(self.teams)
         ]
-        self.replay = JointReplay(spec, cfg.replay.capacity)
-        self.rng = np.random.default_rng(cfg.seed + 2)
-        self.inserted = 0
         self.updates = 0
         self.non_finite_weights = 0  # hand-outs skipped: an update left weights non-finite
         self.bad_streak = 0  # ... of those, in a row
         self.version = 0  # of the actor weights last handed out
-        # Where the replay now held began filling: the ratio counts from here. Zero, unless a
-        # checkpoint was resumed without its replay, which then refills from scratch.
-        self.base_inserted = 0
-        self.base_sampled = 0
         # learner.threads = 0: as many threads as pay now, measured while training.
         self.tuner = ThreadTuner(torch_threads(lc)) if lc.threads == 0 else None
-        self.lock = threading.Lock()  # the replay, between a prefetching thread and add()
         # Approximations of the others' policies learn from the latest transitions.
         self.infers = any(getattr(learner, "pairs", ()) for learner in self.learners)
-        self.prefetcher = Prefetcher(self.draw, self.lock) if lc.prefetch else None
+        self.source = ReplaySource(cfg, spec, bool(self.trainable), self.infers)
 
-    def draw(self) -> Draw:
-        n, rng = self.cfg.algo.batch_size, self.rng
-        sample = self.replay.sample(n, rng)
-        window = self.cfg.algo.infer_window
-        return sample, self.replay.sample_recent(n, window, rng) if self.infers and window else None
+    @property
+    def replay(self) -> JointReplay:
+        return self.source.replay
+
+    @property
+    def inserted(self) -> int:
+        return self.source.inserted
 
     @property
     def sampled(self) -> int:
@@ -209,38 +175,21 @@ class LearnerCore:
         return [learner for learner in self.learners if learner.trainable]
 
     def add(self, t: Transitions) -> None:
-        with self.lock:
-            self.replay.add(t)
-        self.inserted += len(t)
-
-    def _since_base(self) -> tuple[int, int]:
-        """(transitions inserted, samples drawn) since the ratio's base."""
-        return self.inserted - self.base_inserted, self.sampled - self.base_sampled
+        self.source.add(t)
 
     def ready(self) -> bool:
-        lc = self.cfg.learner
-        inserted, sampled = self._since_base()
-        if not self.trainable or inserted < max(lc.learning_starts, 1):
-            return False
-        return sampled <= lc.samples_per_insert * (inserted - lc.learning_starts)
+        return self.source.ready(self.updates)
 
     def insert_limit(self) -> int:
-        lc = self.cfg.learner
-        if not self.trainable:  # nothing to train: data is only counted, workers run free
-            return self.inserted + lc.insert_slack
-        _, sampled = self._since_base()
-        allowed = lc.learning_starts + math.floor(sampled / lc.samples_per_insert)
-        return self.base_inserted + allowed + lc.insert_slack
+        return self.source.insert_limit(self.updates)
 
     def achieved_ratio(self) -> float:
         """Samples drawn per transition inserted since learning started."""
-        inserted, sampled = self._since_base()
-        after = inserted - self.cfg.learner.learning_starts
-        return sampled / after if after > 0 else 0.0
+        return self.source.achieved_ratio(self.updates)
 
     def update(self) -> dict[str, float]:
         started = time.perf_counter()
-        sample, recent = self.prefetcher.take() if self.prefetcher is not None else self.draw()
+        sample, recent = self.source.draw()
         metrics = joint_update(self.learners, sample, self.device, self.bf16, recent)
         self.updates += 1
         if self.tuner is not None:
@@ -248,10 +197,8 @@ class LearnerCore:
         return metrics
 
     def close(self) -> None:
-        """Stop the prefetching thread (an unfinished sample is dropped)."""
-        if self.prefetcher is not None:
-            self.prefetcher.close()
-            self.prefetcher = None
+        """Stop the source's prefetching thread (an unfinished sample is dropped)."""
+        self.source.close()
 
     def policy_arrays(self) -> dict[str, Params]:
         return {learner.team.name: learner.policy_arrays() for learner in self.trainable}
@@ -280,6 +227,7 @@ class LearnerCore:
         if not finite_params(self.policy_arrays()):
             raise NonFinite(f"{path} not written: some actor parameters are not finite")
         path.parent.mkdir(parents=True, exist_ok=True)
+        source = self.source.state()
         state = {
             "format": checkpoint.FORMAT,
             "config": config_mod.to_dict(self.cfg),
@@ -290,13 +238,13 @@ class LearnerCore:
                 for team, params in self.policy_arrays().items()
             },
             "counters": {
-                "inserted": self.inserted,
+                "inserted": source["inserted"],
                 "updates": self.updates,
                 "version": self.version,
-                "base_inserted": self.base_inserted,
-                "base_sampled": self.base_sampled,
+                "base_inserted": source["base_inserted"],
+                "base_sampled": source["base_sampled"],
             },
-            "rng": self.rng.bit_generator.state,
+            "rng": source["rng"],
             "extra": extra or {},
         }
         state["digest"] = checkpoint.tensor_digest(state)
@@ -330,15 +278,8 @@ class LearnerCore:
                     f"here ({type(e).__name__}: {detail[:300]})"
                 ) from None
         c = state["counters"]
-        self.inserted, self.version = c["inserted"], c["version"]
-        self.updates = c["updates"]
-        self.rng.bit_generator.state = state["rng"]
-        replay = path.with_suffix(".replay.npz")
-        if replay.exists():
-            self.replay.load(replay)
-            self.base_inserted, self.base_sampled = c["base_inserted"], c["base_sampled"]
-        else:  # refill before training again, holding the ratio from here
-            self.base_inserted, self.base_sampled = self.inserted, self.sampled
+        self.version, self.updates = c["version"], c["updates"]
+        self.source.restore(c, state["rng"], path.with_suffix(".replay.npz"), self.updates)
         return dict(state["extra"])
 
 

@@ -12,7 +12,7 @@ from marl_zenoh.config import ConfigError
 from marl_zenoh.learner import LearnerCore, ThreadTuner, learner_device
 from marl_zenoh.networks import Critic
 from marl_zenoh.specs import env_spec
-from tests.builders import random_transitions
+from tests.helpers import random_transitions
 
 SL = {"env": {"name": "simple_speaker_listener_v4"}, "algo": {"hidden": 16, "batch_size": 64}}
 
@@ -54,7 +54,7 @@ def test_prefetched_batches_are_the_ones_sampling_would_draw() -> None:
     for _ in range(3):
         assert a.update() == b.update()
     b.close()
-    assert b.prefetcher is None
+    assert b.source.prefetcher is None
 
 
 def test_prefetching_never_reads_a_row_being_written() -> None:
