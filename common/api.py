@@ -60,7 +60,8 @@ class Agent:
                 )
             if key not in hints or key == "name":
                 raise ConfigError(f"{where}: unknown setting{_suggest(key, set(hints) - {'name'})}")
-            config_mod.check_value(where, value, hints[key], f"algo.{key}")
+            bounds = config_mod.field_bounds(config_mod.AlgoConfig)[key]
+            config_mod.check_value(where, value, hints[key], bounds)
         self.settings = settings
 
     def table(self) -> dict[str, Any]:

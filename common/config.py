@@ -24,15 +24,36 @@ class ConfigError(ValueError):
     """A configuration problem, with a message meant for the person who wrote the file."""
 
 
+# The most sub-policies per agent: the index travels in one byte and every sub-policy's
+# parameters in each weights message.
+MAX_ENSEMBLE = 64
+
+
+def bounded(
+    default: Any,
+    *,
+    gt: float | None = None,
+    ge: float | None = None,
+    le: float | None = None,
+    choices: tuple[str, ...] | None = None,
+) -> Any:
+    """A config field's default with its bounds (> gt, >= ge, <= le) or its choices, in the
+    field's metadata: check_value enforces them wherever the key is given."""
+    meta = {
+        k: v for k, v in (("gt", gt), ("ge", ge), ("le", le), ("choices", choices)) if v is not None
+    }
+    return field(default=default, metadata=meta)
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     name: str = "simple_speaker_listener_v4"
     """An mpe2 scenario (e.g. simple_spread_v3) or 'module:factory' returning a ParallelEnv."""
-    max_cycles: int = 25
+    max_cycles: int = bounded(25, gt=0)
     """Episode length; episodes end by truncation here."""
     options: Mapping[str, Any] = field(default_factory=dict)
     """Extra keyword arguments for the env constructor (e.g. N = 3 for simple_spread)."""
-    obs_bound: float = 1e6
+    obs_bound: float = bounded(1e6, gt=0)
     """Observations beyond +-this are bad data, like NaN: a worker drops (and counts) the
     transitions that hold one, the learner refuses a message with one. A finite but huge
     observation turns every network it reaches non-finite."""
@@ -45,32 +66,32 @@ class AlgoConfig:
     maddpg (centralised critics), ddpg (each critic sees only its own obs and action), matd3
     (MADDPG with twin critics, clipped double-Q targets and actors updated every 2nd step), dqn
     (independent double DQN, categorical actions) or sac (soft actor-critic)."""
-    hidden: int = 128
+    hidden: int = bounded(128, gt=0)
     """Units in each of the two hidden layers of actors and critics."""
-    actor_lr: float = 1e-3
+    actor_lr: float = bounded(1e-3, gt=0)
     """Adam learning rate of the actors."""
-    critic_lr: float = 1e-3
+    critic_lr: float = bounded(1e-3, gt=0)
     """Adam learning rate of the critics."""
-    gamma: float = 0.95
+    gamma: float = bounded(0.95, ge=0, le=1)
     """Discount factor."""
-    tau: float = 0.01
+    tau: float = bounded(0.01, ge=0, le=1)
     """Soft target update rate: target <- tau * online + (1 - tau) * target."""
-    batch_size: int = 1024
+    batch_size: int = bounded(1024, gt=0)
     """Transitions per update, the same indices for every agent."""
-    grad_clip: float = 0.5
+    grad_clip: float = bounded(0.5, ge=0)
     """Max gradient norm for actor and critic steps (0 disables)."""
-    logit_reg: float = 1e-3
+    logit_reg: float = bounded(1e-3, ge=0)
     """Weight of mean(logits^2) in the actor loss (the reference code's regulariser)."""
-    box_head: str = "sigmoid"
+    box_head: str = bounded("sigmoid", choices=("sigmoid", "softmax"))
     """How actors fill a Box(0, 1) action: "sigmoid", each component on its own (the whole box,
     so an MPE agent can push along x and y at once), or "softmax", a point of the simplex (the
     paper's code; it halves the diagonal force and caps speaker-listener near -16.7, as
     benchmarks/ceiling.py measures). Discrete
     actions are always categorical."""
-    temperature: float = 1.0
+    temperature: float = bounded(1.0, gt=0)
     """Temperature of sampled (soft) actions: Gumbel-softmax, or for the sigmoid head its
     two-class analogue, the relaxed Bernoulli sigmoid((logits + logistic noise) / T)."""
-    discrete_relaxation: str = "soft"
+    discrete_relaxation: str = bounded("soft", choices=("soft", "straight_through"))
     """Categorical actions in maddpg/ddpg/matd3 losses: "soft", Gumbel-softmax samples inside
     the simplex (the paper's code); "straight_through", their one-hot in the forward pass with
     the soft sample's gradient, like the one-hot actions replay stores."""
@@ -82,7 +103,7 @@ class AlgoConfig:
     obs_norm: bool = False
     """Actors and critics see each observation standardised by the running mean and std of the
     observations the learner has trained on (sent to workers with the weights)."""
-    n_step: int = 1
+    n_step: int = bounded(1, gt=0, le=255)
     """Transitions span n env steps (fewer where the episode ends first): the discounted sum of
     n rewards, bootstrapped with gamma^n. Workers fold them; 1 is the paper's 1-step target."""
     share_params: bool = False
@@ -96,12 +117,14 @@ class AlgoConfig:
     size (unshared centralised critics: always). On the development CPU: 19% more updates/s
     with three 128-unit critics, none with two 256-unit ones (docs/speed.md). False: one
     critic at a time."""
-    others_actions: str = "replay"
+    others_actions: str = bounded("replay", choices=("replay", "current", "joint"))
     """The other agents' actions in an actor's loss: "replay", those in the sampled batch (the
     paper); "current", what their current actors do in the sampled states; "joint", the same
     with the gradient flowing through them too (a centralised policy gradient: each actor
     learns from every critic it moves, e.g. a team's shared actor from all its seats)."""
-    exploration: str = ""
+    exploration: str = bounded(
+        "", choices=("", "relaxed", "ou", "gaussian", "epsilon", "boltzmann", "parameter")
+    )
     """How acting explores on workers: "relaxed", the sampled soft actions of the losses (the
     paper's; maddpg, ddpg and matd3's default); "ou", Ornstein-Uhlenbeck noise added to the
     deterministic action; "gaussian", independent normal noise; "epsilon", a uniformly random
@@ -114,32 +137,32 @@ class AlgoConfig:
     the whole run explores one consistent, observation-dependent deviation (long enough for a
     teammate to learn what it means); "" the kind's default (sac explores by sampling its
     stochastic policy and takes nothing else)."""
-    exploration_period: int = 50_000
+    exploration_period: int = bounded(50_000, gt=0)
     """exploration = "parameter": env steps of the run between new perturbations."""
-    exploration_hold: str = "step"
+    exploration_hold: str = bounded("step", choices=("step", "episode"))
     """dqn: how long an exploration draw lasts: "step", drawn anew every step; "episode", drawn
     once per env at each episode's start and held to its end (boltzmann: the same Gumbel
     perturbation of Q / T; epsilon: whether the episode explores, and its random action), so an
     agent whose observation barely changes explores with one consistent choice per episode."""
-    noise_sigma: float = 0.2
+    noise_sigma: float = bounded(0.2, ge=0)
     """Scale of OU and Gaussian noise, on actions in [0, 1] ..."""
-    noise_sigma_final: float = 0.0
+    noise_sigma_final: float = bounded(0.0, ge=0)
     """... decaying linearly to this ..."""
-    noise_decay_steps: int = 0
+    noise_decay_steps: int = bounded(0, ge=0)
     """... over this many env steps of the whole run (0: sigma stays noise_sigma)."""
-    ou_theta: float = 0.15
+    ou_theta: float = bounded(0.15, ge=0, le=1)
     """OU mean reversion per step: x <- x + theta (mu - x) + sigma N(0, 1); reset each episode."""
     ou_mu: float = 0.0
     """OU long-run mean."""
-    epsilon_start: float = 1.0
+    epsilon_start: float = bounded(1.0, ge=0, le=1)
     """Epsilon-greedy: the chance of a random action at the start ..."""
-    epsilon_final: float = 0.05
+    epsilon_final: float = bounded(0.05, ge=0, le=1)
     """... and at the end of the schedule ..."""
-    epsilon_decay_steps: int = 50_000
+    epsilon_decay_steps: int = bounded(50_000, ge=0)
     """... reached after this many env steps of the whole run ..."""
-    epsilon_decay: str = "linear"
+    epsilon_decay: str = bounded("linear", choices=("linear", "exponential"))
     """... along a "linear" or "exponential" path."""
-    hysteresis: float = 1.0
+    hysteresis: float = bounded(1.0, ge=0, le=1)
     """dqn: the weight, relative to 1, of the loss terms whose target lies below the current
     Q value (hysteretic Q-learning, Matignon et al., 2007; Omidshafiei et al., 2017): below 1 an
     independent learner lowers its values slowly, so an action that failed while its teammates
@@ -147,21 +170,21 @@ class AlgoConfig:
     double_q: bool = True
     """dqn: the online network picks the next action, the target network values it (van
     Hasselt et al., 2016); False: the target network's max."""
-    critic_input: str = "all"
+    critic_input: str = bounded("all", choices=("all", "own"))
     """sac: what its critics see: "all" agents' observations and actions (centralised, as
     MADDPG's) or only its "own"."""
-    alpha_lr: float = 3e-4
+    alpha_lr: float = bounded(3e-4, gt=0)
     """sac: learning rate of the entropy temperature, tuned toward the target entropy ..."""
-    init_alpha: float = 0.1
+    init_alpha: float = bounded(0.1, gt=0)
     """... starting from this temperature ..."""
-    target_entropy: float = 0.0
+    target_entropy: float = bounded(0.0, ge=0)
     """... whose target is this times the default (-dim for Box, 0.6 log(n) per categorical
     component for Discrete); 0 means 1."""
-    lr_final_fraction: float = 1.0
+    lr_final_fraction: float = bounded(1.0, gt=0)
     """Learning rates decay linearly to this fraction of their start value ..."""
-    lr_decay_updates: int = 0
+    lr_decay_updates: int = bounded(0, ge=0)
     """... over this many updates, then stay there (0: constant learning rates)."""
-    ensemble: int = 1
+    ensemble: int = bounded(1, gt=0, le=MAX_ENSEMBLE)
     """maddpg, ddpg, matd3: K sub-policies (actors and target actors) per agent, the policy
     ensembles of Lowe et al. (2017, section 4.3). Each agent acts with one of them drawn
     uniformly at every episode's start; the drawn index travels with its transitions, and
@@ -172,9 +195,9 @@ class AlgoConfig:
     critic sees, from that agent's observations and the actions replay holds (maximum
     likelihood, section 4.2), and its critic target takes the approximation's a' instead of the
     other's own policy (also where none can be asked: a human)."""
-    infer_entropy: float = 1e-3
+    infer_entropy: float = bounded(1e-3, ge=0)
     """Weight of the entropy bonus in the inferred policies' loss (the paper's 1e-3)."""
-    infer_window: int = 4096
+    infer_window: int = bounded(4096, ge=0)
     """The inferred policies learn from the latest samples, as in the paper: each update's
     approximation step takes batch_size rows drawn from the last `infer_window` transitions
     inserted, so it follows the others' policies as they are now, not replay's mixture of
@@ -184,73 +207,69 @@ class AlgoConfig:
 
 @dataclass(frozen=True)
 class ReplayConfig:
-    capacity: int = 1_000_000
+    capacity: int = bounded(1_000_000, gt=0)
     """Joint transitions kept; the oldest are overwritten."""
 
 
 @dataclass(frozen=True)
 class LearnerConfig:
-    samples_per_insert: float = 20.0
+    samples_per_insert: float = bounded(20.0, gt=0)
     """Sampled transitions per inserted transition, held whatever the number of workers."""
-    learning_starts: int = 25_600
+    learning_starts: int = bounded(25_600, ge=0)
     """Transitions in replay before the first update."""
-    insert_slack: int = 20_000
+    insert_slack: int = bounded(20_000, ge=0)
     """How many transitions workers may run ahead of the ratio (their credit)."""
-    publish_every: int = 10
+    publish_every: int = bounded(10, gt=0)
     """Publish actor weights every this many updates."""
-    max_env_steps: int = 0
+    max_env_steps: int = bounded(0, ge=0)
     """Stop after this many inserted transitions (0: no limit)."""
-    max_seconds: float = 0.0
+    max_seconds: float = bounded(0.0, ge=0)
     """Stop after this many seconds of wall time (0: no limit)."""
-    checkpoint_every_s: float = 300.0
+    checkpoint_every_s: float = bounded(300.0, ge=0)
     """Seconds between periodic checkpoints (0: only the final one)."""
-    metrics_every_s: float = 2.0
+    metrics_every_s: float = bounded(2.0, ge=0)
     """Seconds between metrics records and publications."""
     save_replay: bool = False
     """Also store the replay buffer in checkpoints (large)."""
-    worker_timeout_s: float = 5.0
+    worker_timeout_s: float = bounded(5.0, gt=0)
     """A worker holding unused credit that sends nothing this long is marked gone, credit freed."""
-    max_workers: int = 256
+    max_workers: int = bounded(256, gt=0)
     """Worker ids the learner keeps books for; new ids beyond it are refused (gone ones expire)."""
-    threads: int = 0
+    threads: int = bounded(0, ge=0)
     """Torch threads for the learner's updates; 0: every core this process may use, up to 8.
     Workers mostly wait for credit, so their cores are the learner's to use (workers act on one
     thread each)."""
-    precision: str = "auto"
+    precision: str = bounded("auto", choices=("auto", "fp32", "bf16"))
     """Arithmetic of the updates: "fp32"; "bf16", bfloat16 autocast for the hidden layers (each
     network's output layer stays fp32, so Q values keep their resolution); "auto", bf16 on
     hardware with bf16 matrix units (CPUs with AMX or AVX-512 BF16, CUDA GPUs that have them),
     else fp32."""
     prefetch: bool = True
     """Sample and prepare the next batch in a background thread while an update runs."""
-    device: str = "auto"
+    device: str = bounded("auto", choices=("auto", "cpu", "cuda"))
     """Where updates run: "cpu", "cuda" (an error when no GPU is present) or "auto" (cuda if
     present). Workers always act on CPU."""
 
 
 @dataclass(frozen=True)
 class WorkerConfig:
-    envs: int = 8
+    envs: int = bounded(8, gt=0)
     """Envs stepped in lockstep per worker, with one batched inference per step."""
-    batch_transitions: int = 200
+    batch_transitions: int = bounded(200, gt=0)
     """Joint transitions per published message."""
-    metrics_every_s: float = 10.0
+    metrics_every_s: float = bounded(10.0, ge=0)
     """Seconds between a worker's metrics messages (steps, refused messages by reason)."""
 
 
 @dataclass(frozen=True)
 class EvalConfig:
-    episodes: int = 100
+    episodes: int = bounded(100, gt=0)
     """Episodes per evaluation, each on its own fixed seed."""
-    seed: int = 1_000_000
+    seed: int = bounded(1_000_000, ge=0)
     """First evaluation seed; episode i uses seed + i."""
-    every_s: float = 30.0
+    every_s: float = bounded(30.0, gt=0)
     """Seconds between evaluations by the evaluator process."""
 
-
-# The most sub-policies per agent: the index travels in one byte and every sub-policy's
-# parameters in each weights message.
-MAX_ENSEMBLE = 64
 
 # One replay, one batch and one n-step fold (with one discount) serve every team.
 RUN_WIDE = ("n_step", "batch_size", "gamma", "infer_window")
@@ -278,7 +297,7 @@ class TeamConfig:
 
 @dataclass(frozen=True)
 class RunConfig:
-    seed: int = 0
+    seed: int = bounded(0, ge=0)
     """Fixes network init, sampling and every worker's env seeds."""
     env: EnvConfig = field(default_factory=EnvConfig)
     algo: AlgoConfig = field(default_factory=AlgoConfig)
@@ -296,68 +315,11 @@ def team_algo(run: RunConfig, team: TeamConfig) -> AlgoConfig:
     return dataclasses.replace(run.algo, **{**team.algo, "name": name})
 
 
-_POSITIVE = {
-    "max_cycles",
-    "obs_bound",
-    "n_step",
-    "hidden",
-    "actor_lr",
-    "critic_lr",
-    "batch_size",
-    "temperature",
-    "lr_final_fraction",
-    "capacity",
-    "samples_per_insert",
-    "publish_every",
-    "worker_timeout_s",
-    "max_workers",
-    "envs",
-    "batch_transitions",
-    "episodes",
-    "every_s",
-    "alpha_lr",
-    "init_alpha",
-    "ensemble",
-    "exploration_period",
-}
-_NON_NEGATIVE = {
-    "tau",
-    "grad_clip",
-    "logit_reg",
-    "lr_decay_updates",
-    "learning_starts",
-    "insert_slack",
-    "max_env_steps",
-    "max_seconds",
-    "checkpoint_every_s",
-    "metrics_every_s",
-    "seed",
-    "threads",
-    "noise_sigma",
-    "noise_sigma_final",
-    "noise_decay_steps",
-    "epsilon_decay_steps",
-    "target_entropy",
-    "infer_entropy",
-    "infer_window",
-}
-_CHOICES = {
-    "algo.exploration": ("", "relaxed", "ou", "gaussian", "epsilon", "boltzmann", "parameter"),
-    "algo.epsilon_decay": ("linear", "exponential"),
-    "algo.exploration_hold": ("step", "episode"),
-    "algo.critic_input": ("all", "own"),
-    "algo.discrete_relaxation": ("soft", "straight_through"),
-    "learner.precision": ("auto", "fp32", "bf16"),
-    "learner.device": ("auto", "cpu", "cuda"),
-    "algo.box_head": ("sigmoid", "softmax"),
-    "algo.others_actions": ("replay", "current", "joint"),
-}
-
-
-def check_value(name: str, value: Any, hint: Any, choices_of: str = "") -> Any:
-    """`name` is the dotted key (e.g. algo.actor_lr) used in messages; `choices_of` the key whose
-    choices apply, where it is not `name` (a roster team's algo keys)."""
-    key = name.rsplit(".", 1)[-1]
+def check_value(name: str, value: Any, hint: Any, bounds: Mapping[str, Any] | None = None) -> Any:
+    """`value` for the dotted key `name` (e.g. algo.actor_lr, used in messages), of type
+    `hint`, within `bounds` (a field's metadata: gt, ge, le, choices). Returns the value as
+    stored (an int given for a float becomes a float); a one-line ConfigError otherwise."""
+    bounds = bounds or {}
     origin = typing.get_origin(hint)
     if hint is bool:
         ok = isinstance(value, bool)
@@ -378,27 +340,24 @@ def check_value(name: str, value: Any, hint: Any, choices_of: str = "") -> Any:
         raise ConfigError(f"{name} must be {want}, got {value!r}")
     if hint is float and not math.isfinite(value):
         raise ConfigError(f"{name} must be a finite number, got {value!r}")
-    if key in _POSITIVE and value <= 0:
-        raise ConfigError(f"{name} must be > 0, got {value!r}")
-    if key in _NON_NEGATIVE and value < 0:
-        raise ConfigError(f"{name} must be >= 0, got {value!r}")
-    if key in ("tau", "gamma", "ou_theta", "epsilon_start", "epsilon_final", "hysteresis") and not (
-        0 <= value <= 1
-    ):
-        raise ConfigError(f"{name} must be in [0, 1], got {value!r}")
-    if key == "n_step" and value > 255:  # transitions carry their span in one byte
-        raise ConfigError(f"{name} must be at most 255, got {value!r}")
-    if key == "ensemble" and value > MAX_ENSEMBLE:
-        raise ConfigError(f"{name} must be at most {MAX_ENSEMBLE}, got {value!r}")
-    choices = (
-        registry.names(trainable=True)
-        if (choices_of or name) == "algo.name"
-        else _CHOICES.get(choices_of or name)
-    )
+    if "gt" in bounds and value <= bounds["gt"]:
+        raise ConfigError(f"{name} must be > {bounds['gt']}, got {value!r}")
+    if "ge" in bounds and "le" in bounds and not bounds["ge"] <= value <= bounds["le"]:
+        raise ConfigError(f"{name} must be in [{bounds['ge']}, {bounds['le']}], got {value!r}")
+    if "ge" in bounds and value < bounds["ge"]:
+        raise ConfigError(f"{name} must be >= {bounds['ge']}, got {value!r}")
+    if "le" in bounds and value > bounds["le"]:
+        raise ConfigError(f"{name} must be at most {bounds['le']}, got {value!r}")
+    choices = registry.names(trainable=True) if name == "algo.name" else bounds.get("choices")
     if choices and value not in choices:
         shown = ", ".join(c if c else '"" (the default)' for c in choices)
         raise ConfigError(f"{name} must be one of {shown}, got {value!r}")
     return value
+
+
+def field_bounds(cls: type) -> dict[str, Mapping[str, Any]]:
+    """Each field's bounds (its metadata), by name."""
+    return {f.name: f.metadata for f in dataclasses.fields(cls)}
 
 
 def _build_team(name: str, data: Any) -> TeamConfig:
@@ -438,7 +397,7 @@ def _build_team(name: str, data: Any) -> TeamConfig:
                 {"agents", "kind", "function", "checkpoint", "source", *hints} - {"name"}
             )
             raise ConfigError(f"unknown key '{where}.{key}' (known: {', '.join(known)})")
-        algo[key] = check_value(f"{where}.{key}", value, hints[key], f"algo.{key}")
+        algo[key] = check_value(f"{where}.{key}", value, hints[key], field_bounds(AlgoConfig)[key])
     return TeamConfig(tuple(agents), kind, algo=types.MappingProxyType(algo), **own)
 
 
@@ -463,7 +422,7 @@ def _build(cls: type, data: Mapping[str, Any], section: str) -> Any:
                 raise ConfigError(f"[{name}] must be a table, got {value!r}")
             kwargs[key] = _build(hint, value, name)  # type: ignore[arg-type]
         else:
-            kwargs[key] = check_value(name, value, hint)
+            kwargs[key] = check_value(name, value, hint, fields[key].metadata)
     return cls(**kwargs)
 
 
