@@ -2,6 +2,9 @@
 
 Each component receives only its own section. Every error names the file, the key and
 what was expected, in one line, so a typo is a message and never a traceback.
+
+Long because every key is declared here with its documentation and bounds, one place a user
+reads to learn what a config may say.
 """
 
 from __future__ import annotations
