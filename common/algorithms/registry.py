@@ -105,122 +105,28 @@ def _load(path: str) -> Any:
 
 
 _ALGO = "marl_zenoh.algorithms"
-_ALL = SPACES
-register(
-    Kind(
-        "maddpg",
-        f"{_ALGO}.maddpg:DeterministicActors",
-        f"{_ALGO}.maddpg:MADDPG",
-        True,
-        _ALL,
-        OPTIONS,
-        ("policy_index",),
-        "MADDPG",
-        "Decentralised actors, one centralised critic per agent (Lowe et al., 2017).",
-    )
-)
-register(
-    Kind(
-        "ddpg",
-        f"{_ALGO}.maddpg:DeterministicActors",
-        f"{_ALGO}.maddpg:MADDPG",
-        True,
-        _ALL,
-        ("ensemble",),
-        ("policy_index",),
-        "DDPG",
-        "Independent DDPG: each critic sees only its own agent's observation and action.",
-    )
-)
-register(
-    Kind(
-        "matd3",
-        f"{_ALGO}.maddpg:DeterministicActors",
-        f"{_ALGO}.maddpg:MADDPG",
-        True,
-        _ALL,
-        OPTIONS,
-        ("policy_index",),
-        "MATD3",
-        "MADDPG with twin critics, clipped double-Q targets and delayed actor updates.",
-    )
-)
-register(
-    Kind(
-        "dqn",
-        f"{_ALGO}.dqn:GreedyQ",
-        f"{_ALGO}.dqn:DQN",
-        True,
-        ("discrete", "multidiscrete"),
-        (),
-        (),
-        "DQN",
-        "Independent double DQN with a target network, for Discrete and MultiDiscrete actions.",
-    )
-)
-register(
-    Kind(
-        "sac",
-        f"{_ALGO}.sac:StochasticActors",
-        f"{_ALGO}.sac:SAC",
-        True,
-        ("box", "discrete"),
-        (),
-        (),
-        "SAC",
-        "Soft actor-critic, temperature tuned automatically; centralised or local critic.",
-    )
-)
-register(
-    Kind(
-        "random",
-        f"{_ALGO}.random:RandomPolicy",
-        f"{_ALGO}.fixed:FixedLearner",
-        False,
-        _ALL,
-        (),
-        (),
-        "Random",
-        "Uniform over the agent's action space; never trains.",
-    )
-)
-register(
-    Kind(
-        "scripted",
-        f"{_ALGO}.scripted:ScriptedPolicy",
-        f"{_ALGO}.fixed:FixedLearner",
-        False,
-        _ALL,
-        (),
-        (),
-        "Scripted",
-        "A Python function of one observation returning one action; never trains.",
-    )
-)
-register(
-    Kind(
-        "frozen",
-        f"{_ALGO}.frozen:FrozenPolicy",
-        f"{_ALGO}.fixed:FixedLearner",
-        False,
-        _ALL,
-        (),
-        ("policy_index",),
-        "Frozen",
-        "An agent's actor from a checkpoint of this project, played and never trained.",
-    )
-)
-register(
-    Kind(
-        "human",
-        f"{_ALGO}.human:HumanPolicy",
-        f"{_ALGO}.fixed:FixedLearner",
-        False,
-        ("box", "discrete"),
-        (),
-        (),
-        "",
-        "A person at the keyboard, through marl play.",
-        interactive=True,
-    )
-)
+_MADDPG = (f"{_ALGO}.maddpg:DeterministicActors", f"{_ALGO}.maddpg:MADDPG")
+_FIXED = f"{_ALGO}.fixed:FixedLearner"
+_ENSEMBLE = ("policy_index",)  # the sub-policy that acted, per agent
+# fmt: off
+register(Kind("maddpg", *_MADDPG, True, SPACES, OPTIONS, _ENSEMBLE, "MADDPG",
+              "Decentralised actors, one centralised critic per agent (Lowe et al., 2017)."))
+register(Kind("ddpg", *_MADDPG, True, SPACES, ("ensemble",), _ENSEMBLE, "DDPG",
+              "Independent DDPG: each critic sees only its own agent's observation and action."))
+register(Kind("matd3", *_MADDPG, True, SPACES, OPTIONS, _ENSEMBLE, "MATD3",
+              "MADDPG with twin critics, clipped double-Q targets and delayed actor updates."))
+register(Kind("dqn", f"{_ALGO}.dqn:GreedyQ", f"{_ALGO}.dqn:DQN", True,
+              ("discrete", "multidiscrete"), (), (), "DQN",
+              "Independent double DQN with a target network, for categorical actions."))
+register(Kind("sac", f"{_ALGO}.sac:StochasticActors", f"{_ALGO}.sac:SAC", True,
+              ("box", "discrete"), (), (), "SAC",
+              "Soft actor-critic, temperature tuned automatically; centralised or local critic."))
+register(Kind("random", f"{_ALGO}.random:RandomPolicy", _FIXED, False, SPACES, (), (), "Random",
+              "Uniform over the agent's action space; never trains."))
+register(Kind("scripted", f"{_ALGO}.scripted:ScriptedPolicy", _FIXED, False, SPACES, (), (),
+              "Scripted", "A Python function of one observation returning one action."))
+register(Kind("frozen", f"{_ALGO}.frozen:FrozenPolicy", _FIXED, False, SPACES, (), _ENSEMBLE,
+              "Frozen", "An agent's actor from a checkpoint of this project, never trained."))
+register(Kind("human", f"{_ALGO}.human:HumanPolicy", _FIXED, False, ("box", "discrete"),
+              summary="A person at the keyboard, through marl play.", interactive=True))
+# fmt: on
