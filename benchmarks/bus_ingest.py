@@ -34,7 +34,7 @@ import sys, time
 sys.path.insert(0, {root!r})
 from marl_zenoh import bus, wire, config as config_mod
 from marl_zenoh.specs import env_spec
-from tests.builders import random_transitions
+from tests.helpers import random_transitions
 cfg = config_mod.load({config!r})
 spec = env_spec(cfg.env)
 t = random_transitions({n}, spec, seed={i})

@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 from marl_zenoh import config as config_mod  # noqa: E402
 from marl_zenoh.learner import LearnerCore, torch_threads  # noqa: E402
 from marl_zenoh.specs import env_spec  # noqa: E402
-from tests.builders import random_transitions  # noqa: E402
+from tests.helpers import random_transitions  # noqa: E402
 
 BASELINE = ["learner.precision=fp32", "learner.threads=1", "learner.prefetch=false",
             "algo.batch_critics=false"]  # fmt: skip

@@ -1,22 +1,23 @@
 """Shared fixtures: free loopback ports, real `marl` processes that are always cleaned up, a
-client session to watch a run."""
+client session to watch a run, the run secret of signed runs. Every test that uses the
+process fixtures is marked `process` (pyproject.toml's tiers). Plain helpers are in
+tests/helpers.py."""
 
 from __future__ import annotations
 
-import json
 import os
 import signal
-import socket
 import subprocess
 import sys
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from marl_zenoh import wire
+from tests.helpers import ROOT, SECRET, free_port, wait_for
+from tests.helpers import status as status  # re-exported: modules that import it from here
 
 # A tiny but real speaker-listener run: trains in seconds on 2 cores.
 SMALL_RUN = """
@@ -44,23 +45,15 @@ episodes = 10
 every_s = 1.0
 """
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+# A test that uses any of these (directly or through another fixture) starts a router or
+# `marl` processes.
+PROCESS_FIXTURES = frozenset({"procs", "router", "client"})
 
 
-def wait_for(predicate: Callable[[], Any], timeout: float, what: str, every: float = 0.1) -> Any:
-    """Poll `predicate` until it returns something truthy; fail with `what` after `timeout`."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
-        time.sleep(every)
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        if PROCESS_FIXTURES.intersection(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.process)
 
 
 class Proc:
@@ -155,9 +148,8 @@ def client(router: Proc, endpoint: str) -> Iterator[Any]:
     session.close()
 
 
-def status(session: Any, run: str = "default") -> dict[str, Any] | None:
-    from marl_zenoh import bus
-
-    for _, data in bus.query(session, bus.Keys(run).status, timeout_s=1.0):
-        return dict(json.loads(data))
-    return None
+@pytest.fixture
+def secret(monkeypatch: pytest.MonkeyPatch) -> wire.Signer:
+    """Every process this test starts holds the run secret (the procs inherit os.environ)."""
+    monkeypatch.setenv(wire.SECRET_ENV, SECRET)
+    return wire.Signer(SECRET.encode())

@@ -18,6 +18,15 @@ def chase_first(obs: np.ndarray) -> np.ndarray:
     return np.array([0.0, max(-dx, 0), max(dx, 0), max(-dy, 0), max(dy, 0)], np.float32)
 
 
+def toward_first(obs: np.ndarray) -> int:
+    """simple_adversary's adversary with Discrete(5) moves: along the larger of the first good
+    agent's relative x and y (1 -x, 2 +x, 3 -y, 4 +y)."""
+    dx, dy = float(obs[4]), float(obs[5])
+    if abs(dx) > abs(dy):
+        return 2 if dx > 0 else 1
+    return 4 if dy > 0 else 3
+
+
 def bad_action(obs: np.ndarray) -> str:
     return "left"
 

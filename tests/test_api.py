@@ -19,7 +19,7 @@ from marl_zenoh.learner import LocalRun
 from marl_zenoh.services.learner import Learner
 from marl_zenoh.specs import env_spec
 from marl_zenoh.wire import TransitionMsg, encode_transitions
-from tests.conftest import ROOT
+from tests.helpers import ROOT, marl
 
 TINY = {
     "algo": {"hidden": 32, "batch_size": 64},
@@ -38,13 +38,7 @@ def two_kinds(**extra) -> MARL:
     )
 
 
-def marl(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "marl_zenoh.services.cli", *args],
-        cwd=ROOT, capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
-
-
+@pytest.mark.process
 def test_learn_test_save_load_and_marl_eval_agree(tmp_path: Path) -> None:
     system = two_kinds()
     assert system.config.env.options == {"continuous_actions": False}  # read off the env object
@@ -60,7 +54,7 @@ def test_learn_test_save_load_and_marl_eval_agree(tmp_path: Path) -> None:
     assert loaded.test(episodes=5)["return"] == result["return"]
     obs, _ = discrete_env().reset(seed=3)
     assert loaded.act(obs) == system.act(obs)
-    ev = marl("eval", "--checkpoint", str(path), "--episodes", "5", "--json")
+    ev = marl("eval", "--checkpoint", str(path), "--episodes", "5", "--json", timeout=120)
     assert ev.returncode == 0, ev.stderr
     assert json.loads(ev.stdout)["return"] == pytest.approx(result["return"], abs=1e-9)
     # Training on continues where it stopped; the budget counts every call.
@@ -83,6 +77,7 @@ def test_a_saved_system_is_a_frozen_opponent(tmp_path: Path) -> None:
     assert not any(t.trainable for t in both.teams)
 
 
+@pytest.mark.process
 def test_saved_system_resumes_under_marl_up_and_its_checkpoint_loads_back(tmp_path: Path) -> None:
     system = two_kinds(seed=4)
     system.learn(total_timesteps=1000, progress=False)

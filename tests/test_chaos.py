@@ -24,28 +24,17 @@ import torch
 from marl_zenoh import bus, wire
 from marl_zenoh import config as config_mod
 from marl_zenoh.specs import env_spec
-from tests.conftest import ROOT, free_port, status, wait_for
-from tests.test_losses import random_transitions
-
-SECRET = "chaos-test-secret"
-FAST = ["--set", "learner.worker_timeout_s=2.0", "--set", "worker.metrics_every_s=0.5"]
-
-
-def learner_args(cfg: Path, endpoint: str, run_dir: Path, *extra: str) -> list[str]:
-    return ["learner", "--config", str(cfg), "--connect", endpoint, "--run-dir", str(run_dir),
-            *FAST, *extra]  # fmt: skip
-
-
-def worker_args(cfg: Path, endpoint: str, ident: str) -> list[str]:
-    return ["worker", "--config", str(cfg), "--connect", endpoint, "--id", ident, *FAST]
-
-
-def until(session: Any, pred: Any, what: str, timeout: float = 60) -> dict[str, Any]:
-    def check() -> dict[str, Any] | None:
-        st = status(session)
-        return st if st and pred(st) else None
-
-    return wait_for(check, timeout, what)  # type: ignore[no-any-return]
+from tests.helpers import (
+    ROOT,
+    WorkerMetrics,
+    fast_learner_args,
+    fast_worker_args,
+    free_port,
+    random_transitions,
+    status,
+    until,
+    wait_for,
+)
 
 
 def rss_mb(pid: int) -> float:
@@ -55,36 +44,15 @@ def rss_mb(pid: int) -> float:
     return 0.0
 
 
-class WorkerMetrics:
-    """The latest metrics of each worker, as the test's client sees them."""
-
-    def __init__(self, session: Any):
-        self.latest: dict[str, dict[str, Any]] = {}
-        self.sub = bus.subscribe(session, "marl/default/metrics/worker/*", self.on)
-
-    def on(self, key: str, data: bytes) -> None:
-        self.latest[key.rsplit("/", 1)[-1]] = wire.decode_json(data)
-
-    def received(self, worker: str, topic: str) -> dict[str, int]:
-        return dict(self.latest.get(worker, {}).get("received", {}).get(topic, {}))
-
-
-@pytest.fixture
-def secret(monkeypatch: pytest.MonkeyPatch) -> wire.Signer:
-    """Every process this test starts holds the run secret (the procs inherit os.environ)."""
-    monkeypatch.setenv(wire.SECRET_ENV, SECRET)
-    return wire.Signer(SECRET.encode())
-
-
 # ---------------------------------------------------------------------------------------------
 # a stopped worker, a cut link, fake workers: no peer stalls the learner
 
 
 def test_sigstopped_worker_costs_only_its_share(procs, router, client, endpoint, small_config,
                                                 tmp_path) -> None:  # fmt: skip
-    procs("learner", learner_args(small_config, endpoint, tmp_path / "run"))
-    w0 = procs("w0", worker_args(small_config, endpoint, "w0"))
-    procs("w1", worker_args(small_config, endpoint, "w1"))
+    procs("learner", fast_learner_args(small_config, endpoint, tmp_path / "run"))
+    w0 = procs("w0", fast_worker_args(small_config, endpoint, "w0"))
+    procs("w1", fast_worker_args(small_config, endpoint, "w1"))
     st = until(client, lambda s: s["updates"] > 50 and len(s["workers"]) == 2, "training")
     os.kill(w0.popen.pid, signal.SIGSTOP)
     stopped = time.monotonic()
@@ -158,13 +126,13 @@ def test_partitioned_worker_costs_only_its_share(procs, netns, small_config, tmp
     log = (tmp_path / "cut.log").open("wb")
     inside = subprocess.Popen(
         ["ip", "netns", "exec", ns, sys.executable, "-m", "marl_zenoh.services.cli",
-         *worker_args(small_config, endpoint, "cut")],
+         *fast_worker_args(small_config, endpoint, "cut")],
         cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
         env={**os.environ, "PYTHONUNBUFFERED": "1"}, start_new_session=True,
     )  # fmt: skip
     try:
-        procs("learner", learner_args(small_config, endpoint, tmp_path / "run"))
-        procs("w0", worker_args(small_config, endpoint, "w0"))
+        procs("learner", fast_learner_args(small_config, endpoint, tmp_path / "run"))
+        procs("w0", fast_worker_args(small_config, endpoint, "w0"))
         st = until(session, lambda s: s["updates"] > 50 and all(
             s["workers"].get(w, {}).get("transitions", 0) > 0 for w in ("w0", "cut")),
             "training with the worker in the namespace", 90)  # fmt: skip
@@ -199,19 +167,19 @@ def test_partitioned_worker_costs_only_its_share(procs, netns, small_config, tmp
 
 def test_fake_worker_tokens_do_not_starve_the_learner(procs, router, client, endpoint,
                                                       small_config, tmp_path) -> None:  # fmt: skip
-    procs("learner", learner_args(small_config, endpoint, tmp_path / "run",
-                                  "--set", "learner.max_workers=64"))  # fmt: skip
-    procs("w0", worker_args(small_config, endpoint, "w0"))
+    procs("learner", fast_learner_args(small_config, endpoint, tmp_path / "run",
+                                       "--set", "learner.max_workers=64"))  # fmt: skip
+    procs("w0", fast_worker_args(small_config, endpoint, "w0"))
     until(client, lambda s: s["updates"] > 20, "training")
     tokens = [bus.declare_token(client, bus.Keys("default").alive("worker", f"fake{i}"))
               for i in range(400)]  # fmt: skip
     try:
-        st = until(client, lambda s: s["rejected"].get("too_many_workers", 0) > 0, "the cap", 20)
-        assert len(st["workers"]) <= 64
-        # Fakes hold their share of credit without sending; after 2 s it is freed.
+        # Tokens alone are held apart, at most max_workers of them; none is booked or credited.
+        st = until(client, lambda s: s["rejected"].get("too_many_tokens", 0) > 0, "the cap", 20)
+        assert st["unverified_tokens"] <= 64 and set(st["workers"]) == {"w0"}
         before = st["updates"]
         st = until(client, lambda s: s["updates"] > before + 100, "updates with 400 fakes", 30)
-        assert st["workers"]["w0"]["alive"]
+        assert st["workers"]["w0"]["alive"] and set(st["workers"]) == {"w0"}
     finally:
         for t in tokens:
             t.undeclare()
@@ -224,9 +192,9 @@ def test_fake_worker_tokens_do_not_starve_the_learner(procs, router, client, end
 def test_kills_and_restarts(procs, router, client, endpoint, small_config, tmp_path) -> None:
     run_dir = tmp_path / "run"
     every = ("--set", "learner.checkpoint_every_s=1.0")  # something to resume after SIGKILL
-    learner = procs("learner", learner_args(small_config, endpoint, run_dir, *every))
-    w0 = procs("w0", worker_args(small_config, endpoint, "w0"))
-    procs("w1", worker_args(small_config, endpoint, "w1"))
+    learner = procs("learner", fast_learner_args(small_config, endpoint, run_dir, *every))
+    w0 = procs("w0", fast_worker_args(small_config, endpoint, "w0"))
+    procs("w1", fast_worker_args(small_config, endpoint, "w1"))
     st = until(client, lambda s: s["updates"] > 20 and len(s["workers"]) == 2, "training")
 
     # SIGKILL a worker: noticed at once, nothing lost on the other.
@@ -241,7 +209,9 @@ def test_kills_and_restarts(procs, router, client, endpoint, small_config, tmp_p
     wait_for(lambda: (run_dir / "checkpoint.pt").exists(), 30, "a periodic checkpoint")
     os.killpg(learner.popen.pid, signal.SIGKILL)
     learner.popen.wait(10)
-    learner = procs("learner2", learner_args(small_config, endpoint, run_dir, "--resume", *every))
+    learner = procs(
+        "learner2", fast_learner_args(small_config, endpoint, run_dir, "--resume", *every)
+    )
     st = until(client, lambda s: s["workers"].get("w1", {}).get("transitions", 0) > 0,
                "w1 back with the resumed learner", 60)  # fmt: skip
     assert st["version"] >= 1 and st["workers"]["w1"]["gaps"] == 0
@@ -267,8 +237,8 @@ def test_kills_and_restarts(procs, router, client, endpoint, small_config, tmp_p
 
 def test_poison_is_refused_and_counted(procs, router, client, endpoint, small_config, tmp_path,
                                        secret) -> None:  # fmt: skip
-    learner = procs("learner", learner_args(small_config, endpoint, tmp_path / "run"))
-    w0 = procs("w0", worker_args(small_config, endpoint, "w0"))
+    learner = procs("learner", fast_learner_args(small_config, endpoint, tmp_path / "run"))
+    w0 = procs("w0", fast_worker_args(small_config, endpoint, "w0"))
     metrics = WorkerMetrics(client)
     st = until(client, lambda s: s["updates"] > 20, "training")
     keys = bus.Keys("default")
@@ -394,8 +364,8 @@ def test_learner_checkpoints_on_a_crash_and_reports_nan(tmp_path, small_config) 
 
 def test_two_learners_on_one_run_are_refused(procs, router, client, endpoint, small_config,
                                              tmp_path) -> None:  # fmt: skip
-    procs("learner", learner_args(small_config, endpoint, tmp_path / "a"))
+    procs("learner", fast_learner_args(small_config, endpoint, tmp_path / "a"))
     until(client, lambda s: s["state"], "the first learner")
-    second = procs("learner2", learner_args(small_config, endpoint, tmp_path / "b"))
+    second = procs("learner2", fast_learner_args(small_config, endpoint, tmp_path / "b"))
     assert second.wait(60) == 2
     assert "already has a learner" in second.output() and "Traceback" not in second.output()

@@ -12,7 +12,7 @@ import torch
 from marl_zenoh import MARL, ConfigError, checkpoint, config
 from marl_zenoh.learner import LearnerCore, joint_update, policy_from_checkpoint
 from marl_zenoh.specs import AgentSpec, EnvSpec, env_spec
-from tests.builders import random_transitions
+from tests.helpers import random_transitions
 
 SPEC = EnvSpec("toy", 25, (AgentSpec("a_0", 6, 5, False), AgentSpec("b_0", 4, 5, False)))
 

@@ -2,25 +2,13 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-from tests.conftest import ROOT, free_port, status, wait_for
+from tests.helpers import assert_clean_error, free_port, marl, status, wait_for
 
-
-def marl(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "marl_zenoh.services.cli", *args], cwd=ROOT,
-                          capture_output=True, text=True, timeout=timeout)  # fmt: skip
-
-
-def assert_clean_error(out: subprocess.CompletedProcess[str], message: str) -> None:
-    assert out.returncode == 2, out
-    assert "Traceback" not in out.stderr
-    errors = [line for line in out.stderr.splitlines() if "error:" in line]
-    assert len(errors) == 1 and message in errors[0], out.stderr
+pytestmark = pytest.mark.process  # every test here runs `marl` as a process
 
 
 def test_missing_config_file() -> None:

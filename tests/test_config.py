@@ -40,7 +40,8 @@ def test_int_accepted_for_float_but_not_the_reverse() -> None:
         ({"algo": {"hidden": 0}}, r"hidden must be > 0"),
         (
             {"algo": {"name": "ppo"}},
-            r"algo\.name must be one of maddpg, ddpg, matd3, dqn, sac, got 'ppo'",
+            # and any kind a test file registered
+            r"algo\.name must be one of maddpg, ddpg, matd3, dqn, sac(, [a-z]+)*, got 'ppo'",
         ),
         ({"algo": {"box_head": "tanh"}}, r"algo\.box_head must be one of sigmoid, softmax"),
         ({"algo": {"others_actions": "x"}}, r"algo\.others_actions must be one of replay, curr"),

@@ -435,6 +435,7 @@ def test_refuses_box_actions() -> None:
         DQN(SPEC, team, 0)
 
 
+@pytest.mark.learning
 def test_dqn_learns_simple() -> None:
     """Discrete simple_v3 from random to near the oracle in about ten seconds of one core."""
     cfg = config.from_dict({

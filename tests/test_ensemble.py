@@ -22,8 +22,7 @@ from marl_zenoh.replay import JointReplay, concat
 from marl_zenoh.rollout import JointPolicy, Rollout, VectorEnv, env_seeds
 from marl_zenoh.roster import resolve
 from marl_zenoh.specs import env_spec
-from tests.builders import random_transitions, teams, update
-from tests.test_losses import SPEC
+from tests.helpers import SPEC, random_transitions, teams, update
 
 ADVERSARY: dict[str, Any] = {
     "env": {"name": "simple_adversary_v3", "max_cycles": 5},

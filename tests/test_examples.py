@@ -9,7 +9,9 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
-from tests.conftest import ROOT
+from tests.helpers import ROOT
+
+pytestmark = pytest.mark.process  # every test here runs an example script
 
 
 @pytest.mark.parametrize("script", ["speaker_listener.py", "competitive.py"])

@@ -9,7 +9,7 @@ from marl_zenoh import config, exploration
 from marl_zenoh.algorithms.maddpg import DeterministicActors
 from marl_zenoh.rollout import JointPolicy, Rollout, VectorEnv
 from marl_zenoh.specs import env_spec
-from tests.builders import teams
+from tests.helpers import teams
 
 SIMPLE = config.from_dict({"env": {"name": "simple_v3"}})
 

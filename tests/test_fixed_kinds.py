@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from marl_zenoh import MADDPG, MARL, Random, config
+from marl_zenoh.algorithms import registry
 from marl_zenoh.learner import LearnerCore, joint_update
-from marl_zenoh.roster import SPACES
 from marl_zenoh.specs import AgentSpec, EnvSpec
-from tests.builders import random_transitions
+from tests.helpers import random_transitions
 
 SPACE_OF = {
     "box": AgentSpec("fixed_0", 6, 5, False),
@@ -44,7 +44,7 @@ def run_config(kind: str, space: str, tmp_path: Path) -> config.RunConfig:
     return config.from_dict({"algo": {"hidden": 8, "batch_size": 16}, "roster": roster})
 
 
-CLAIMS = [(k, s) for k in ("random", "scripted", "frozen", "human") for s in SPACES[k]]
+CLAIMS = [(k.name, s) for k in registry.kinds() if not k.trainable for s in k.spaces]
 
 
 @pytest.mark.parametrize(("kind", "space"), CLAIMS)

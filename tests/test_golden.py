@@ -22,7 +22,7 @@ import torch
 from marl_zenoh import config
 from marl_zenoh.learner import LearnerCore, joint_update
 from marl_zenoh.specs import AgentSpec, EnvSpec
-from tests.builders import random_transitions
+from tests.helpers import random_transitions
 
 RECORD = Path(__file__).parent / "golden" / "first_updates.json"
 BOX = EnvSpec(

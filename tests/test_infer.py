@@ -22,22 +22,13 @@ from marl_zenoh.rollout import JointPolicy
 from marl_zenoh.roster import resolve
 from marl_zenoh.specs import AgentSpec, EnvSpec, env_spec
 from tests import scripts
-from tests.builders import random_transitions
+from tests.helpers import random_transitions
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def toward_first(obs: np.ndarray) -> int:
-    """simple_adversary's adversary with Discrete(5) moves: along the larger of the first good
-    agent's relative x and y (1 -x, 2 +x, 3 -y, 4 +y)."""
-    dx, dy = float(obs[4]), float(obs[5])
-    if abs(dx) > abs(dy):
-        return 2 if dx > 0 else 1
-    return 4 if dy > 0 else 3
-
-
 def scripted_match(discrete: bool, infer: bool = True, **algo: Any) -> dict[str, Any]:
-    function = "tests.test_infer:toward_first" if discrete else "tests.scripts:chase_first"
+    function = "tests.scripts:toward_first" if discrete else "tests.scripts:chase_first"
     return {
         "env": {"name": "simple_adversary_v3", "options": {"continuous_actions": not discrete}},
         "algo": {"hidden": 32, "batch_size": 64, **algo},
@@ -60,6 +51,7 @@ def played(core: LearnerCore, n: int, seed: int = 0) -> Transitions:
     return t
 
 
+@pytest.mark.learning
 @pytest.mark.parametrize("discrete", [False, True])
 def test_the_approximation_learns_a_fixed_opponent(discrete: bool) -> None:
     """Trained on a scripted adversary's actions, each good agent's mu_hat of it gains
@@ -83,6 +75,7 @@ def test_the_approximation_learns_a_fixed_opponent(discrete: bool) -> None:
     assert "agent_0/infer_agent_1/log_lik" in m and f"agent_0/infer_agent_1/{near}" in m
 
 
+@pytest.mark.learning
 def test_the_approximation_follows_the_latest_transitions() -> None:
     """The approximations learn from the last algo.infer_window transitions (the paper's
     latest samples): after the scripted adversary's long past of standing still, they follow

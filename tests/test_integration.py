@@ -8,25 +8,17 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import msgpack
 import numpy as np
+import pytest
 
 from marl_zenoh import bus, wire
 from marl_zenoh import config as config_mod
 from marl_zenoh.specs import env_spec
-from tests.conftest import ROOT, status, wait_for
-from tests.test_losses import random_transitions
+from tests.helpers import ROOT, learner_args, random_transitions, status, wait_for, worker_args
 
-
-def learner_args(cfg: Path, endpoint: str, run_dir: Path, *extra: str) -> list[str]:
-    return ["learner", "--config", str(cfg), "--connect", endpoint, "--run-dir", str(run_dir),
-            *extra]  # fmt: skip
-
-
-def worker_args(cfg: Path, endpoint: str, ident: str) -> list[str]:
-    return ["worker", "--config", str(cfg), "--connect", endpoint, "--id", ident]
+pytestmark = pytest.mark.process  # every test here runs a router and `marl` processes
 
 
 def workers_where(session, pred, what: str, timeout: float = 60):

@@ -4,9 +4,13 @@ Levels on the 100 evaluation seeds (summed return, 25 steps): uniform random -36
 hand-written PD controller to the landmark -6.2.
 """
 
+import pytest
+
 from marl_zenoh import config
 from marl_zenoh.evaluation import evaluate
 from marl_zenoh.learner import learn
+
+pytestmark = pytest.mark.learning
 
 RANDOM, ORACLE = -36.5, -6.2
 

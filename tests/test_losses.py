@@ -19,20 +19,8 @@ from marl_zenoh.algorithms.maddpg import (
     soft_update,
 )
 from marl_zenoh.networks import Actor, as_actors, gumbel_softmax, make_actors, relaxed_bernoulli
-from marl_zenoh.replay import Transitions
 from marl_zenoh.specs import AgentSpec, EnvSpec, env_spec
-from tests import builders
-from tests.builders import maddpg, update
-
-SPEC = EnvSpec(
-    "test",
-    25,
-    (AgentSpec("speaker", 3, 3, False), AgentSpec("listener", 11, 5, False)),
-)
-
-
-def random_transitions(n: int, seed: int = 0, spec: EnvSpec = SPEC) -> Transitions:
-    return builders.random_transitions(n, spec, seed)
+from tests.helpers import SPEC, maddpg, random_transitions, update
 
 
 def make(name: str = "maddpg") -> MADDPG:
@@ -55,7 +43,7 @@ def grads(module: torch.nn.Module) -> list[torch.Tensor | None]:
 
 def test_actor_loss_puts_no_gradient_into_critics() -> None:
     algo = make()
-    batch = to_batch(random_transitions(32), algo.device)
+    batch = to_batch(random_transitions(32, SPEC), algo.device)
     zero_grads(algo)
     loss, _ = actor_loss([1], batch, algo.actors[1], Q(algo, 1), algo.seen, 1.0, 1e-3, None)
     loss.backward()
@@ -66,7 +54,7 @@ def test_actor_loss_puts_no_gradient_into_critics() -> None:
 
 def test_critic_loss_puts_no_gradient_into_actors_or_targets() -> None:
     algo = make()
-    batch = to_batch(random_transitions(32), algo.device)
+    batch = to_batch(random_transitions(32, SPEC), algo.device)
     zero_grads(algo)
     nxt = group_actions(algo.target_actor_of, algo.groups, batch.next_obs, 1.0, None)
     y = critic_target([0], batch, [Q(algo, 0, target=True)], nxt, algo.seen, 0.95)
@@ -82,7 +70,7 @@ def test_critic_target_is_the_bellman_backup() -> None:
     """y = r + gamma^m (1 - terminated) Q'(x', a') for a transition of m steps: truncation alone
     still bootstraps."""
     algo = make()
-    t = random_transitions(64)
+    t = random_transitions(64, SPEC)
     batch = to_batch(t, algo.device)
     torch.manual_seed(1)
     nxt = group_actions(algo.target_actor_of, algo.groups, batch.next_obs, 1.0, None)
@@ -100,7 +88,7 @@ def test_targets_stay_frozen_until_the_soft_update() -> None:
     before = copy.deepcopy(algo.target_critics.state_dict())
     online_before = copy.deepcopy(algo.critics.state_dict())
     algo.cfg = config.AlgoConfig(hidden=16, tau=0.0)  # tau 0: the soft update changes nothing
-    update(algo, random_transitions(64))
+    update(algo, random_transitions(64, SPEC))
     after = algo.target_critics.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)
     assert any(not torch.equal(online_before[k], algo.critics.state_dict()[k]) for k in before)
@@ -117,7 +105,7 @@ def test_update_changes_every_network_and_reports_finite_metrics() -> None:
     algo = make()
     nets = {n: copy.deepcopy(getattr(algo, n).state_dict()) for n in
             ("actors", "critics", "target_actors", "target_critics")}  # fmt: skip
-    metrics = update(algo, random_transitions(128))
+    metrics = update(algo, random_transitions(128, SPEC))
     for name, before in nets.items():
         now = getattr(algo, name).state_dict()
         assert any(not torch.equal(before[k], now[k]) for k in before), name
@@ -189,12 +177,12 @@ def test_low_temperature_sharpens() -> None:
 def test_state_dict_round_trip_restores_the_learner() -> None:
     """Through bytes, as a checkpoint goes, and loadable with weights_only=True (no pickle code)."""
     a, b = make(), make()
-    update(a, random_transitions(64))
+    update(a, random_transitions(64, SPEC))
     buf = io.BytesIO()
     torch.save(a.state_dict(), buf)
     buf.seek(0)
     b.load_state_dict(torch.load(buf, weights_only=True))
-    t = random_transitions(64, seed=3)
+    t = random_transitions(64, SPEC, seed=3)
     assert update(a, t) == update(b, t)
 
 
@@ -206,7 +194,7 @@ def test_learning_rate_schedule_is_a_function_of_the_update_count() -> None:
     assert lr_scale(config.AlgoConfig(), 10**6) == 1.0
     algo = maddpg(SPEC, hidden=8, actor_lr=1e-2, lr_final_fraction=0.5, lr_decay_updates=2)
     for _ in range(3):
-        update(algo, random_transitions(16))
+        update(algo, random_transitions(16, SPEC))
     assert algo.actor_opts[0].param_groups[0]["lr"] == pytest.approx(0.5e-2)
 
 
@@ -214,7 +202,7 @@ def test_deterministic_losses_without_gumbel() -> None:
     """gumbel_in_loss = false: the actor loss sees the deterministic action (here the sigmoid
     head's sigmoid(logits)), so it needs no noise."""
     algo = maddpg(SPEC, hidden=16, gumbel_in_loss=False)
-    batch = to_batch(random_transitions(32), algo.device)
+    batch = to_batch(random_transitions(32, SPEC), algo.device)
     losses = [
         actor_loss([0], batch, algo.actors[0], Q(algo, 0), algo.seen,
                    algo.loss_temperature, 1e-3, algo.generator)[0].item()
@@ -230,7 +218,7 @@ def test_deterministic_losses_without_gumbel() -> None:
 def test_matd3_twin_critics_clipped_target_and_delayed_actors() -> None:
     algo = make("matd3")
     assert len(algo.critics) == 2 and algo.policy_delay == 2
-    batch = to_batch(random_transitions(64), algo.device)
+    batch = to_batch(random_transitions(64, SPEC), algo.device)
     nxt = group_actions(algo.target_actor_of, algo.groups, batch.next_obs, 1.0, None)
     twins = [Q(algo, 1, j, target=True) for j in range(2)]
     y = critic_target([1], batch, twins, nxt, algo.seen, 0.9)
@@ -239,9 +227,9 @@ def test_matd3_twin_critics_clipped_target_and_delayed_actors() -> None:
     expected = batch.rew[1] + 0.9**batch.steps * (1 - batch.term[1]) * torch.minimum(*qs)
     assert torch.allclose(y, expected)
     actor_before = copy.deepcopy(algo.actors.state_dict())
-    m1 = update(algo, random_transitions(64))  # update 0: critics and actors
+    m1 = update(algo, random_transitions(64, SPEC))  # update 0: critics and actors
     actor_mid = copy.deepcopy(algo.actors.state_dict())
-    m2 = update(algo, random_transitions(64, seed=1))  # update 1: critics only
+    m2 = update(algo, random_transitions(64, SPEC, seed=1))  # update 1: critics only
     assert any(not torch.equal(actor_before[k], actor_mid[k]) for k in actor_mid)
     assert all(torch.equal(actor_mid[k], v) for k, v in algo.actors.state_dict().items())
     assert "speaker/actor_loss" in m1 and "speaker/actor_loss" not in m2
@@ -273,7 +261,7 @@ def test_teams_share_one_actor_and_one_critic() -> None:
     assert len(algo.actor_opts) == 2 and len(algo.critic_opts[0]) == 2
     # each member's critic sees itself first, then its team mates, then the others
     assert algo.seen == {0: [0, 1, 2, 3], 1: [1, 2, 3, 0], 2: [2, 1, 3, 0], 3: [3, 1, 2, 0]}
-    metrics = update(algo, random_transitions(64, spec=TEAM))
+    metrics = update(algo, random_transitions(64, TEAM))
     assert {"adversary_0/critic_loss", "agent_0+agent_1+agent_2/actor_loss"} <= set(metrics)
     arrays = algo.policy_arrays()
     assert all(np.array_equal(arrays[1][k], arrays[3][k]) for k in arrays[1])
@@ -283,7 +271,7 @@ def test_a_shared_critic_scores_each_member_from_its_own_seat() -> None:
     """Swapping two team mates' data swaps their values, and the stacked loss is the mean of
     the members' own losses: one network, each member's view."""
     algo = shared()
-    t = random_transitions(32, spec=TEAM)
+    t = random_transitions(32, TEAM)
     batch = to_batch(t, algo.device)
     swap = [0, 2, 1, 3]
     swapped = batch._replace(obs=tuple(batch.obs[k] for k in swap),
@@ -308,13 +296,13 @@ def _seat(batch: object, seen: list[int]) -> tuple[list[torch.Tensor], list[torc
 
 def test_shared_networks_survive_a_checkpoint() -> None:
     a, b = shared("matd3"), shared("matd3")
-    update(a, random_transitions(64, spec=TEAM))
+    update(a, random_transitions(64, TEAM))
     buf = io.BytesIO()
     torch.save(a.state_dict(), buf)
     buf.seek(0)
     b.load_state_dict(torch.load(buf, weights_only=True))
     assert b.actors[1] is b.actors[2]
-    t = random_transitions(64, seed=3, spec=TEAM)
+    t = random_transitions(64, TEAM, seed=3)
     assert update(a, t) == update(b, t)
 
 
@@ -322,7 +310,7 @@ def test_current_others_replace_the_batch_actions_in_the_actor_loss() -> None:
     """others_actions = current: the actor loss no longer depends on what the others did in
     the batch, only on their current actors."""
     algo = maddpg(SPEC, hidden=16, gumbel_in_loss=False, others_actions="current")
-    batch = to_batch(random_transitions(32), algo.device)
+    batch = to_batch(random_transitions(32, SPEC), algo.device)
     other = batch._replace(act=(torch.rand_like(batch.act[0]), batch.act[1]))
     losses = []
     for b in (batch, other):
@@ -331,7 +319,7 @@ def test_current_others_replace_the_batch_actions_in_the_actor_loss() -> None:
                                  current)[0].item())  # fmt: skip
     replay = actor_loss([1], other, algo.actors[1], Q(algo, 1), algo.seen, None, 1e-3, None)
     assert losses[0] == losses[1] != replay[0].item()
-    assert np.isfinite(update(algo, random_transitions(64))["listener/actor_loss"])
+    assert np.isfinite(update(algo, random_transitions(64, SPEC))["listener/actor_loss"])
 
 
 def test_running_moments_match_the_whole_data() -> None:
@@ -349,7 +337,7 @@ def test_running_moments_match_the_whole_data() -> None:
 def test_obs_norm_standardises_actor_and_critic_inputs_and_travels_with_the_weights() -> None:
     cfg = {"hidden": 16, "obs_norm": True, "layer_norm": True, "gumbel_in_loss": False}
     algo = maddpg(SPEC, **cfg)
-    t = random_transitions(64)
+    t = random_transitions(64, SPEC)
     for i in range(2):
         t.obs[i][:] = t.obs[i] * 5.0 + 2.0
     update(algo, t)
@@ -370,7 +358,7 @@ def test_obs_norm_standardises_actor_and_critic_inputs_and_travels_with_the_weig
     buf.seek(0)
     other.load_state_dict(torch.load(buf, weights_only=True))
     assert other.obs_stats[0].count == 64
-    t2 = random_transitions(64, seed=4)
+    t2 = random_transitions(64, SPEC, seed=4)
     assert update(other, t2) == update(algo, t2)
 
 
@@ -379,7 +367,7 @@ def test_joint_others_carry_the_gradient_to_every_actor() -> None:
     policy gradient); with current others it does not."""
     for mode, speaker_moved in (("current", False), ("joint", True)):
         algo = maddpg(SPEC, hidden=16, others_actions=mode)
-        batch = to_batch(random_transitions(32), algo.device)
+        batch = to_batch(random_transitions(32, SPEC), algo.device)
         zero_grads(algo)
         others = group_actions(algo.actor_of, algo.groups, batch.obs, 1.0, None, mode == "joint")
         loss, _ = actor_loss([1], batch, algo.actors[1], Q(algo, 1), algo.seen, 1.0, 1e-3, None,
@@ -388,7 +376,7 @@ def test_joint_others_carry_the_gradient_to_every_actor() -> None:
         assert all(g is not None for g in grads(algo.actors[1]))
         assert all((g is not None) == speaker_moved for g in grads(algo.actors[0]))
         assert all(g is None for g in grads(algo.critics))
-        assert np.isfinite(update(algo, random_transitions(64))["listener/actor_loss"])
+        assert np.isfinite(update(algo, random_transitions(64, SPEC))["listener/actor_loss"])
 
 
 def test_straight_through_is_one_hot_forward_and_soft_backward() -> None:
@@ -404,7 +392,7 @@ def test_straight_through_is_one_hot_forward_and_soft_backward() -> None:
     assert torch.allclose(g_hard, g_soft) and g_hard.abs().sum() > 0
     spec = env_spec(config.EnvConfig(name="simple_v3", options={"continuous_actions": False}))
     algo = maddpg(spec, hidden=8, discrete_relaxation="straight_through")
-    actions = algo.current_actions(to_batch(random_transitions(16, spec=spec), algo.device))[0]
+    actions = algo.current_actions(to_batch(random_transitions(16, spec), algo.device))[0]
     assert torch.allclose(actions, actions.round(), atol=1e-6)  # one-hot, up to rounding
     assert torch.allclose(actions.sum(-1), torch.ones(16))
 
@@ -467,7 +455,7 @@ def test_stacked_critics_train_as_the_loop_does(spec: EnvSpec, algo: dict[str, o
     fast = maddpg(spec, hidden=16, **algo)
     assert loop.stack is None and fast.stack is not None
     for seed in range(3):
-        t = builders.random_transitions(64, spec, seed, ensemble=fast.ensemble)
+        t = random_transitions(64, spec, seed, ensemble=fast.ensemble)
         m_loop, m_fast = update(loop, t), update(fast, t)
         assert m_loop.keys() == m_fast.keys()
         assert all(m_fast[k] == pytest.approx(v, rel=1e-4, abs=1e-5) for k, v in m_loop.items())
@@ -481,20 +469,20 @@ def test_stacked_critics_stay_the_critics_through_a_checkpoint() -> None:
     """Each critic's parameters are views of the stack: a checkpoint of either path loads into
     the other, and the stack computes what each critic computes after it."""
     loop, fast = maddpg(SPEC, hidden=16, batch_critics=False), maddpg(SPEC, hidden=16)
-    update(loop, random_transitions(64))
+    update(loop, random_transitions(64, SPEC))
     for source, dest in ((loop, fast), (fast, loop)):
         buf = io.BytesIO()
         torch.save(source.state_dict(), buf)
         buf.seek(0)
         dest.load_state_dict(torch.load(buf, weights_only=True))
     assert fast.stack is not None
-    batch = to_batch(random_transitions(8, seed=5), fast.device)
+    batch = to_batch(random_transitions(8, SPEC, seed=5), fast.device)
     x = torch.cat([*batch.obs, *batch.act], dim=-1)
     with torch.no_grad():
         stacked_q = fast.stack(torch.stack([x, x]))
         for n, i in enumerate((0, 1)):
             assert torch.allclose(stacked_q[n], Q(loop, i)(list(batch.obs), list(batch.act)))
-    t = random_transitions(64, seed=3)
+    t = random_transitions(64, SPEC, seed=3)
     m_loop, m_fast = update(loop, t), update(fast, t)
     assert all(m_fast[k] == pytest.approx(v, rel=1e-4, abs=1e-5) for k, v in m_loop.items())
 

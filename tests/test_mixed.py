@@ -15,7 +15,9 @@ import pytest
 import torch
 
 from marl_zenoh import bus
-from tests.conftest import ROOT, status, wait_for
+from tests.helpers import ROOT, status, wait_for
+
+pytestmark = pytest.mark.process  # every test here runs `marl up`
 
 # Tiny budgets: every config trains for a few thousand transitions on 2 cores.
 SMALL = [

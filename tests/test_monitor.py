@@ -15,10 +15,11 @@ import termios
 import time
 from typing import Any
 
+import pytest
+
 from marl_zenoh import bus
 from marl_zenoh.services.monitor import Watch, render
-from tests.conftest import ROOT, wait_for
-from tests.test_integration import learner_args, worker_args
+from tests.helpers import ROOT, learner_args, wait_for, worker_args
 
 
 def monitor_cmd(endpoint: str, *extra: str) -> list[str]:
@@ -112,6 +113,7 @@ def test_odd_snapshots_render() -> None:
     assert row(text, "x")[1:3] == ["-", "-"] and row(text, "[bold]z")[2] == "-"
 
 
+@pytest.mark.process
 def test_bad_window_is_a_clear_error() -> None:
     for window in ("0", "-1", "nan"):
         out = subprocess.run(monitor_cmd("tcp/127.0.0.1:9", "--window", window), cwd=ROOT,

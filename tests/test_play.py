@@ -14,7 +14,7 @@ from marl_zenoh import config
 from marl_zenoh.config import ConfigError
 from marl_zenoh.learner import LearnerCore
 from marl_zenoh.specs import env_spec
-from tests.conftest import ROOT
+from tests.helpers import ROOT
 
 SIMPLE = {"env": {"name": "simple_v3"}, "algo": {"hidden": 8}, "eval": {"seed": 3}}
 
@@ -63,6 +63,7 @@ def test_the_others_act_from_their_kinds_or_a_checkpoint(tmp_path: Path) -> None
         play.run(other, "agent_0", path, 1)
 
 
+@pytest.mark.process
 def test_marl_play_prints_each_episodes_team_returns(tmp_path: Path) -> None:
     cfg = tmp_path / "c.toml"
     cfg.write_text('[env]\nname = "simple_adversary_v3"\nmax_cycles = 5\n[algo]\nhidden = 8\n'

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import mpe2.simple_speaker_listener_v4 as sl
 import numpy as np
 import pytest
 from PIL import Image
@@ -17,8 +18,7 @@ from marl_zenoh.render import render_episode
 from marl_zenoh.rollout import JointPolicy
 from marl_zenoh.roster import resolve
 from marl_zenoh.specs import env_spec
-from tests.conftest import ROOT
-from tests.test_cli import assert_clean_error, marl
+from tests.helpers import ROOT, assert_clean_error, marl
 
 CONFIGS = sorted((ROOT / "configs").glob("*.toml"))
 
@@ -34,6 +34,7 @@ def trained_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
+@pytest.mark.process
 def test_eval_renders_the_first_episode_as_a_gif(trained_checkpoint: Path, tmp_path: Path) -> None:
     gif = tmp_path / "out.gif"
     out = marl("eval", "--checkpoint", str(trained_checkpoint), "--episodes", "10",
@@ -44,15 +45,21 @@ def test_eval_renders_the_first_episode_as_a_gif(trained_checkpoint: Path, tmp_p
     assert "(weights v" in lines[0]
     assert "10 episodes without noise on seeds 1000000-1000009" in lines[0]
     assert lines[1].split() == ["return", "mean", "std"]
+    rows = {}
     for row in ("agent speaker_0", "agent listener_0", "team all", "sum of all agents"):
         line = next(line for line in lines if line.startswith(row))
-        mean, std = (float(x) for x in line[len(row) :].split())
-        assert np.isfinite(mean) and std >= 0.0
+        rows[row] = [float(x) for x in line[len(row) :].split()]  # mean, std
+    # The speaker and the listener share one reward, so each agent's row is the same and the
+    # sum of both is twice it (to the table's two decimals); the one team holds every agent.
+    assert rows["agent speaker_0"] == rows["agent listener_0"]
+    agent, team = np.array(rows["agent speaker_0"]), np.array(rows["team all"])
+    total = np.array(rows["sum of all agents"])
+    assert np.allclose(team, total, atol=0.011) and np.allclose(total, 2 * agent, atol=0.011), rows
     assert any(line.startswith("task: ") and "reach" in line for line in lines)
     assert f"wrote {gif} (26 frames" in out.stdout
     with Image.open(gif) as image:
         assert image.format == "GIF" and image.is_animated
-        assert image.n_frames >= 25 and image.n_frames == 26  # the reset and 25 steps
+        assert image.n_frames == 26  # the reset and 25 steps
         assert image.size == (700, 700)  # mpe2's own frame
         assert image.info["duration"] == 100  # mpe2's 10 frames per second
         image.seek(13)
@@ -61,6 +68,7 @@ def test_eval_renders_the_first_episode_as_a_gif(trained_checkpoint: Path, tmp_p
     assert drawn.mean() > 0.001 and len(np.unique(pixels[drawn], axis=0)) >= 3
 
 
+@pytest.mark.process
 def test_eval_json_has_per_agent_and_per_team_figures(trained_checkpoint: Path) -> None:
     out = marl("eval", "--checkpoint", str(trained_checkpoint), "--episodes", "4", "--json")
     assert out.returncode == 0, out.stderr
@@ -75,10 +83,21 @@ def test_eval_json_has_per_agent_and_per_team_figures(trained_checkpoint: Path) 
     assert result["teams"]["all"] == pytest.approx(result["return"], abs=1e-4)
     assert result["teams_std"]["all"] == pytest.approx(result["return_std"], abs=1e-4)
     assert sum(result["agents"].values()) == pytest.approx(result["return"], abs=1e-4)
-    assert all(s >= 0 for s in [*result["agents_std"].values(), *result["teams_std"].values()])
-    assert 0.0 <= result["reach"] <= 1.0 and result["distance"] >= 0.0
+    # The speaker and the listener share one reward: the same figures for each, and twice
+    # them summed (a spread computed on the wrong axis, or a variance, would not double).
+    assert result["agents"]["speaker_0"] == pytest.approx(result["agents"]["listener_0"])
+    assert result["agents_std"]["speaker_0"] == pytest.approx(result["agents_std"]["listener_0"])
+    assert result["return_std"] == pytest.approx(2 * result["agents_std"]["speaker_0"], abs=1e-4)
+    assert result["return_std"] > 0  # four seeds, four different episodes
+    # reach is the share of the 4 episodes whose listener ends on its goal; the others end at
+    # least the two radii away, which bounds the mean final distance from below.
+    assert result["reach"] * 4 == pytest.approx(round(result["reach"] * 4))
+    world = sl.parallel_env().unwrapped.world
+    touching = world.agents[1].size + world.landmarks[0].size
+    assert result["distance"] >= (1 - result["reach"]) * touching
 
 
+@pytest.mark.process
 def test_eval_render_errors_are_one_line(trained_checkpoint: Path, tmp_path: Path) -> None:
     ckpt = str(trained_checkpoint)
     missing = tmp_path / "no" / "such" / "out.gif"

@@ -3,7 +3,7 @@ import pytest
 
 from marl_zenoh.replay import JointReplay, concat
 from marl_zenoh.specs import AgentSpec, EnvSpec
-from tests.test_losses import random_transitions
+from tests.helpers import random_transitions
 
 SPEC = EnvSpec("test", 25, (AgentSpec("a", 3, 3, False), AgentSpec("b", 11, 5, False)))
 

@@ -15,7 +15,7 @@ from marl_zenoh.learner import LearnerCore, learn, policy_from_checkpoint
 from marl_zenoh.replay import Transitions, concat
 from marl_zenoh.rollout import JointPolicy, Rollout, VectorEnv, env_seeds
 from marl_zenoh.specs import EnvSpec, env_spec, make_env
-from tests.builders import teams
+from tests.helpers import teams
 
 
 def Policy(spec: EnvSpec, seed: int = 0, **algo: object) -> JointPolicy:

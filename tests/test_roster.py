@@ -18,7 +18,7 @@ from marl_zenoh.learner import LearnerCore, joint_update, learn, policy_from_che
 from marl_zenoh.rollout import JointPolicy
 from marl_zenoh.roster import digest, resolve
 from marl_zenoh.specs import env_spec
-from tests.builders import random_transitions
+from tests.helpers import SPEC, random_transitions
 
 ADVERSARY = {"env": {"name": "simple_adversary_v3"}, "algo": {"hidden": 16, "batch_size": 32}}
 MIXED = {
@@ -133,8 +133,6 @@ def test_joint_gradient_reaches_every_group_actor_at_its_step() -> None:
     """others_actions = joint with two groups: when the speaker's optimiser steps, its
     gradient is that of the sum of both groups' actor losses (the listener's critic moves the
     speaker too), not of its own loss alone (the old per-group zero_grad lost the rest)."""
-    from tests.test_losses import SPEC
-
     cfg = run({"algo": {"hidden": 16, "others_actions": "joint", "gumbel_in_loss": False,
                         "grad_clip": 0.0}})  # fmt: skip
     algo = MADDPG(SPEC, resolve(cfg, SPEC)[0], 0)

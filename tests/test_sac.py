@@ -31,9 +31,9 @@ from marl_zenoh.algorithms.sac import (
 from marl_zenoh.config import ConfigError
 from marl_zenoh.evaluation import evaluate
 from marl_zenoh.learner import joint_update, learn
-from marl_zenoh.replay import Transitions
 from marl_zenoh.roster import Team
 from marl_zenoh.specs import AgentSpec, EnvSpec
+from tests.helpers import random_transitions
 
 BOX = EnvSpec("test", 25, (AgentSpec("speaker", 3, 3, False), AgentSpec("listener", 11, 5, False)))
 DISCRETE = EnvSpec(
@@ -52,29 +52,8 @@ def make(spec: EnvSpec = BOX, seed: int = 0, **algo: Any) -> SAC:
     return SAC(spec, team_of(spec, **algo), seed)
 
 
-def random_transitions(n: int, spec: EnvSpec = BOX, seed: int = 0) -> Transitions:
-    rng = np.random.default_rng(seed)
-
-    def action(a: AgentSpec) -> np.ndarray:
-        if not a.discrete:
-            return rng.random((n, a.act_dim)).astype(np.float32)
-        return np.eye(a.act_dim, dtype=np.float32)[rng.integers(0, a.act_dim, n)]
-
-    return Transitions(
-        obs=tuple(rng.normal(size=(n, a.obs_dim)).astype(np.float32) for a in spec.agents),
-        act=tuple(action(a) for a in spec.agents),
-        rew=tuple(rng.normal(size=n).astype(np.float32) for _ in spec.agents),
-        next_obs=tuple(rng.normal(size=(n, a.obs_dim)).astype(np.float32) for a in spec.agents),
-        term=tuple(rng.random(n) < 0.2 for _ in spec.agents),
-        trunc=rng.random(n) < 0.1,
-        version=np.zeros(n, np.int64),
-        steps=rng.integers(1, 4, n).astype(np.uint8),
-        policy_index=tuple(np.zeros(n, np.uint8) for _ in spec.agents),
-    )
-
-
 def batch_of(algo: SAC, n: int = 32) -> Batch:
-    return to_batch(random_transitions(n, algo.spec), algo.device)
+    return to_batch(random_transitions(n, algo.spec, one_hot=True), algo.device)
 
 
 def first_layer(critic: torch.nn.Module) -> int:
@@ -139,7 +118,7 @@ def test_box_critic_target_is_the_soft_bellman_backup() -> None:
     """y = r + gamma^m (1 - terminated) (min_j Q'_j(x', a') - alpha log pi(a'|o')): truncation
     alone still bootstraps."""
     algo = make(init_alpha=0.3)
-    t = random_transitions(64)
+    t = random_transitions(64, BOX)
     batch = to_batch(t, algo.device)
     own = group_samples(algo.actor_of, algo.groups, batch.next_obs, algo.generator)
     nxt = [own[0].action, own[1].action]
@@ -235,7 +214,7 @@ def test_squashed_gaussian_samples_lie_in_the_box_with_their_log_prob() -> None:
 def test_alpha_rises_below_the_target_entropy_and_falls_above(spec: EnvSpec) -> None:
     """A Box policy's entropy on [0, 1]^d is at most 0 (uniform), so a target near 0 is above
     it and -10 d is below it; a categorical one is at most log n, 0.6 log n * 2 above it."""
-    t = random_transitions(64, spec)
+    t = random_transitions(64, spec, one_hot=True)
     low, high = (1e-3, 10.0) if not spec.agents[0].discrete else (2.0, 1e-2)
     for scale, rises in ((low, True), (high, False)):
         algo = make(spec, target_entropy=scale, init_alpha=0.1, alpha_lr=1e-2)
@@ -255,7 +234,7 @@ def test_targets_stay_frozen_with_tau_zero() -> None:
     algo = make(tau=0.0)
     before = copy.deepcopy(algo.target_critics.state_dict())
     online = copy.deepcopy(algo.critics.state_dict())
-    joint_update([algo], random_transitions(64))
+    joint_update([algo], random_transitions(64, BOX))
     after = algo.target_critics.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)
     assert any(not torch.equal(online[k], algo.critics.state_dict()[k]) for k in online)
@@ -264,7 +243,7 @@ def test_targets_stay_frozen_with_tau_zero() -> None:
 def test_targets_move_tau_of_the_way_to_the_updated_critics() -> None:
     algo = make(tau=0.25)
     before = copy.deepcopy(algo.target_critics.state_dict())
-    joint_update([algo], random_transitions(64))
+    joint_update([algo], random_transitions(64, BOX))
     online, after = algo.critics.state_dict(), algo.target_critics.state_dict()
     for k in before:
         assert torch.allclose(after[k], 0.75 * before[k] + 0.25 * online[k], atol=1e-6), k
@@ -275,7 +254,7 @@ def test_update_trains_every_network_with_finite_labelled_metrics() -> None:
     algo = make()
     nets = {n: copy.deepcopy(getattr(algo, n).state_dict())
             for n in ("actors", "critics", "target_critics")}  # fmt: skip
-    metrics = joint_update([algo], random_transitions(128))
+    metrics = joint_update([algo], random_transitions(128, BOX))
     for name, before in nets.items():
         now = getattr(algo, name).state_dict()
         assert any(not torch.equal(before[k], now[k]) for k in before), name
@@ -294,7 +273,7 @@ def test_centralised_and_local_critic_input_widths() -> None:
     assert own.seen == {0: [0], 1: [1]}
     assert all(first_layer(c) == 3 + 3 for c in twins(own, 0))
     assert all(first_layer(c) == 11 + 5 for c in twins(own, 1))
-    assert all(np.isfinite(v) for v in joint_update([own], random_transitions(32)).values())
+    assert all(np.isfinite(v) for v in joint_update([own], random_transitions(32, BOX)).values())
 
 
 def test_shared_parameters_serve_every_member() -> None:
@@ -314,7 +293,7 @@ def test_two_teams_see_each_others_next_actions() -> None:
     a = SAC(BOX, team_of(BOX, [0]), 0)
     b = SAC(BOX, team_of(BOX, [1]), 1)
     assert a.seen == {0: [0, 1]}
-    metrics = joint_update([a, b], random_transitions(64))
+    metrics = joint_update([a, b], random_transitions(64, BOX))
     assert {"speaker/critic_loss", "listener/critic_loss"} <= set(metrics)
     assert all(np.isfinite(v) for v in metrics.values())
 
@@ -333,7 +312,7 @@ def test_current_others_actions_come_from_their_policies() -> None:
 
 
 def test_state_dict_round_trip_continues_identically() -> None:
-    t = random_transitions(64, DISCRETE)
+    t = random_transitions(64, DISCRETE, one_hot=True)
     first = make(DISCRETE)
     for _ in range(2):
         joint_update([first], t)
@@ -406,6 +385,7 @@ def score(env: dict[str, object], steps: int, seed: int = 0) -> tuple[float, dic
     return (result["return"] - RANDOM) / (ORACLE - RANDOM), last
 
 
+@pytest.mark.learning
 def test_sac_learns_simple_with_box_actions() -> None:
     """From random to near the oracle in 25k steps (about 1800 updates; 20-30 s on one core):
     seeds 0, 1, 2 scored 0.98, 0.97, 0.98."""
@@ -413,6 +393,7 @@ def test_sac_learns_simple_with_box_actions() -> None:
     assert normalised >= 0.8, f"normalised eval score {normalised:.2f}"
 
 
+@pytest.mark.learning
 def test_sac_trains_with_discrete_actions() -> None:
     """A shorter discrete run (8k steps, about 470 updates): finite metrics and well above
     random. Seeds 0, 1, 2 scored 0.82, 0.83, 0.89 (25k steps: 0.93)."""

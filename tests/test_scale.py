@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from marl_zenoh import wire
-from tests.conftest import ROOT, wait_for
+from tests.helpers import ROOT, wait_for
 
 
 def scale(

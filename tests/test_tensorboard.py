@@ -15,7 +15,7 @@ import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from marl_zenoh import bus, tblog
-from tests.test_integration import learner_args, worker_args
+from tests.helpers import learner_args, worker_args
 
 
 def read_scalars(logdir: Path) -> dict[str, list[tuple[int, float]]]:

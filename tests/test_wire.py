@@ -10,7 +10,7 @@ from marl_zenoh import wire
 from marl_zenoh.replay import empty
 from marl_zenoh.specs import AgentSpec, EnvSpec
 from marl_zenoh.wire import WireError
-from tests.builders import random_transitions
+from tests.helpers import random_transitions
 
 SPEC = EnvSpec("test", 25, (AgentSpec("a", 3, 3, False), AgentSpec("b", 11, 5, True)))
 floats = st.floats(-1e6, 1e6, allow_nan=False, width=32)
