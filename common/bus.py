@@ -261,6 +261,27 @@ def subscribe_signed(
     return session.declare_subscriber(key, lambda s: fn(str(s.key_expr), payload(s), attachment(s)))
 
 
+def subscribe_bounded(
+    session: zenoh.Session,
+    key: str,
+    fn: Callable[[str, bytes, bytes | None], None],
+    max_bytes: int,
+    on_oversize: Callable[[str, int], None],
+) -> Any:
+    """subscribe_signed, but a sample over `max_bytes` goes to on_oversize(key, size) without
+    its payload being copied: a flood of large junk costs the callback thread nothing but
+    the length check (Zenoh itself holds each message only until the callback returns)."""
+
+    def cb(s: Any) -> None:
+        n = len(s.payload)
+        if n > max_bytes:
+            on_oversize(str(s.key_expr), n)
+        else:
+            fn(str(s.key_expr), payload(s), attachment(s))
+
+    return session.declare_subscriber(key, cb)
+
+
 def serve(
     session: zenoh.Session,
     key: str,

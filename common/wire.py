@@ -3,6 +3,9 @@
 Bulk data (transitions, weights) is msgpack with arrays as raw little-endian bytes whose shape
 follows from the run's EnvSpec; control, status and metrics are JSON so any Zenoh client can
 read them. A bad message raises WireError with a short `reason` the receiver counts by.
+
+Long because every message's schema sits beside its checks: the protocol in one file, which a
+reviewer of what the bus admits reads whole.
 """
 
 from __future__ import annotations
@@ -557,9 +560,32 @@ def _learner_id(obj: dict[str, Any]) -> str:
     return learner
 
 
+def _counter(obj: dict[str, Any]) -> int:
+    counter = _get(obj, "counter", int)
+    if not 1 <= counter < 1 << 62:
+        raise WireError("bad_value", f"counter = {counter}")
+    return int(counter)
+
+
+def encode_credit(learner: str, counter: int, workers: dict[str, list[int]]) -> bytes:
+    """A credit grant: the learner's incarnation and its grant counter (+1 per grant) under
+    the signature, so a captured grant replayed later is not newer than the last one taken."""
+    return encode_json({"learner": learner, "counter": counter, "workers": workers})
+
+
+def decode_credit_grant(data: bytes, worker: str) -> tuple[str, int, tuple[int, int] | None]:
+    """(learner, counter, (epoch, limit) for `worker` or None when it is not named)."""
+    obj = decode_json(data, MAX_CREDIT_BYTES)
+    learner, mine = _credit_of(obj, worker)
+    return learner, _counter(obj), mine
+
+
 def decode_credit(data: bytes, worker: str) -> tuple[str, tuple[int, int] | None]:
     """(learner, (epoch, limit) for `worker` or None when it is not named)."""
-    obj = decode_json(data, MAX_CREDIT_BYTES)
+    return _credit_of(decode_json(data, MAX_CREDIT_BYTES), worker)
+
+
+def _credit_of(obj: dict[str, Any], worker: str) -> tuple[str, tuple[int, int] | None]:
     learner = _learner_id(obj)
     workers = _get(obj, "workers", dict)
     mine = workers.get(worker)
@@ -586,6 +612,119 @@ def decode_scale(data: bytes) -> int:
     if not 0 <= n <= 256:
         raise WireError("bad_value", f"workers = {n}, expected 0..256")
     return int(n)
+
+
+@dataclass
+class ScaleRequest:
+    workers: int
+    request: str  # echoed in the launcher's answer on ctl/scale_ack
+    sender: str  # the asking process's incarnation (runtime.incarnation: its start time first)
+    counter: int  # +1 per request of that sender: a replay is not newer
+
+
+def encode_scale(m: ScaleRequest) -> bytes:
+    return encode_json({"workers": m.workers, "request": m.request, "sender": m.sender,
+                        "counter": m.counter})  # fmt: skip
+
+
+def decode_scale_request(data: bytes) -> ScaleRequest:
+    """A ctl/scale request with its sender and counter, every field checked."""
+    obj = decode_json(data, MAX_CTL_BYTES)
+    n = decode_scale(data)
+    request, sender = _get(obj, "request", str), _get(obj, "sender", str)
+    if not valid_name(request) or not valid_name(sender):
+        raise WireError("bad_value", "request and sender must match [A-Za-z0-9_.-]{1,64}")
+    return ScaleRequest(n, request, sender, _counter(obj))
+
+
+@dataclass
+class HelloMsg:
+    """A worker's signed hello on its transitions key, sent while it waits for credit (at most
+    once a second): the learner books, and grants credit to, only worker ids it heard a valid
+    signed message from, never one known from a liveliness token alone."""
+
+    worker: str
+    incarnation: str  # the worker process's (runtime.incarnation)
+    learner: str  # the learner whose weights it acts with: counted by that one only
+    counter: int  # +1 per hello of this incarnation: a replay is not newer
+    most: int = 0  # the most transitions one of its steps yields
+
+
+def encode_hello(m: HelloMsg) -> bytes:
+    return _pack({"schema": SCHEMA, "kind": "hello", "worker": m.worker,
+                  "incarnation": m.incarnation, "learner": m.learner, "counter": m.counter,
+                  "most": m.most})  # fmt: skip
+
+
+def decode_hello(data: bytes) -> HelloMsg:
+    obj = _unpack(data, "hello", MAX_CTL_BYTES)
+    worker, inc, learner = (_get(obj, k, str) for k in ("worker", "incarnation", "learner"))
+    if not all(valid_name(n) for n in (worker, inc, learner)):
+        raise WireError("bad_value", "worker, incarnation and learner must be names")
+    most = _uint(obj, "most")
+    if most > MAX_TRANSITIONS:
+        raise WireError("bad_value", f"most = {most}")
+    return HelloMsg(worker, inc, learner, _counter(obj), most)
+
+
+# What a header check looks at before any signature is computed: the message's first bytes.
+PEEK_BYTES = 256
+_MAP_HEADERS = frozenset([*range(0x80, 0x90), 0xDE, 0xDF])
+_ARRAY_HEADERS = frozenset([*range(0x90, 0xA0), 0xDC, 0xDD])
+
+
+def _not_a_map(data: bytes) -> tuple[str, str]:
+    """Why a message that does not start as a map is refused: bad_type for one msgpack value
+    of another type, not_msgpack for bytes that are none (as the full decode says)."""
+    if data[0] in _ARRAY_HEADERS:
+        return "bad_type", "message is an array, not a map"
+    if len(data) <= PEEK_BYTES:
+        try:
+            value = msgpack.unpackb(data, raw=False)
+        except Exception:  # msgpack raises several unrelated types
+            return "not_msgpack", "not one msgpack value"
+        return "bad_type", f"message is {type(value).__name__}, not a map"
+    return "not_msgpack", "not a msgpack map"
+
+
+def peek_header(data: bytes, max_bytes: int, kinds: tuple[str, ...]) -> str:
+    """The size and the leading `schema` and `kind` of a msgpack message, checked on its first
+    PEEK_BYTES without decoding the rest: cheap enough to run before the signature, which
+    costs ~1 ms per MB. Returns the kind ("" when the leading fields do not say; the full
+    decode then judges); WireError for a message too large, not a msgpack map, or of another
+    schema or kind."""
+    if len(data) > max_bytes:
+        raise WireError("too_large", f"{len(data)} bytes > {max_bytes}")
+    if not data:
+        raise WireError("not_msgpack", "empty")
+    if data[0] not in _MAP_HEADERS:  # by the reason the full decode would give
+        raise WireError(*_not_a_map(data))
+    # No length limits of its own: a long value cut off by the peek is OutOfData, and the full
+    # decode, behind the signature, judges lengths (and says why by the same reasons).
+    unpacker = msgpack.Unpacker(
+        raw=False, strict_map_key=True, max_buffer_size=PEEK_BYTES, max_bin_len=max_bytes,
+        max_str_len=max_bytes, max_array_len=max_bytes, max_map_len=max_bytes,
+        max_ext_len=max_bytes,
+    )  # fmt: skip
+    unpacker.feed(data[:PEEK_BYTES])
+    fields: dict[str, Any] = {}
+    try:
+        for _ in range(min(unpacker.read_map_header(), 16)):
+            key = unpacker.unpack()
+            value = unpacker.unpack()
+            if key in ("schema", "kind"):
+                fields[key] = value
+                if len(fields) == 2:
+                    break
+    except msgpack.OutOfData:
+        pass
+    except Exception as e:  # msgpack raises several unrelated types
+        raise WireError("not_msgpack", str(e)[:120]) from None
+    if "schema" in fields and fields["schema"] != SCHEMA:
+        raise WireError("bad_schema", f"schema {fields['schema']!r}, expected {SCHEMA}")
+    if "kind" in fields and fields["kind"] not in kinds:
+        raise WireError("bad_kind", f"kind {str(fields['kind'])[:40]!r}, expected one of {kinds}")
+    return str(fields.get("kind", ""))
 
 
 # What a status reply must hold, with the types its readers (monitor, marl up) rely on.
@@ -666,3 +805,41 @@ class Signer:
         want = self.tag(key, payload)
         if want is None or not hmac.compare_digest(want, tag):
             raise WireError("bad_signature", f"wrong signature on {key}")
+
+
+# --- freshness: signed control is not taken twice ----------------------------------------------
+
+
+def incarnation_time(ident: str) -> int | None:
+    """When the process of an incarnation id started, in ns since the epoch (the id's leading
+    number, runtime.incarnation), or None for an id that does not start with one."""
+    head = ident.split("-", 1)[0]
+    return int(head) if head.isdigit() and len(head) <= 20 else None
+
+
+class Freshness:
+    """The last counter taken from each sender of signed control (a learner's credit grants,
+    `marl scale` processes): a message whose counter is not above it is `replayed`, one from a
+    sender that started before `since_ns` is `stale` (a capture from before the receiver
+    started). Only messages whose signature checked get here, so no client can fill it; the
+    oldest of more than `most` senders is forgotten."""
+
+    def __init__(self, since_ns: int = 0, most: int = 4096):
+        self.since_ns = since_ns
+        self.most = most
+        self.last: dict[str, int] = {}
+
+    def admit(self, sender: str, counter: int) -> str:
+        """ "" and remember the counter when the message is fresh, else why it is not."""
+        if sender in self.last:
+            if counter <= self.last[sender]:
+                return "replayed"
+        elif self.since_ns:
+            started = incarnation_time(sender)
+            if started is None or started < self.since_ns:
+                return "stale"
+        self.last.pop(sender, None)  # re-inserted last: the most recent sender is kept longest
+        self.last[sender] = counter
+        while len(self.last) > self.most:
+            del self.last[next(iter(self.last))]
+        return ""

@@ -62,12 +62,15 @@ IDS=$(i=0; while [ "$i" -lt "$WORKERS" ]; do printf 'w%d ' "$i"; i=$((i + 1)); d
   --workers "$RUN=$(echo $IDS | tr ' ' ',')" -o "$OUT/router-auth.json5"
 
 # One client file per user, from its role's template, whose user is <role>@default and password
-# change-me-<role>.
+# change-me-<role> (the worker's: slot w0's, worker-w0@default and change-me-worker-w0).
 client() {  # client ROLE USER FILE
+  template=$1@default
+  if [ "$1" = worker ]; then template=worker-w0@default; fi
+  placeholder=change-me-${template%@default}
   password=$(random_hex)
   echo "$2:$password" >> "$OUT/credentials.txt"
-  sed -e "s|$1@default|$2|g" -e "s|run \`default\`|run \`$RUN\`|g" \
-      -e "s|password: \"change-me-$1\"|password: \"$password\"|" \
+  sed -e "s|$template|$2|g" -e "s|run \`default\`|run \`$RUN\`|g" \
+      -e "s|password: \"$placeholder\"|password: \"$password\"|" \
       "$HERE/zenoh/client-$1.json5" > "$OUT/$3"
   if ! grep -q "password: \"$password\"" "$OUT/$3" || ! grep -q "user: \"$2\"" "$OUT/$3"; then
     echo "could not set the password in $OUT/$3" >&2

@@ -243,7 +243,7 @@ def _scale(a: argparse.Namespace) -> int:
     """`marl scale N`: put the request on ctl/scale, then wait for the launcher's answer on
     ctl/scale_ack; 0 once it scaled, 1 (with one line saying why) when none did."""
     from marl_zenoh import bus, wire
-    from marl_zenoh.services.runtime import load_secret
+    from marl_zenoh.services.runtime import incarnation, load_secret
 
     if a.timeout <= 0:
         raise ConfigError(f"--timeout must be > 0, got {a.timeout}")
@@ -260,7 +260,8 @@ def _scale(a: argparse.Namespace) -> int:
             session, keys.ctl("scale_ack"), lambda k, d, t: answers.put((k, d, t))
         )
         key = keys.ctl("scale")
-        data = wire.encode_json({"workers": a.workers, "request": request})
+        # Its sender and counter under the signature: the launcher takes each request once.
+        data = wire.encode_scale(wire.ScaleRequest(a.workers, request, incarnation(), 1))
         bus.put(bus.request_publisher(session, key), data, signer.tag(key, data))
         deadline = time.monotonic() + a.timeout
         while got is None and (left := deadline - time.monotonic()) > 0:

@@ -20,6 +20,9 @@ from marl_zenoh.evaluation import summary
 from marl_zenoh.services.runtime import PARENT_ENV, OncePerReason, StopFlag, load_secret, log
 
 SECRET_FILE = "run.secret"  # in the run dir, mode 0600: what a hand-started process needs
+# A scale request from a `marl scale` that started this long before the launcher is stale (its
+# clock may run a little behind the launcher's).
+SCALE_STALE_S = 60.0
 
 
 def free_port() -> int:
@@ -253,12 +256,22 @@ def run(
         # like all control, so no stalled asker can block this loop.
         ack_key = keys.ctl("scale_ack")
         ack_pub = bus.control_publisher(session, ack_key)
+        # Each request is taken once: one sent again (replayed) or from a sender that started
+        # well before this launcher (stale: captured in an earlier `marl up` of the run, whose
+        # run.secret stays) is refused.
+        fresh = wire.Freshness(since_ns=time.time_ns() - int(SCALE_STALE_S * 1e9))
 
         def on_scale(key: str, data: bytes, tag: bytes | None) -> None:
             request: int | wire.WireError
             try:  # an operator's, signed with the run secret like everything else in the run
+                if len(data) > wire.MAX_CTL_BYTES:  # before the signature is computed
+                    raise wire.WireError("too_large", f"{len(data)} bytes")
                 signer.check(key, data, tag)
-                request = wire.decode_scale(data)
+                asked = wire.decode_scale_request(data)
+                why = fresh.admit(asked.sender, asked.counter)
+                if why:
+                    raise wire.WireError(why, f"request {asked.request} of {asked.sender}")
+                request = asked.workers
             except wire.WireError as e:
                 refused(e.reason, e.detail)
                 request = e

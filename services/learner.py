@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import queue
 import threading
 import time
 from collections import deque
@@ -23,7 +22,21 @@ from marl_zenoh.learner import DIVERGED_AFTER, LearnerCore, NonFinite, Schedule,
 from marl_zenoh.services.runtime import OncePerReason, StopFlag, incarnation, load_secret, log
 from marl_zenoh.specs import env_spec
 
-INBOX_MESSAGES = 4096  # bounded; a full inbox blocks the callback: back-pressure, not growth
+# The inbox between the subscriber's thread and the loop, bounded in messages, in bytes, and in
+# bytes per key beyond one message: a message that does not fit is dropped and counted
+# (`inbox_full`), so no sender makes it grow (one worker slot's 60 MB junk grew it to GBs) and
+# one key cannot crowd out the others. Honest workers hold a few small batches each: credit
+# bounds what they send.
+INBOX_MESSAGES = 4096
+INBOX_BYTES = 256 << 20
+INBOX_KEY_BYTES = 32 << 20
+# Worker ids known from a liveliness token alone: at most learner.max_workers of them, each
+# forgotten after this long, never booked nor granted credit until a valid signed message
+# (a hello or transitions) comes from it.
+TOKEN_EXPIRE_S = 60.0
+# A learner that finds a later claim than its own on the run waits this long for that learner
+# to give way (it gives up on seeing this one's); then this one gives up too.
+CLAIM_WAIT_S = 5.0
 CREDIT_EVERY_S = 0.02
 CREDIT_HEARTBEAT_S = 1.0
 # The latest weights again, for a worker whose copy was dropped (DROP: see common/bus.py).
@@ -33,13 +46,68 @@ STOP_REPEATS = 5  # copies of ctl/stop at the end of a run ...
 STOP_EVERY_S = 0.25  # ... this far apart
 PUBLIC_WORKER_FIELDS = (
     "alive", "transitions", "last_seq", "gaps", "outage_gaps", "messages", "bytes", "env_steps",
-    "version", "lag", "limit", "silent",
+    "version", "lag", "limit", "silent", "hellos",
 )  # fmt: skip
+
+
+class Inbox:
+    """What the subscriber's thread hands the learner's loop: (key, payload, tag), bounded in
+    messages, in bytes, and per key in bytes beyond one message. offer() never blocks: a
+    message that does not fit is dropped (False), and counted in `dropped`."""
+
+    def __init__(self, max_messages: int, max_bytes: int, max_key_bytes: int):
+        self.max_messages, self.max_bytes, self.max_key_bytes = (
+            max_messages, max_bytes, max_key_bytes,
+        )  # fmt: skip
+        self.cond = threading.Condition()
+        self.items: deque[tuple[str, bytes, bytes | None]] = deque()
+        self.bytes = 0
+        self.per_key: dict[str, int] = {}
+        self.dropped = 0  # offered and not taken in: refused on arrival (size) or no room
+
+    def offer(self, key: str, data: bytes, tag: bytes | None) -> bool:
+        n = len(data)
+        with self.cond:
+            held = self.per_key.get(key, 0)
+            if (
+                len(self.items) >= self.max_messages
+                or self.bytes + n > self.max_bytes
+                or (held and held + n > self.max_key_bytes)
+            ):
+                self.dropped += 1
+                return False
+            self.items.append((key, data, tag))
+            self.bytes += n
+            self.per_key[key] = held + n
+            self.cond.notify()
+        return True
+
+    def refuse(self) -> None:
+        """One more message dropped on arrival, before it was offered."""
+        with self.cond:
+            self.dropped += 1
+
+    def get(self, timeout: float) -> tuple[str, bytes, bytes | None] | None:
+        """The oldest message; with a timeout > 0 waits that long for one; None if none."""
+        with self.cond:
+            if not self.items and timeout > 0:
+                self.cond.wait(timeout)
+            if not self.items:
+                return None
+            item = self.items.popleft()
+            n = len(item[1])
+            self.bytes -= n
+            left = self.per_key[item[0]] - n
+            if left:
+                self.per_key[item[0]] = left
+            else:
+                del self.per_key[item[0]]
+            return item
 
 
 @dataclass
 class WorkerInfo:
-    alive: bool = True  # has a liveliness token and is not silent
+    alive: bool = True  # its token is there (or it just said hello) and it is not silent
     token: bool = True  # its liveliness token exists
     silent: bool = False  # held unused credit without sending for learner.worker_timeout_s
     incarnation: str = ""
@@ -50,6 +118,8 @@ class WorkerInfo:
     stale_room: int = 0  # unused credit of its earlier epochs: what may still be in flight
     foreign_room: int = -1  # what it may send under a predecessor learner's credit (-1: unset)
     last_seq: int = -1
+    hello: tuple[str, int] = ("", 0)  # (incarnation, counter) of its last hello taken
+    hellos: int = 0  # hellos taken from this id
     gaps: int = 0  # messages missing in seq order while it was alive throughout
     outage_gaps: int = 0  # missing across a time it was gone or silent (link cut, stop)
     messages: int = 0
@@ -69,7 +139,17 @@ class WorkerInfo:
 
 
 class Learner:
-    def __init__(self, cfg: RunConfig, keys: bus.Keys, run_dir: Path, session: Any):
+    def __init__(
+        self,
+        cfg: RunConfig,
+        keys: bus.Keys,
+        run_dir: Path,
+        session: Any,
+        ident: str | None = None,
+        token: Any = None,
+    ):
+        """`ident`, `token`: the incarnation and liveliness token with which run() claimed the
+        run (claim()); without them the learner makes its own and declares it in connect()."""
         self.cfg = cfg
         self.keys = keys
         self.run_dir = run_dir
@@ -77,10 +157,16 @@ class Learner:
         self.spec = env_spec(cfg.env)
         self.core = LearnerCore(cfg, self.spec)
         self.schedule = Schedule(self.core)
-        self.incarnation = incarnation()
+        self.incarnation = ident or incarnation()
+        self.token = token
         self.workers: dict[str, WorkerInfo] = {}
+        # Worker ids with a liveliness token and no valid message yet -> when the token came.
+        self.tokens: dict[str, float] = {}
+        self.tokens_swept = 0.0
         self.lock = threading.Lock()  # guards self.workers against the liveliness callback
-        self.inbox: queue.Queue[tuple[str, bytes, bytes | None]] = queue.Queue(INBOX_MESSAGES)
+        self.inbox = Inbox(INBOX_MESSAGES, INBOX_BYTES, INBOX_KEY_BYTES)
+        self.max_in = wire.max_transitions_bytes(self.spec)
+        self.credit_counter = 0  # +1 per credit grant: receivers take only newer ones
         self.rejected = OncePerReason("transition message")
         self.refused_ids = OncePerReason("worker id")
         self.signer = wire.Signer(load_secret())
@@ -120,17 +206,27 @@ class Learner:
         self.stop_pub = bus.control_publisher(s, k.ctl("stop"))
         self.metrics_pub = bus.metrics_publisher(s, k.metrics("learner"))
         sign = self.signer.tag
+        if self.token is None:
+            self.token = bus.declare_token(s, k.alive("learner", self.incarnation))
         self.entities = [
-            bus.subscribe_signed(
-                s, k.all_transitions, lambda key, data, tag: self.inbox.put((key, data, tag))
+            bus.subscribe_bounded(
+                s, k.all_transitions, self.on_transitions, self.max_in, self.on_oversize
             ),
             bus.watch_alive(s, k.alive_role("worker"), self.on_alive),
             bus.subscribe(s, k.metrics("worker/*"), self.on_worker_metrics),
             bus.watch_alive(s, k.alive_role("learner"), self.on_learner),
             bus.serve(s, k.weights, lambda: self.weights_bytes or None, sign),
             bus.serve(s, k.status, lambda: wire.encode_json(self.status()), sign),
-            bus.declare_token(s, k.alive("learner", self.incarnation)),
         ]
+
+    def on_transitions(self, key: str, data: bytes, tag: bytes | None) -> None:
+        """The subscriber's thread: into the inbox or dropped, nothing else (no decoding)."""
+        if not self.inbox.offer(key, data, tag):
+            self.rejected("inbox_full", f"{len(data)} bytes from {key[:120]}")
+
+    def on_oversize(self, key: str, n: int) -> None:
+        self.inbox.refuse()
+        self.rejected("too_large", f"{n} bytes > {self.max_in} (from {key[:120]})")
 
     def on_worker_metrics(self, key: str, data: bytes) -> None:
         worker = key.rsplit("/", 1)[-1]
@@ -164,19 +260,48 @@ class Learner:
             return
         with self.lock:
             info = self.workers.get(worker)
-            if alive and info is None and not self._make_room():
-                self.refused_ids("too_many_workers", f"{worker}: {len(self.workers)} known")
+            if info is None:  # not booked: remembered, bounded, until a valid message
+                if not alive:
+                    self.tokens.pop(worker, None)
+                elif worker not in self.tokens:
+                    if len(self.tokens) >= self.cfg.learner.max_workers:
+                        self._sweep_tokens()
+                    if len(self.tokens) < self.cfg.learner.max_workers:
+                        self.tokens[worker] = time.monotonic()
+                    else:
+                        self.refused_ids("too_many_tokens", f"{worker}: {len(self.tokens)} held")
                 return
             if alive:
-                info = info or WorkerInfo(alive=False, heard=time.monotonic())
                 info.token = True
                 if not info.alive:
-                    self._join(worker, info, "joined")
-            elif info is not None:
+                    self._join(worker, info, "is back")
+            else:
                 info.token = False
                 if info.alive:
                     self._gone(info)
                     log.info("worker %s left (%d alive)", worker, self.n_alive())
+
+    def _sweep_tokens(self) -> None:
+        """Forget tokens held past TOKEN_EXPIRE_S (at most once a second: a flood at the cap
+        costs one sweep a second, not one per token)."""
+        now = time.monotonic()
+        if now - self.tokens_swept < 1.0:
+            return
+        self.tokens_swept = now
+        for name in [n for n, t in self.tokens.items() if now - t > TOKEN_EXPIRE_S]:
+            del self.tokens[name]
+
+    def _book(self, worker: str) -> WorkerInfo | None:
+        """Books for a worker id a valid message came from, or None when the table is full.
+        Alive at once if its token is known (its process is there)."""
+        if not self._make_room():
+            return None
+        token = self.tokens.pop(worker, None) is not None
+        info = WorkerInfo(alive=False, token=token, heard=time.monotonic())
+        self.workers[worker] = info
+        if token:
+            self._join(worker, info, "joined")
+        return info
 
     def _join(self, worker: str, info: WorkerInfo, how: str) -> None:
         # A join, a return after the lease expired or after silence: a new credit epoch.
@@ -251,7 +376,12 @@ class Learner:
     # --- data in ------------------------------------------------------------------------------
     def handle(self, key: str, data: bytes, tag: bytes | None = None) -> None:
         try:
+            # Size and leading fields before the signature, which costs ~1 ms per MB.
+            kind = wire.peek_header(data, self.max_in, ("transitions", "hello"))
             self.signer.check(key, data, tag)
+            if kind == "hello":
+                self.on_hello(key, wire.decode_hello(data))
+                return
             msg = wire.decode_transitions(data, self.spec, self.cfg.env.obs_bound)
         except wire.WireError as e:
             self.rejected(e.reason, f"{e.detail} (from {key})")
@@ -264,13 +394,10 @@ class Learner:
             self.rejected("bad_version", f"weight versions outside [0, {now_version}] from {key}")
             return
         with self.lock:
-            info = self.workers.get(msg.worker)
+            info = self.workers.get(msg.worker) or self._book(msg.worker)
             if info is None:
-                if not self._make_room():
-                    self.rejected("too_many_workers", f"{msg.worker}: {len(self.workers)} known")
-                    return
-                info = WorkerInfo(alive=False, token=False, heard=time.monotonic())
-                self.workers[msg.worker] = info
+                self.rejected("too_many_workers", f"{msg.worker}: {len(self.workers)} known")
+                return
             if msg.incarnation != info.incarnation:
                 if info.incarnation:
                     log.info("worker %s restarted (new incarnation)", msg.worker)
@@ -320,20 +447,53 @@ class Learner:
             # together (the per-worker transitions sum to the inserted ones).
             self.core.add(msg.transitions)
 
+    def on_hello(self, key: str, hello: wire.HelloMsg) -> None:
+        """A worker says it waits for credit: booked (and credited from the next grant) if
+        new, back if it was marked gone; a replay of an earlier hello is refused."""
+        worker = key.rsplit("/", 1)[-1]
+        if hello.worker != worker:
+            self.rejected("worker_mismatch", f"hello of {hello.worker!r} on {key}")
+            return
+        if hello.learner != self.incarnation:  # it acts with another learner's weights
+            self.rejected("other_learner", f"hello from {worker} for learner {hello.learner}")
+            return
+        with self.lock:
+            info = self.workers.get(worker)
+            if info is not None:
+                last_inc, last_counter = info.hello
+                if hello.incarnation == last_inc and hello.counter <= last_counter:
+                    self.rejected("replayed", f"hello {hello.counter} of {worker} again")
+                    return
+                then, now = (
+                    wire.incarnation_time(last_inc),
+                    wire.incarnation_time(hello.incarnation),
+                )
+                if last_inc and hello.incarnation != last_inc and (now or 0) < (then or 0):
+                    self.rejected("stale", f"hello of {worker}'s earlier incarnation")
+                    return
+            else:
+                info = self._book(worker)
+                if info is None:
+                    self.rejected("too_many_workers", f"{worker}: {len(self.workers)} known")
+                    return
+            info.hello = (hello.incarnation, hello.counter)
+            info.hellos += 1
+            info.most = hello.most
+            if not info.alive:  # a hello is sent now: the worker is there
+                self._join(worker, info, "joined" if not info.epoch else "is back")
+
     def drain(self, timeout: float) -> int:
         handled = 0
-        try:
-            item = self.inbox.get(timeout=timeout) if timeout > 0 else self.inbox.get_nowait()
-            while True:
-                self.messages_in += 1
-                try:
-                    self.handle(*item)
-                except Exception as e:  # nothing a client sends may stop the learner
-                    self.rejected("internal", f"{type(e).__name__}: {e} (from {item[0]})")
-                handled += 1
-                item = self.inbox.get_nowait()
-        except queue.Empty:
-            return handled
+        item = self.inbox.get(timeout)
+        while item is not None:
+            self.messages_in += 1
+            try:
+                self.handle(*item)
+            except Exception as e:  # nothing a client sends may stop the learner
+                self.rejected("internal", f"{type(e).__name__}: {e} (from {item[0]})")
+            handled += 1
+            item = self.inbox.get(0)
+        return handled
 
     # --- flow control ---------------------------------------------------------------------
     def grant_credit(self, force: bool) -> None:
@@ -341,6 +501,7 @@ class Learner:
         now = time.monotonic()
         timeout = self.cfg.learner.worker_timeout_s
         with self.lock:
+            self._sweep_tokens()
             for name, w in self.workers.items():
                 # Silent with credit it could use: stopped, partitioned or a token without a
                 # process. Its credit goes back to the others; its next message brings it back.
@@ -362,8 +523,9 @@ class Learner:
                 changed = True
             limits = {name: [w.epoch, w.limit] for name, w in self.workers.items() if w.alive}
         if changed or force:
-            grant = {"learner": self.incarnation, "workers": limits}
-            self.put(self.credit_pub, self.keys.ctl("credit"), wire.encode_json(grant))
+            self.credit_counter += 1
+            grant = wire.encode_credit(self.incarnation, self.credit_counter, limits)
+            self.put(self.credit_pub, self.keys.ctl("credit"), grant)
 
     def put(self, pub: Any, key: str, data: bytes) -> None:
         bus.put(pub, data, self.signer.tag(key, data))
@@ -426,7 +588,9 @@ class Learner:
             "rejected": {**self.rejected.snapshot(), **self.refused_ids.snapshot()},
             "non_finite_metrics": self.non_finite,
             "non_finite_weights": core.non_finite_weights,
-            "messages_in": self.messages_in,
+            # Those dropped on arrival (too large, no room) included: every message counts.
+            "messages_in": self.messages_in + self.inbox.dropped,
+            "unverified_tokens": len(self.tokens),
             "elapsed_s": round(self.elapsed(), 1),
             "env": self.spec.env,
             "spec": self.core.digest,
@@ -586,6 +750,43 @@ class Learner:
         self.record_metrics(metrics_file)
 
 
+def _rank(ident: str) -> tuple[int, str]:
+    """The order of two claims on a run: the earlier start first, the id breaking a tie; an id
+    without a start time (not a learner's) ranks after every learner's."""
+    started = wire.incarnation_time(ident)
+    return (1 << 63 if started is None else started, ident)
+
+
+def claim(session: Any, keys: bus.Keys, me: str) -> Any:
+    """Claim the run for the learner `me`, or raise ConfigError: one learner per run. The token
+    is declared first, then the tokens are asked for; two learners starting together each see
+    the other (whichever asks last sees the other's token), and the later claim gives up. One
+    that sees only later claims waits CLAIM_WAIT_S for them to give way, then gives up too:
+    two learners on one run would hand out two sets of versions and credit and write one
+    run dir, so when in doubt neither goes on. Returns the token, which stays declared."""
+    token = bus.declare_token(session, keys.alive("learner", me))
+    mine = _rank(me)
+    deadline = time.monotonic() + CLAIM_WAIT_S
+    while True:
+        others = [
+            key.rsplit("/", 1)[-1]
+            for key in bus.alive_now(session, keys.alive_role("learner"), timeout_s=2.0)
+        ]
+        others = sorted((o for o in others if o != me), key=_rank)
+        if not others:
+            return token
+        if _rank(others[0]) < mine or time.monotonic() > deadline:
+            token.undeclare()
+            waited = (
+                "" if _rank(others[0]) < mine else f" that did not give way in {CLAIM_WAIT_S:g} s"
+            )
+            raise ConfigError(
+                f"run {keys.run!r} already has a learner ({others[0]}){waited}: stop it first, "
+                "or use another --run"
+            )
+        time.sleep(0.1)
+
+
 def run(
     cfg: RunConfig,
     link: bus.Link,
@@ -595,24 +796,22 @@ def run(
 ) -> int:
     torch.set_num_threads(torch_threads(cfg.learner))
     stop = StopFlag().install()
-    run_dir.mkdir(parents=True, exist_ok=True)
     ckpt = run_dir / "checkpoint.pt"
     if not resume and ckpt.exists():
         raise ConfigError(
             f"{run_dir} already holds a run: pass --resume to continue it, or "
             "choose another --run-dir"
         )
-    (run_dir / "config.json").write_text(json.dumps(config_mod.to_dict(cfg), indent=2))
     session = bus.open_client(link)
     try:
         keys = bus.Keys(run_name)
-        others = bus.alive_now(session, keys.alive_role("learner"), timeout_s=1.0)
-        if others:  # two learners on one run would hand out two sets of versions and credit
-            raise ConfigError(
-                f"run {run_name!r} already has a learner ({others[0].rsplit('/', 1)[-1]}): "
-                "stop it first, or use another --run"
-            )
-        learner = Learner(cfg, keys, run_dir, session)
+        # The claim before anything is written: a learner that loses it leaves the run dir
+        # (config, metrics, checkpoint) to the one that holds the run.
+        me = incarnation()
+        token = claim(session, keys, me)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.json").write_text(json.dumps(config_mod.to_dict(cfg), indent=2))
+        learner = Learner(cfg, keys, run_dir, session, ident=me, token=token)
         if not learner.signer.enabled:
             log.warning(
                 "no run secret (%s or %s): weights and control are unsigned, so any client of "

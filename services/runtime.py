@@ -84,8 +84,11 @@ def load_secret() -> bytes | None:
 
 
 def incarnation() -> str:
-    """Changes each time a process starts: tells a restarted peer from the one before."""
-    return f"{int(time.time())}-{uuid.uuid4().hex[:8]}"
+    """Changes each time a process starts: tells a restarted peer from the one before. Its
+    start time (ns since the epoch) comes first (wire.incarnation_time reads it back): which
+    of two learners claimed a run first, whether a hello or a scale request is from before a
+    receiver started."""
+    return f"{time.time_ns()}-{uuid.uuid4().hex[:8]}"
 
 
 class OncePerReason:

@@ -26,6 +26,7 @@ from marl_zenoh.services.runtime import OncePerReason, StopFlag, incarnation, lo
 from marl_zenoh.specs import EnvSpec, env_spec
 
 WAIT_LOG_S = 5.0
+HELLO_EVERY_S = 1.0  # while waiting for credit: the learner credits only ids it heard from
 
 
 class Received:
@@ -70,6 +71,11 @@ class Trust:
         with self.lock:
             return learner == self.learner or not self.learner or self.learner not in self.live
 
+    def live_learner(self) -> str:
+        """The learner whose weights we hold, if its token is alive; else ""."""
+        with self.lock:
+            return self.learner if self.learner in self.live else ""
+
     def follows(self, learner: str) -> bool:
         """Whether control from `learner` counts: the learner we follow, or before any weights
         a learner whose token is alive."""
@@ -111,6 +117,8 @@ class WeightsInbox:
             return None
         key, data, tag = item
         try:
+            # Size and leading fields before the signature, which costs ~1 ms per MB.
+            wire.peek_header(data, wire.MAX_MESSAGE_BYTES, ("weights",))
             self.trust.signer.check(key, data, tag)
             msg = wire.decode_weights(data, self.digest, self.shapes)
         except wire.WireError as e:
@@ -144,6 +152,7 @@ class Credit:
         self.sent = 0  # in the current epoch
         self.received = Received("credit message")
         self.refused = self.received.refused
+        self.fresh = wire.Freshness()  # per learner, the last grant counter taken
         # Credit came signed while this worker has no secret: the learner refuses everything it
         # sends (bad_signature), so waiting for credit waits forever.
         self.no_secret_for_signed_run = False
@@ -173,8 +182,9 @@ class Credit:
         if tag is not None and not self.trust.signer.enabled:
             self._signed_run()
         try:
+            too_large(data, wire.MAX_CREDIT_BYTES)  # before the signature is computed
             self.trust.signer.check(key, data, tag)
-            learner, mine = wire.decode_credit(data, self.worker)
+            learner, counter, mine = wire.decode_credit_grant(data, self.worker)
         except wire.WireError as e:
             self.refused(e.reason, e.detail)
             return
@@ -185,6 +195,10 @@ class Credit:
             return
         if learner != self.trust.learner:  # only the learner whose weights we act with
             self.refused("other_learner", f"credit from {learner}")
+            return
+        why = self.fresh.admit(learner, counter)
+        if why:  # a captured grant sent again: its limit is an old one
+            self.refused(why, f"credit {counter} of {learner}, not newer than the last taken")
             return
         if mine is None:
             self.received.count("not_named")
@@ -234,6 +248,11 @@ class BadData:
         return dict(self.counts)
 
 
+def too_large(data: bytes, most: int) -> None:
+    if len(data) > most:
+        raise wire.WireError("too_large", f"{len(data)} bytes > {most}")
+
+
 def acting_teams(cfg: RunConfig, spec: EnvSpec) -> list[Team]:
     """The run's teams, for a process that acts without a person at the keyboard."""
     teams = resolve(cfg, spec)
@@ -269,6 +288,7 @@ class StopInbox:
 
     def offer(self, key: str, data: bytes, tag: bytes | None = None) -> None:
         try:
+            too_large(data, wire.MAX_CTL_BYTES)  # before the signature is computed
             self.trust.signer.check(key, data, tag)
             learner, reason = wire.decode_stop(data)
         except wire.WireError as e:
@@ -283,12 +303,29 @@ class StopInbox:
 
 def listen(session: Any, keys: bus.Keys, trust: Trust, weights: WeightsInbox,
            stop_inbox: StopInbox) -> list[Any]:  # fmt: skip
-    """What workers and the evaluator read: weights, ctl/stop and the learners' tokens."""
+    """What workers and the evaluator read: weights, ctl/stop and the learners' tokens. A
+    message over its topic's size limit is refused before its payload is even copied."""
     return [
         bus.watch_alive(session, keys.alive_role("learner"), trust.on_alive),
-        bus.subscribe_signed(session, keys.weights, weights.offer),
-        bus.subscribe_signed(session, keys.ctl("stop"), stop_inbox.offer),
+        bounded(session, keys.weights, weights.offer, wire.MAX_MESSAGE_BYTES, weights.refused),
+        bounded(
+            session,
+            keys.ctl("stop"),
+            stop_inbox.offer,
+            wire.MAX_CTL_BYTES,
+            stop_inbox.received.refused,
+        ),
     ]
+
+
+def bounded(session: Any, key: str, offer: Callable[[str, bytes, bytes | None], None],
+            most: int, refused: OncePerReason) -> Any:  # fmt: skip
+    """A signed subscription whose messages over `most` bytes are counted too_large."""
+
+    def oversize(k: str, n: int) -> None:
+        refused("too_large", f"{n} bytes > {most} on {k[:120]}")
+
+    return bus.subscribe_bounded(session, key, offer, most, oversize)
 
 
 def run(
@@ -314,7 +351,9 @@ def run(
     try:
         entities = [
             *listen(session, keys, trust, weights, stop_inbox),
-            bus.subscribe_signed(session, keys.ctl("credit"), credit.offer),
+            bounded(
+                session, keys.ctl("credit"), credit.offer, wire.MAX_CREDIT_BYTES, credit.refused
+            ),
             bus.declare_token(session, keys.alive("worker", worker)),
         ]
         received = {"weights": weights.received, "credit": credit.received,
@@ -397,6 +436,19 @@ def _loop(
     steps_at_report = 0
 
     bad_data = BadData()
+    hello_at, hellos = -HELLO_EVERY_S, 0
+
+    def hello() -> None:
+        """Tell the learner this worker waits for credit (at most every HELLO_EVERY_S): it books
+        and credits only ids a valid signed message came from, never a bare token."""
+        nonlocal hello_at, hellos
+        learner = weights.trust.live_learner()
+        if not learner or time.monotonic() - hello_at < HELLO_EVERY_S:
+            return
+        hellos += 1
+        data = wire.encode_hello(wire.HelloMsg(worker, me, learner, hellos, k))
+        bus.put(pub, data, signer.tag(key, data))
+        hello_at = time.monotonic()
 
     def flush() -> None:
         nonlocal pending, pending_n, episodes, seq
@@ -453,7 +505,9 @@ def _loop(
         if room - pending_n < k:
             flush()  # send what credit covers, then wait for more
             since = last_log = time.monotonic()
+            hello()
             while not stop and not credit.wait(k, 0.5):
+                hello()
                 # A restarted learner's credit counts only once its weights are loaded.
                 msg = weights.take(rollout.policy.version)
                 if msg is not None:

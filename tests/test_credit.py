@@ -8,8 +8,7 @@ from pathlib import Path
 
 from marl_zenoh import bus, config, wire
 from marl_zenoh.services.learner import Learner
-from tests.builders import random_transitions
-from tests.conftest import ROOT
+from tests.helpers import ROOT, random_transitions
 
 SLACK = 100
 
@@ -26,13 +25,18 @@ class Books:
         self.learner.credit_pub = None
         self.learner.put = self.keep  # type: ignore[method-assign]
         self.seq: dict[str, int] = {}
+        self.hellos = 0
 
     def keep(self, _pub: object, _key: str, data: bytes) -> None:
         """The learner's publish, here: the grant kept instead of sent."""
         self.grants.append(data)
 
     def join(self, worker: str) -> None:
+        """Its token, and its hello: the learner credits only ids it heard a valid message from."""
         self.learner.on_alive(f"marl/default/alive/worker/{worker}", True)
+        self.hellos += 1
+        hello = wire.HelloMsg(worker, "inc", self.learner.incarnation, self.hellos, 1)
+        self.learner.handle(f"marl/default/transitions/{worker}", wire.encode_hello(hello))
 
     def leave(self, worker: str) -> None:
         self.learner.on_alive(f"marl/default/alive/worker/{worker}", False)

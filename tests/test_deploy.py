@@ -8,6 +8,10 @@ the message under test, from the same session on the same priority, says that th
 message under test has been routed or dropped (Zenoh keeps that order per link).
 The observer takes both on one subscription: each callback subscriber is served by its
 own thread, so two subscriptions may see their samples in either order.
+
+The tests that open a router (a Zenoh session in router mode, here in the test's process) are
+marked `process`, as the runs of `marl` processes are; those that read and generate files are
+in the fast tier.
 """
 
 from __future__ import annotations
@@ -51,8 +55,13 @@ CLIENT_FILES = [
 ROLES = ["learner", "worker", "evaluator", "monitor"]
 RUN = "default"  # the run deploy/zenoh/router-auth.json5 is made for
 # What deploy/make-secrets.sh writes: the bundle the compose and Kubernetes files mount, with
-# its default 4 worker slots, each its own login.
+# its default 4 worker slots, each its own login. The shipped router-auth.json5 has the same
+# slots (make-router-auth.py's default).
 SLOTS = [f"w{i}" for i in range(4)]
+# The login each role's tests use; a worker's is slot w1's, which may write only w1's keys.
+WORKER = f"worker-w1@{RUN}"
+LOGINS = {"learner": f"learner@{RUN}", "worker": WORKER, "evaluator": f"evaluator@{RUN}",
+          "monitor": f"monitor@{RUN}"}  # fmt: skip
 BUNDLE = (
     {"router-auth.json5", "credentials.txt", "run.secret"}
     | {f"client-{role}.json5" for role in ROLES if role != "worker"}
@@ -249,19 +258,24 @@ def test_router_listens_on_7447_and_tls_router_on_7448() -> None:
 
 
 def test_example_credentials_match_the_client_configs() -> None:
+    """One line per user of the shipped router config: a login per worker slot, none shared;
+    the shipped worker file is slot w0's."""
     lines = (ZENOH_DIR / "credentials.txt.example").read_text().split()
     dictionary = dict(line.split(":", 1) for line in lines)
-    assert sorted(dictionary) == sorted(f"{role}@{RUN}" for role in ROLES)
+    assert list(dictionary) == users_of("--run", RUN)
+    assert f"worker@{RUN}" not in dictionary
     for role in ROLES:
+        user = f"worker-w0@{RUN}" if role == "worker" else f"{role}@{RUN}"
         config = zenoh.Config.from_file(ZENOH_DIR / f"client-{role}.json5")
-        assert get(config, "transport/auth/usrpwd/user") == f"{role}@{RUN}"
-        assert get(config, "transport/auth/usrpwd/password") == dictionary[f"{role}@{RUN}"]
+        assert get(config, "transport/auth/usrpwd/user") == user
+        assert get(config, "transport/auth/usrpwd/password") == dictionary[user]
 
 
 # ---------------------------------------------------------------------------------------
 # (b) router.json5 opens a real router; clients round-trip a BLOCK put through it
 
 
+@pytest.mark.process
 def test_router_json5_routes_a_block_put_between_clients() -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     recorder = Recorder()
@@ -276,6 +290,7 @@ def test_router_json5_routes_a_block_put_between_clients() -> None:
         assert got == ["payload"]
 
 
+@pytest.mark.process
 def test_router_json5_admin_space_lists_the_router() -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with ExitStack() as stack:
@@ -348,7 +363,7 @@ def auth_router(tmp_path: Path) -> Iterator[str]:
     """A router from the shipped router-auth.json5 with a dictionary in tmp_path holding every
     role of the run plus the test's observer; yields its endpoint."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    users = [*(f"{role}@{RUN}" for role in ROLES), OBSERVER]
+    users = [*users_of("--run", RUN), OBSERVER]
     text = (ZENOH_DIR / "router-auth.json5").read_text()
     config = auth_router_config(tmp_path, text, users, endpoint)
     add_observer(config)
@@ -362,6 +377,21 @@ def test_router_auth_json5_is_the_generators_output() -> None:
         "deploy/zenoh/router-auth.json5 differs from its generator's output; regenerate it: "
         "python3 deploy/zenoh/make-router-auth.py --run default -o deploy/zenoh/router-auth.json5"
     )
+
+
+def test_the_generators_default_is_one_login_per_worker_slot() -> None:
+    """No login shared by the workers unless asked for: the slots of make-secrets.sh, w0 to
+    w3, or --slots N; the shared worker@RUN only with --shared-workers."""
+    slots = [f"worker-{w}@{RUN}" for w in SLOTS]
+    assert users_of("--run", RUN) == [f"learner@{RUN}", *slots, f"evaluator@{RUN}",
+                                      f"monitor@{RUN}"]  # fmt: skip
+    assert make_router_auth("--run", RUN) == make_router_auth(
+        "--run", RUN, "--workers", f"{RUN}={','.join(SLOTS)}"
+    ).replace(f" --workers {RUN}={','.join(SLOTS)}", "")
+    assert users_of("--run", RUN, "--slots", "2")[1:3] == [f"worker-w0@{RUN}", f"worker-w1@{RUN}"]
+    assert users_of("--run", RUN, "--shared-workers")[1] == f"worker@{RUN}"
+    # The header says how the file was made, so the test above can compare.
+    assert "make-router-auth.py --run default --slots 2\n" in make_router_auth("--slots", "2")
 
 
 @pytest.mark.parametrize(
@@ -427,9 +457,12 @@ SHIPPED_WRITES = {
         "declare_queryable": {f"{P}/weights", f"{P}/learner/status"},
         "reply": {f"{P}/weights", f"{P}/learner/status"},
     },
-    f"worker@{RUN}": {
-        "put": {f"{P}/transitions/*", f"{P}/metrics/worker/*"},
-        "liveliness_token": {f"{P}/alive/worker/*"},
+    **{
+        f"worker-{w}@{RUN}": {
+            "put": {f"{P}/transitions/{w}", f"{P}/metrics/worker/{w}"},
+            "liveliness_token": {f"{P}/alive/worker/{w}"},
+        }
+        for w in SLOTS
     },
     f"evaluator@{RUN}": {
         "put": {f"{P}/metrics/eval"},
@@ -457,7 +490,7 @@ def test_acl_table_of_the_shipped_config() -> None:
 
 def test_acl_per_worker_users_write_only_their_own_keys() -> None:
     table = acl_table(zenoh.Config.from_json5(make_router_auth("--workers", f"{RUN}=w1,w2")))
-    assert f"worker@{RUN}" not in table  # the shared worker user is gone
+    assert f"worker@{RUN}" not in table and f"worker-w0@{RUN}" not in table  # only these ids
     for w in ("w1", "w2"):
         assert writes(table, f"worker-{w}@{RUN}") == {
             "put": {f"{P}/transitions/{w}", f"{P}/metrics/worker/{w}"},
@@ -469,6 +502,7 @@ def test_acl_per_worker_users_write_only_their_own_keys() -> None:
     ]  # fmt: skip
 
 
+@pytest.mark.process
 def test_auth_router_does_not_start_without_its_dictionary(tmp_path: Path) -> None:
     config = router_config("router-auth.json5", f"tcp/127.0.0.1:{free_port()}")
     put(config, "transport/auth/usrpwd/dictionary_file", str(tmp_path / "missing.txt"))
@@ -481,13 +515,15 @@ def auth_client(endpoint: str, user: str, base: str | None = None) -> zenoh.Conf
     return client_config(endpoint, base, user, password(user))
 
 
+@pytest.mark.process
 @pytest.mark.parametrize(
     ("user", "password_"),
     [
-        (f"worker@{RUN}", "wrong"),
-        (f"learner@{RUN}", password(f"worker@{RUN}")),
-        ("stranger", password(f"worker@{RUN}")),
-        ("worker", password(f"worker@{RUN}")),
+        (WORKER, "wrong"),
+        (f"learner@{RUN}", password(WORKER)),
+        ("stranger", password(WORKER)),
+        ("worker-w1", password(WORKER)),
+        (f"worker@{RUN}", password(f"worker@{RUN}")),
         (None, None),
     ],
     ids=[
@@ -495,6 +531,7 @@ def auth_client(endpoint: str, user: str, base: str | None = None) -> zenoh.Conf
         "another-users-password",
         "unknown-user",
         "role-without-run",
+        "shared-worker-login",
         "no-credentials",
     ],
 )
@@ -502,12 +539,14 @@ def test_auth_router_refuses_bad_credentials(auth_router: str, user, password_) 
     assert refused(client_config(auth_router, user=user, password=password_))
 
 
+@pytest.mark.process
 @pytest.mark.parametrize("role", ROLES)
 def test_auth_router_accepts_the_right_password(auth_router: str, role: str) -> None:
-    with session(auth_client(auth_router, f"{role}@{RUN}")) as client:
+    with session(auth_client(auth_router, LOGINS[role])) as client:
         assert str(client.zid())
 
 
+@pytest.mark.process
 def test_shipped_client_configs_log_in_with_the_example_credentials(tmp_path: Path) -> None:
     dictionary = tmp_path / "credentials.txt"
     shutil.copy(ZENOH_DIR / "credentials.txt.example", dictionary)
@@ -524,13 +563,14 @@ def test_shipped_client_configs_log_in_with_the_example_credentials(tmp_path: Pa
 # `key`. The learner may receive everything of its run, so only the router's ingress rules
 # decide. The marker is a key the publishing user may always put on.
 MARKERS = {
-    "worker": f"{P}/metrics/worker/marker",
+    "worker": f"{P}/metrics/worker/w1",
     "evaluator": f"{P}/metrics/eval",
     "learner": f"{P}/metrics/learner",
 }
 ACL_CASES = [
     ("worker", f"{P}/transitions/w1", True),
-    ("worker", f"{P}/metrics/worker/w1", True),
+    ("worker", f"{P}/transitions/w2", False),  # another slot's id
+    ("worker", f"{P}/metrics/worker/w2", False),
     ("worker", f"{P}/weights", False),
     ("worker", f"{P}/ctl/credit", False),
     ("worker", f"{P}/ctl/stop", False),
@@ -549,17 +589,19 @@ ACL_CASES = [
 ]
 
 
+@pytest.mark.process
 @pytest.mark.parametrize(("role", "key", "delivered"), ACL_CASES)
 def test_acl_decides_who_may_publish(auth_router: str, role: str, key: str, delivered) -> None:
     recorder = Recorder()
     with ExitStack() as stack:
         learner = stack.enter_context(session(auth_client(auth_router, f"learner@{RUN}")))
-        publisher = stack.enter_context(session(auth_client(auth_router, f"{role}@{RUN}")))
+        publisher = stack.enter_context(session(auth_client(auth_router, LOGINS[role])))
         stack.enter_context(learner.declare_subscriber(f"{P}/**", recorder))
         got = publish_then_mark(publisher, key, MARKERS[role], recorder)
         assert got == (["payload"] if delivered else [])
 
 
+@pytest.mark.process
 def test_acl_forged_weights_are_what_the_check_above_would_see_without_acl(
     tmp_path: Path,
 ) -> None:
@@ -569,7 +611,7 @@ def test_acl_forged_weights_are_what_the_check_above_would_see_without_acl(
     config = auth_router_config(
         tmp_path,
         (ZENOH_DIR / "router-auth.json5").read_text(),
-        [f"worker@{RUN}", f"learner@{RUN}"],
+        [WORKER, f"learner@{RUN}"],
         endpoint,
     )
     put(config, "access_control/enabled", False)
@@ -577,7 +619,7 @@ def test_acl_forged_weights_are_what_the_check_above_would_see_without_acl(
     with ExitStack() as stack:
         stack.enter_context(session(config))
         learner = stack.enter_context(session(auth_client(endpoint, f"learner@{RUN}")))
-        worker = stack.enter_context(session(auth_client(endpoint, f"worker@{RUN}")))
+        worker = stack.enter_context(session(auth_client(endpoint, WORKER)))
         stack.enter_context(learner.declare_subscriber(f"{P}/**", recorder))
         got = publish_then_mark(worker, f"{P}/weights", MARKERS["worker"], recorder)
         assert got == ["payload"]
@@ -620,11 +662,12 @@ def two_runs(tmp_path: Path) -> Iterator[tuple[str, zenoh.Session]]:
         yield endpoint, router
 
 
+@pytest.mark.process
 @pytest.mark.parametrize(
     ("user", "key"),
     [
-        (f"worker@{RUN}", "marl/other/transitions/w1"),
-        (f"worker@{RUN}", "marl/other/metrics/worker/w1"),
+        (WORKER, "marl/other/transitions/w1"),
+        (WORKER, "marl/other/metrics/worker/w1"),
         (f"learner@{RUN}", "marl/other/weights"),
         (f"learner@{RUN}", "marl/other/ctl/stop"),
     ],
@@ -634,7 +677,7 @@ def test_acl_no_credential_writes_another_runs_keys(two_runs, user: str, key: st
     everything) gets the marker the user put on its own run after it, and not the put; the
     same put from run `other`'s own user reaches the observer and that run's learner."""
     endpoint, router = two_runs
-    marker = MARKERS[user.split("@")[0]]
+    marker = MARKERS[user.split("@")[0].split("-")[0]]
     observed = Recorder()
     theirs = Recorder()
     with ExitStack() as stack:
@@ -670,11 +713,12 @@ PROBES = {
 }
 
 
+@pytest.mark.process
 @pytest.mark.parametrize(
     ("user", "refused", "allowed"),
     [
         (f"learner@{RUN}", ["marl/other/**", "marl/**", "marl/*/weights"], f"{P}/**"),
-        (f"worker@{RUN}", ["marl/other/weights", f"{P}/transitions/*", f"{P}/**"], f"{P}/weights"),
+        (WORKER, ["marl/other/weights", f"{P}/transitions/*", f"{P}/**"], f"{P}/weights"),
         (f"monitor@{RUN}", ["marl/other/**", "marl/**", "@/**"], f"{P}/**"),
     ],
     ids=["learner", "worker", "monitor"],
@@ -713,6 +757,7 @@ class Tokens:
             return list(self.seen)
 
 
+@pytest.mark.process
 def test_acl_per_worker_credentials(tmp_path: Path) -> None:
     """With --workers, worker-w1 writes transitions/w1 and its token, never w2's."""
     args = ["--run", RUN, "--workers", f"{RUN}=w1,w2"]
@@ -747,27 +792,34 @@ def test_acl_per_worker_credentials(tmp_path: Path) -> None:
         assert tokens.wait(3) == [("put", w1_key), ("delete", w1_key), ("put", w1_key)]
 
 
-def test_acl_worker_cannot_pose_as_learner(auth_router: str) -> None:
-    """A worker's learner or evaluator token is refused (a learner token would keep the real
-    learner from starting); tokens from one link arrive in order, between two of its own."""
+@pytest.mark.process
+def test_acl_worker_cannot_pose_as_learner_or_other_workers(auth_router: str) -> None:
+    """Under the shipped config a worker slot's login declares only its own token: a learner
+    token (it would keep the real learner from starting), an evaluator's, another slot's, or
+    any number of made-up worker ids are refused. Tokens from one link arrive in order, so
+    its own token's withdrawal, declared after them, comes after any that had been taken."""
     tokens = Tokens()
     with ExitStack() as stack:
         learner = stack.enter_context(session(auth_client(auth_router, f"learner@{RUN}")))
-        worker = stack.enter_context(session(auth_client(auth_router, f"worker@{RUN}")))
+        worker = stack.enter_context(session(auth_client(auth_router, WORKER)))
         alive = learner.liveliness().declare_subscriber(f"{P}/alive/**", tokens, history=True)
         stack.enter_context(alive)
-        stack.enter_context(worker.liveliness().declare_token(f"{P}/alive/worker/w0"))
+        own = worker.liveliness().declare_token(f"{P}/alive/worker/w1")
         tokens.wait(1)
-        stack.enter_context(worker.liveliness().declare_token(f"{P}/alive/learner/fake"))
-        stack.enter_context(worker.liveliness().declare_token(f"{P}/alive/evaluator/fake"))
-        stack.enter_context(worker.liveliness().declare_token(f"{P}/alive/worker/w1"))
-        assert tokens.wait(2) == [("put", f"{P}/alive/worker/w0"), ("put", f"{P}/alive/worker/w1")]
+        forged = [f"{P}/alive/learner/fake", f"{P}/alive/evaluator/fake", f"{P}/alive/worker/w0"]
+        forged += [f"{P}/alive/worker/ghost{i}" for i in range(100)]
+        for key in forged:
+            stack.enter_context(worker.liveliness().declare_token(key))
+        own.undeclare()
+        w1 = f"{P}/alive/worker/w1"
+        assert tokens.wait(2) == [("put", w1), ("delete", w1)]
 
 
+@pytest.mark.process
 def test_acl_worker_receives_learner_weights_and_reaches_its_status(auth_router: str) -> None:
     with ExitStack() as stack:
         learner = stack.enter_context(session(auth_client(auth_router, f"learner@{RUN}")))
-        worker = stack.enter_context(session(auth_client(auth_router, f"worker@{RUN}")))
+        worker = stack.enter_context(session(auth_client(auth_router, WORKER)))
         stack.enter_context(
             learner.declare_queryable(
                 f"{P}/learner/status", lambda query: query.reply(query.key_expr, '{"ok": true}')
@@ -791,6 +843,7 @@ def test_acl_worker_receives_learner_weights_and_reaches_its_status(auth_router:
         assert replies == ['{"ok": true}']
 
 
+@pytest.mark.process
 def test_acl_learner_receives_worker_transitions_and_liveliness(auth_router: str) -> None:
     recorder = Recorder()
     alive = threading.Event()
@@ -801,10 +854,10 @@ def test_acl_learner_receives_worker_transitions_and_liveliness(auth_router: str
 
     with ExitStack() as stack:
         learner = stack.enter_context(session(auth_client(auth_router, f"learner@{RUN}")))
-        worker = stack.enter_context(session(auth_client(auth_router, f"worker@{RUN}")))
+        worker = stack.enter_context(session(auth_client(auth_router, WORKER)))
         monitor = stack.enter_context(session(auth_client(auth_router, f"monitor@{RUN}")))
-        stack.enter_context(learner.declare_subscriber(f"{P}/transitions/*", recorder))
-        got = publish_then_mark(worker, f"{P}/transitions/w1", f"{P}/transitions/marker", recorder)
+        stack.enter_context(learner.declare_subscriber(f"{P}/**", recorder))
+        got = publish_then_mark(worker, f"{P}/transitions/w1", MARKERS["worker"], recorder)
         assert got == ["payload"]
 
         # What the learner does (history=True) and what `marl monitor` does (a get).
@@ -818,18 +871,20 @@ def test_acl_learner_receives_worker_transitions_and_liveliness(auth_router: str
         assert tokens == {f"{P}/alive/worker/w1"}
 
 
+@pytest.mark.process
 def test_acl_monitor_reads_metrics_but_not_transitions(auth_router: str) -> None:
     """A stopped monitor must not hold workers back: it never receives their BLOCK puts."""
     recorder = Recorder()
     with ExitStack() as stack:
         monitor = stack.enter_context(session(auth_client(auth_router, f"monitor@{RUN}")))
-        worker = stack.enter_context(session(auth_client(auth_router, f"worker@{RUN}")))
+        worker = stack.enter_context(session(auth_client(auth_router, WORKER)))
         stack.enter_context(monitor.declare_subscriber(f"{P}/**", recorder))
         got = publish_then_mark(worker, f"{P}/transitions/w1", MARKERS["worker"], recorder)
         assert got == []
         assert recorder.got(MARKERS["worker"]) == ["marker"]
 
 
+@pytest.mark.process
 def test_acl_monitor_reads_the_admin_space_and_status(auth_router: str) -> None:
     with ExitStack() as stack:
         learner = stack.enter_context(session(auth_client(auth_router, f"learner@{RUN}")))
@@ -883,6 +938,7 @@ def tls_client(certs: Path, endpoint: str, name: str | None = "client") -> zenoh
     return config
 
 
+@pytest.mark.process
 def test_tls_router_routes_between_mtls_clients(certs: Path) -> None:
     endpoint = f"tls/localhost:{free_port()}"
     recorder = Recorder()
@@ -897,6 +953,7 @@ def test_tls_router_routes_between_mtls_clients(certs: Path) -> None:
         assert got == ["payload"]
 
 
+@pytest.mark.process
 def test_tls_router_refuses_a_client_without_certificate(certs: Path) -> None:
     endpoint = f"tls/localhost:{free_port()}"
     with session(tls_router(certs, endpoint)):
@@ -904,6 +961,7 @@ def test_tls_router_refuses_a_client_without_certificate(certs: Path) -> None:
         assert not refused(tls_client(certs, endpoint, name="worker"))
 
 
+@pytest.mark.process
 def test_tls_router_refuses_plain_tcp(certs: Path) -> None:
     port = free_port()
     with session(tls_router(certs, f"tls/localhost:{port}")):
@@ -935,8 +993,7 @@ def configmap_entries(text: str) -> dict[str, str]:
     ],
 )
 def test_k8s_configmap_holds_current_copies(entry: str, source: Path) -> None:
-    if not source.is_file():
-        pytest.skip(f"{source} does not exist")
+    assert source.is_file(), f"{source.relative_to(ROOT)}, copied into configmap.yaml, is gone"
     entries = configmap_entries((K8S_DIR / "configmap.yaml").read_text())
     assert entry in entries, f"configmap.yaml has no {entry}"
     assert entries[entry] == source.read_text().rstrip("\n") + "\n", (
@@ -1016,6 +1073,7 @@ def test_make_secrets_refuses_bad_worker_counts(tmp_path: Path, workers: str) ->
     assert not (tmp_path / "secrets").exists()
 
 
+@pytest.mark.process
 @pytest.mark.parametrize("run", [RUN, "exp.2"])
 def test_make_secrets_bundle_logs_in_and_routes(tmp_path: Path, run: str) -> None:
     """Every client file of a bundle logs in to the bundle's router config (with the bundle's
@@ -1254,7 +1312,7 @@ def test_k8s_router_runs_the_auth_config_and_every_pod_logs_in() -> None:
 def test_a_run_trains_under_the_shipped_access_control(
     procs, small_config: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from tests.conftest import status, wait_for
+    from tests.helpers import status, wait_for
 
     bundle = tmp_path / "secrets"
     make_secrets(bundle)

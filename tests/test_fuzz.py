@@ -14,15 +14,19 @@ from typing import Any
 
 import msgpack
 import numpy as np
-import pytest
 
 from marl_zenoh import bus, wire
 from marl_zenoh import config as config_mod
 from marl_zenoh.services.runtime import OncePerReason
 from marl_zenoh.specs import env_spec
-from tests.conftest import wait_for
-from tests.test_chaos import SECRET, WorkerMetrics, learner_args, until, worker_args
-from tests.test_losses import random_transitions
+from tests.helpers import (
+    WorkerMetrics,
+    fast_learner_args,
+    fast_worker_args,
+    random_transitions,
+    until,
+    wait_for,
+)
 
 N = 10_000
 
@@ -74,16 +78,10 @@ def random_value(rng: random.Random, depth: int, json_only: bool = False) -> Any
     return None
 
 
-@pytest.fixture
-def secret(monkeypatch: pytest.MonkeyPatch) -> wire.Signer:
-    monkeypatch.setenv(wire.SECRET_ENV, SECRET)
-    return wire.Signer(SECRET.encode())
-
-
 def test_fuzz_every_topic(procs, router, client, endpoint, small_config, tmp_path: Path,
                           secret: wire.Signer) -> None:  # fmt: skip
-    learner = procs("learner", learner_args(small_config, endpoint, tmp_path / "run"))
-    w0 = procs("w0", worker_args(small_config, endpoint, "w0"))
+    learner = procs("learner", fast_learner_args(small_config, endpoint, tmp_path / "run"))
+    w0 = procs("w0", fast_worker_args(small_config, endpoint, "w0"))
     metrics = WorkerMetrics(client)
     st = until(client, lambda s: s["updates"] > 10, "training")
     rng = random.Random(0)
@@ -126,13 +124,14 @@ def test_fuzz_every_topic(procs, router, client, endpoint, small_config, tmp_pat
         if not replies:
             return None
         s = wire.decode_status(replies[0][1])
-        # Every message taken in is accepted (a worker's `messages`) or refused by reason;
-        # `bad_name` is the one liveliness token refused below, not a message.
-        accepted = sum(w["messages"] for w in s["workers"].values())
+        # Every message taken in is accepted (a worker's `messages` and `hellos`) or refused by
+        # reason; `bad_name` is the one liveliness token refused below, not a message.
+        accepted = sum(w["messages"] + w["hellos"] for w in s["workers"].values())
         counted = sum(s["rejected"].values()) - s["rejected"].get("bad_name", 0) + accepted
         seen.update(rejected=s["rejected"], accepted=accepted, counted=counted,
                     messages_in=s["messages_in"])  # fmt: skip
-        fuzz_done = s["messages_in"] - s["workers"]["w0"]["messages"] >= N
+        w0 = s["workers"]["w0"]
+        fuzz_done = s["messages_in"] - w0["messages"] - w0["hellos"] >= N
         return s if fuzz_done and counted == s["messages_in"] else None
 
     try:

@@ -10,13 +10,17 @@ import pytest
 
 from marl_zenoh import wire
 from marl_zenoh.services.worker import Credit, Trust
-from tests.conftest import wait_for
+from tests.helpers import wait_for
 
 KEY = "marl/default/ctl/credit"
 
 
+COUNTER = iter(range(1, 1 << 30))
+
+
 def grant(learner: str, epoch: int = 1, limit: int = 500) -> bytes:
-    return wire.encode_json({"learner": learner, "workers": {"w": [epoch, limit]}})
+    """A grant as the learner sends it, each with the next counter."""
+    return wire.encode_credit(learner, next(COUNTER), {"w": [epoch, limit]})
 
 
 def test_credit_before_weights_is_harmless(caplog: pytest.LogCaptureFixture) -> None:

@@ -7,17 +7,20 @@ deploy/zenoh/router-auth.json5 is this script's output for the run `default`:
 
 Every user belongs to one run and one role and may touch only its run's keys, marl/<run>/...:
 
-    learner@RUN    the run's learner (and its operator: `marl scale` puts ctl/scale)
-    worker@RUN     every rollout worker of the run (one shared credential)
-    evaluator@RUN  the live evaluator, `marl eval --connect ...`
-    monitor@RUN    read-only tools: `marl monitor`, zenoh-cli
+    learner@RUN      the run's learner (and its operator: `marl scale` puts ctl/scale)
+    worker-ID@RUN    one rollout worker slot of the run: writes only worker ID's keys
+    evaluator@RUN    the live evaluator, `marl eval --connect ...`
+    monitor@RUN      read-only tools: `marl monitor`, zenoh-cli
 
---run may be given several times: one router then serves several runs, each with its own four
-users. --workers RUN=ID,ID,... replaces the shared worker@RUN by one user per worker,
-worker-ID@RUN, each of which may write only its own id's keys (start that worker with
-`marl worker --id ID`). Zenoh's access control has no variables in key expressions (a rule's
-keys are literal, and `$` is refused outside `$*`), so "a worker writes only its own id" takes
-one user and one rule per id, which is what --workers writes.
+--run may be given several times: one router then serves several runs, each with its own users.
+Each run gets one login per worker slot, w0 .. w(N-1) for --slots N (4 by default, as
+deploy/make-secrets.sh makes), or the ids --workers RUN=ID,ID,... names; start each worker with
+`marl worker --id ID`. A slot's login may write only its own id's transitions, metrics and
+liveliness token, so one stolen worker credential cannot register other worker ids. Zenoh's
+access control has no variables in key expressions (a rule's keys are literal, and `$` is
+refused outside `$*`), so "a worker writes only its own id" takes one user and one rule per id.
+--shared-workers writes instead one login, worker@RUN, shared by every worker of a run without
+--workers: it may write under any worker id of its run (for a quick setup by hand only).
 
 Only the Python standard library is used, so this runs wherever python3 does.
 """
@@ -34,6 +37,7 @@ from dataclasses import dataclass
 # Run names and worker ids: the rule of marl_zenoh.wire.valid_name (safe in key expressions).
 NAME = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 DICTIONARY = "deploy/zenoh/credentials.txt"
+SLOTS = 4  # worker slots per run by default: deploy/make-secrets.sh's default
 
 
 @dataclass(frozen=True)
@@ -339,7 +343,7 @@ def comment(text: str, indent: str, width: int = 100) -> list[str]:
 def render(runs: Sequence[str], workers: dict[str, list[str]], dictionary: str, args: str) -> str:
     roles = {
         "learner": "the run's learner; also `marl scale` (puts ctl/scale)",
-        "worker": "every rollout worker of the run (shared)",
+        "worker": "every rollout worker of the run (shared: writes under any worker id)",
         "evaluator": "the live evaluator (`marl eval --connect ...`)",
         "monitor": "read-only tools (`marl monitor`, zenoh-cli)",
     }
@@ -414,7 +418,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="append",
         default=[],
         metavar="RUN=ID,ID",
-        help="one user per worker id for RUN instead of the shared worker@RUN (repeatable)",
+        help="the worker ids of RUN, one user each (repeatable; default: --slots ids)",
+    )
+    ap.add_argument(
+        "--slots",
+        type=int,
+        default=SLOTS,
+        help=f"worker slots w0 .. w(N-1) of a run without --workers (default {SLOTS})",
+    )
+    ap.add_argument(
+        "--shared-workers",
+        action="store_true",
+        help="one worker@RUN login for every worker of a run without --workers, allowed to "
+        "write under any worker id of its run (not per slot)",
     )
     ap.add_argument(
         "--dictionary", default=DICTIONARY, help=f"dictionary_file (default {DICTIONARY})"
@@ -429,11 +445,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         if run not in runs:
             runs.append(run)
     workers = parse_workers(a.workers, runs)
+    explicit = {r: list(ids) for r, ids in workers.items()}  # for the header's command line
+    if not 1 <= a.slots <= 256:
+        raise SystemExit(f"--slots {a.slots}: give 1 to 256 worker slots")
+    for run in runs:  # an empty list: the shared worker@RUN
+        workers.setdefault(run, [] if a.shared_workers else [f"w{i}" for i in range(a.slots)])
     if a.users:
         print("\n".join(users(runs, workers)))
         return 0
     args = "".join(f" --run {r}" for r in runs)
-    args += "".join(f" --workers {r}={','.join(ids)}" for r, ids in workers.items())
+    args += "".join(f" --workers {r}={','.join(ids)}" for r, ids in explicit.items())
+    if a.slots != SLOTS and len(explicit) < len(runs):
+        args += f" --slots {a.slots}"
+    if a.shared_workers and len(explicit) < len(runs):
+        args += " --shared-workers"
     if a.dictionary != DICTIONARY:
         args += f" --dictionary {a.dictionary}"
     text = render(runs, workers, a.dictionary, args)
