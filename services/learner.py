@@ -1,5 +1,10 @@
 """`marl learner`: owns replay and critics, trains at the configured replay ratio, publishes
-versioned actor weights, grants workers credit, answers status queries."""
+versioned actor weights, grants workers credit, answers status queries.
+
+Long because ingestion, the loop and reporting read and write one set of counters under one
+lock (what came in, what was granted, what was trained); the workers' books (books.py) are
+apart and testable without a bus.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +13,6 @@ import json
 import threading
 import time
 from collections import deque
-from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +23,7 @@ from marl_zenoh import bus, tblog, wire
 from marl_zenoh import config as config_mod
 from marl_zenoh.config import ConfigError, RunConfig
 from marl_zenoh.learner import DIVERGED_AFTER, LearnerCore, NonFinite, Schedule, torch_threads
+from marl_zenoh.services.books import WorkerBooks, WorkerInfo
 from marl_zenoh.services.runtime import OncePerReason, StopFlag, incarnation, load_secret, log
 from marl_zenoh.specs import env_spec
 
@@ -30,10 +35,6 @@ from marl_zenoh.specs import env_spec
 INBOX_MESSAGES = 4096
 INBOX_BYTES = 256 << 20
 INBOX_KEY_BYTES = 32 << 20
-# Worker ids known from a liveliness token alone: at most learner.max_workers of them, each
-# forgotten after this long, never booked nor granted credit until a valid signed message
-# (a hello or transitions) comes from it.
-TOKEN_EXPIRE_S = 60.0
 # A learner that finds a later claim than its own on the run waits this long for that learner
 # to give way (it gives up on seeing this one's); then this one gives up too.
 CLAIM_WAIT_S = 5.0
@@ -41,13 +42,8 @@ CREDIT_EVERY_S = 0.02
 CREDIT_HEARTBEAT_S = 1.0
 # The latest weights again, for a worker whose copy was dropped (DROP: see common/bus.py).
 WEIGHTS_HEARTBEAT_S = 2.0
-GONE_EXPIRE_S = 600.0  # a gone worker's books are kept this long, then forgotten
 STOP_REPEATS = 5  # copies of ctl/stop at the end of a run ...
 STOP_EVERY_S = 0.25  # ... this far apart
-PUBLIC_WORKER_FIELDS = (
-    "alive", "transitions", "last_seq", "gaps", "outage_gaps", "messages", "bytes", "env_steps",
-    "version", "lag", "limit", "silent", "hellos",
-)  # fmt: skip
 
 
 class Inbox:
@@ -105,39 +101,6 @@ class Inbox:
             return item
 
 
-@dataclass
-class WorkerInfo:
-    alive: bool = True  # its token is there (or it just said hello) and it is not silent
-    token: bool = True  # its liveliness token exists
-    silent: bool = False  # held unused credit without sending for learner.worker_timeout_s
-    incarnation: str = ""
-    epoch: int = 0  # bumped at each (re)join; the worker restarts its credit count with it
-    transitions: int = 0  # received from this id, all incarnations
-    credited: int = 0  # received in the current epoch
-    limit: int = 0  # credit: transitions this epoch may reach
-    stale_room: int = 0  # unused credit of its earlier epochs: what may still be in flight
-    foreign_room: int = -1  # what it may send under a predecessor learner's credit (-1: unset)
-    last_seq: int = -1
-    hello: tuple[str, int] = ("", 0)  # (incarnation, counter) of its last hello taken
-    hellos: int = 0  # hellos taken from this id
-    gaps: int = 0  # messages missing in seq order while it was alive throughout
-    outage_gaps: int = 0  # missing across a time it was gone or silent (link cut, stop)
-    messages: int = 0
-    bytes: int = 0
-    env_steps: int = 0
-    lag: float = 0.0  # weight versions behind, last batch
-    version: int = -1  # newest weight version stamped on its transitions
-    most: int = 0  # the most transitions one of its steps yields (it waits with less credit)
-    heard: float = 0.0  # monotonic time of its last message, or since it holds enough credit
-    gone_at: float = 0.0  # when it was last marked gone (for expiry)
-    outage: bool = False  # was gone or silent since its last message
-
-    def public(self) -> dict[str, Any]:
-        """What the status query shows of a worker."""
-        d = asdict(self)
-        return {k: d[k] for k in PUBLIC_WORKER_FIELDS}
-
-
 class Learner:
     def __init__(
         self,
@@ -159,16 +122,11 @@ class Learner:
         self.schedule = Schedule(self.core)
         self.incarnation = ident or incarnation()
         self.token = token
-        self.workers: dict[str, WorkerInfo] = {}
-        # Worker ids with a liveliness token and no valid message yet -> when the token came.
-        self.tokens: dict[str, float] = {}
-        self.tokens_swept = 0.0
-        self.lock = threading.Lock()  # guards self.workers against the liveliness callback
+        self.books = WorkerBooks(cfg.learner, self.incarnation)
         self.inbox = Inbox(INBOX_MESSAGES, INBOX_BYTES, INBOX_KEY_BYTES)
         self.max_in = wire.max_transitions_bytes(self.spec)
         self.credit_counter = 0  # +1 per credit grant: receivers take only newer ones
         self.rejected = OncePerReason("transition message")
-        self.refused_ids = OncePerReason("worker id")
         self.signer = wire.Signer(load_secret())
         self.non_finite = 0  # non-finite numbers in metrics, reported as null
         self.write_errors = 0  # metrics, events or checkpoints the disk refused
@@ -197,6 +155,23 @@ class Learner:
         self.refused_reports = OncePerReason("worker metrics")
         self.tb: tblog.TBLog | None = None  # <run-dir>/tb/learner, opened by run()
         self.ingest = (time.monotonic(), 0, 0)  # (time, messages in, bytes in) at the last record
+
+    # The books' tables, as the status and tests read them.
+    @property
+    def workers(self) -> dict[str, WorkerInfo]:
+        return self.books.workers
+
+    @property
+    def tokens(self) -> dict[str, float]:
+        return self.books.tokens
+
+    @property
+    def lock(self) -> threading.Lock:
+        return self.books.lock
+
+    @property
+    def refused_ids(self) -> OncePerReason:
+        return self.books.refused_ids
 
     # --- bus wiring -------------------------------------------------------------------------
     def connect(self) -> None:
@@ -258,120 +233,7 @@ class Learner:
         if not wire.valid_name(worker):
             self.refused_ids("bad_name", f"liveliness token {key[:120]}")
             return
-        with self.lock:
-            info = self.workers.get(worker)
-            if info is None:  # not booked: remembered, bounded, until a valid message
-                if not alive:
-                    self.tokens.pop(worker, None)
-                elif worker not in self.tokens:
-                    if len(self.tokens) >= self.cfg.learner.max_workers:
-                        self._sweep_tokens()
-                    if len(self.tokens) < self.cfg.learner.max_workers:
-                        self.tokens[worker] = time.monotonic()
-                    else:
-                        self.refused_ids("too_many_tokens", f"{worker}: {len(self.tokens)} held")
-                return
-            if alive:
-                info.token = True
-                if not info.alive:
-                    self._join(worker, info, "is back")
-            else:
-                info.token = False
-                if info.alive:
-                    self._gone(info)
-                    log.info("worker %s left (%d alive)", worker, self.n_alive())
-
-    def _sweep_tokens(self) -> None:
-        """Forget tokens held past TOKEN_EXPIRE_S (at most once a second: a flood at the cap
-        costs one sweep a second, not one per token)."""
-        now = time.monotonic()
-        if now - self.tokens_swept < 1.0:
-            return
-        self.tokens_swept = now
-        for name in [n for n, t in self.tokens.items() if now - t > TOKEN_EXPIRE_S]:
-            del self.tokens[name]
-
-    def _book(self, worker: str) -> WorkerInfo | None:
-        """Books for a worker id a valid message came from, or None when the table is full.
-        Alive at once if its token is known (its process is there)."""
-        if not self._make_room():
-            return None
-        token = self.tokens.pop(worker, None) is not None
-        info = WorkerInfo(alive=False, token=token, heard=time.monotonic())
-        self.workers[worker] = info
-        if token:
-            self._join(worker, info, "joined")
-        return info
-
-    def _join(self, worker: str, info: WorkerInfo, how: str) -> None:
-        # A join, a return after the lease expired or after silence: a new credit epoch.
-        self._retire_credit(info)
-        info.alive, info.silent, info.epoch = True, False, info.epoch + 1
-        info.credited = info.limit = 0
-        info.heard = time.monotonic()
-        self.workers[worker] = info
-        log.info("worker %s %s (%d alive)", worker, how, self.n_alive())
-
-    def _gone(self, info: WorkerInfo) -> None:
-        info.alive, info.outage, info.gone_at = False, True, time.monotonic()
-        self._retire_credit(info)  # its unused credit goes back to the others
-
-    def _retire_credit(self, info: WorkerInfo) -> None:
-        """End the epoch's unused credit; what the worker sent under it may still be in flight,
-        so it stays spendable by messages labelled with an earlier epoch. Credit granted once
-        buys transitions once, in whichever epoch they land."""
-        info.stale_room += max(0, info.limit - info.credited)
-        info.limit = info.credited
-
-    def _charge(self, info: WorkerInfo, credit: tuple[str, int], n: int) -> bool:
-        """Whether n transitions sent under `credit` (learner, epoch) fit what was granted, and
-        if so book them: the current epoch's credit; an earlier (or retired) epoch's unused
-        credit (a batch in flight across a rejoin or a lost token); a predecessor learner's (a
-        batch in flight across a learner restart), for which each worker id gets insert_slack
-        once. An epoch never granted fits nothing."""
-        learner, epoch = credit
-        if learner == self.incarnation:
-            if epoch == info.epoch and info.alive:
-                if info.credited + n > info.limit:
-                    return False
-                info.credited += n
-                return True
-            # An earlier epoch, or this one retired by _gone (its token went, the batch did not)
-            if epoch > info.epoch or n > info.stale_room:
-                return False
-            info.stale_room -= n
-            return True
-        if info.foreign_room < 0:
-            info.foreign_room = self.cfg.learner.insert_slack
-        if n > info.foreign_room:
-            return False
-        info.foreign_room -= n
-        return True
-
-    def _make_room(self) -> bool:
-        """Whether a new worker id may be booked: forget gone ones past GONE_EXPIRE_S, then the
-        longest-gone one if the table is full. Bounded, whatever a client declares."""
-        now = time.monotonic()
-        expired = [
-            n for n, w in self.workers.items()
-            if not w.alive and not w.token and now - max(w.gone_at, w.heard) > GONE_EXPIRE_S
-        ]  # fmt: skip
-        for name in expired:
-            del self.workers[name]
-        if len(self.workers) < self.cfg.learner.max_workers:
-            return True
-        gone = [
-            (max(w.gone_at, w.heard), n)
-            for n, w in self.workers.items()
-            if not w.alive and not w.token
-        ]
-        if not gone:
-            return False
-        del self.workers[min(gone)[1]]
-        return True
-
-    def n_alive(self) -> int:
-        return sum(w.alive for w in self.workers.values())
+        self.books.token(worker, alive)
 
     # --- data in ------------------------------------------------------------------------------
     def handle(self, key: str, data: bytes, tag: bytes | None = None) -> None:
@@ -394,7 +256,7 @@ class Learner:
             self.rejected("bad_version", f"weight versions outside [0, {now_version}] from {key}")
             return
         with self.lock:
-            info = self.workers.get(msg.worker) or self._book(msg.worker)
+            info = self.workers.get(msg.worker) or self.books.book(msg.worker)
             if info is None:
                 self.rejected("too_many_workers", f"{msg.worker}: {len(self.workers)} known")
                 return
@@ -418,11 +280,11 @@ class Learner:
                 info.gaps += missing
             info.outage = not info.alive
             if info.silent and info.token:
-                self._join(msg.worker, info, "is back")
+                self.books.join(msg.worker, info, "is back")
             info.last_seq = msg.seq
             info.heard = time.monotonic()
             n = len(msg.transitions)
-            if not self._charge(info, msg.credit, n):
+            if not self.books.charge(info, msg.credit, n):
                 learner, epoch = msg.credit
                 self.rejected(
                     "over_credit",
@@ -472,7 +334,7 @@ class Learner:
                     self.rejected("stale", f"hello of {worker}'s earlier incarnation")
                     return
             else:
-                info = self._book(worker)
+                info = self.books.book(worker)
                 if info is None:
                     self.rejected("too_many_workers", f"{worker}: {len(self.workers)} known")
                     return
@@ -480,7 +342,7 @@ class Learner:
             info.hellos += 1
             info.most = hello.most
             if not info.alive:  # a hello is sent now: the worker is there
-                self._join(worker, info, "joined" if not info.epoch else "is back")
+                self.books.join(worker, info, "joined" if not info.epoch else "is back")
 
     def drain(self, timeout: float) -> int:
         handled = 0
@@ -497,31 +359,8 @@ class Learner:
 
     # --- flow control ---------------------------------------------------------------------
     def grant_credit(self, force: bool) -> None:
-        """Share what the replay ratio allows among live workers (Reverb-style rate limiting)."""
-        now = time.monotonic()
-        timeout = self.cfg.learner.worker_timeout_s
-        with self.lock:
-            self._sweep_tokens()
-            for name, w in self.workers.items():
-                # Silent with credit it could use: stopped, partitioned or a token without a
-                # process. Its credit goes back to the others; its next message brings it back.
-                if w.alive and w.limit - w.credited >= max(1, w.most) and now - w.heard > timeout:
-                    w.silent = True
-                    self._gone(w)
-                    log.info("worker %s silent for %.1f s with credit: marked gone", name,
-                             now - w.heard)  # fmt: skip
-            alive = [w for w in self.workers.values() if w.alive]
-            outstanding = sum(max(0, w.limit - w.credited) for w in alive)
-            free = self.core.insert_limit() - self.core.inserted - outstanding
-            changed = False
-            if alive and free >= len(alive):
-                share = free // len(alive)
-                for w in alive:
-                    if w.limit - w.credited < max(1, w.most):  # it was waiting: clock starts now
-                        w.heard = now
-                    w.limit = max(w.limit, w.credited) + share
-                changed = True
-            limits = {name: [w.epoch, w.limit] for name, w in self.workers.items() if w.alive}
+        """Share what the data source can take among live workers (WorkerBooks.grant)."""
+        changed, limits = self.books.grant(lambda: self.core.insert_limit() - self.core.inserted)
         if changed or force:
             self.credit_counter += 1
             grant = wire.encode_credit(self.incarnation, self.credit_counter, limits)

@@ -1,5 +1,9 @@
 """`marl worker`: steps K envs in lockstep with the latest actors, publishes stamped transition
-batches within the credit the learner grants; `marl eval`: the same actors without noise."""
+batches within the credit the learner grants; `marl eval`: the same actors without noise.
+
+Long because a worker's inboxes (weights, credit, stop) and its loop share its trust and
+credit state, and the evaluator reuses them; they read best side by side.
+"""
 
 from __future__ import annotations
 
