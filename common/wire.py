@@ -16,7 +16,7 @@ import json
 import math
 import re
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import msgpack
 import numpy as np
@@ -41,6 +41,17 @@ class WireError(ValueError):
         super().__init__(f"{reason}: {detail}")
         self.reason = reason
         self.detail = detail
+        # A transitions message refused after its envelope was read: who sent how many under
+        # which credit, so the receiver can book the refused rows against the grant.
+        self.sent: Sent | None = None
+
+
+class Sent(NamedTuple):
+    worker: str
+    incarnation: str
+    seq: int
+    n: int
+    credit: tuple[str, int]
 
 
 def valid_name(name: str) -> bool:
@@ -302,6 +313,29 @@ def _decode_transitions(data: bytes, spec: EnvSpec, obs_bound: float) -> Transit
     n = _uint(obj, "n")
     if not 1 <= n <= MAX_TRANSITIONS:
         raise WireError("bad_value", f"n = {n}")
+    seq, credit = _uint(obj, "seq"), _credit(obj)
+    try:
+        return _decode_rows(obj, spec, obs_bound, worker, incarnation, seq, n, credit)
+    except WireError as e:
+        e.sent = Sent(worker, incarnation, seq, n, credit)
+        raise
+
+
+def _credit(obj: dict[str, Any]) -> tuple[str, int]:
+    if "credit" not in obj:
+        return ("", 0)
+    raw = obj["credit"]
+    if not (isinstance(raw, list) and len(raw) == 2 and isinstance(raw[0], str)
+            and _is_number(raw[1], int) and 0 <= raw[1] < 1 << 62
+            and (raw[0] == "" or valid_name(raw[0]))):  # fmt: skip
+        raise WireError("bad_value", "credit must be [learner, epoch]")
+    return (raw[0], int(raw[1]))
+
+
+def _decode_rows(
+    obj: dict[str, Any], spec: EnvSpec, obs_bound: float, worker: str, incarnation: str,
+    seq: int, n: int, credit: tuple[str, int],
+) -> TransitionMsg:  # fmt: skip
     agents = _get(obj, "agents", list)
     if len(agents) != spec.n_agents:
         raise WireError("bad_shape", f"{len(agents)} agents, expected {spec.n_agents}")
@@ -350,16 +384,8 @@ def _decode_transitions(data: bytes, spec: EnvSpec, obs_bound: float) -> Transit
     most = _uint(obj, "most") if "most" in obj else 0
     if most > MAX_TRANSITIONS:
         raise WireError("bad_value", f"most = {most}")
-    credit = ("", 0)
-    if "credit" in obj:
-        raw = obj["credit"]
-        if not (isinstance(raw, list) and len(raw) == 2 and isinstance(raw[0], str)
-                and _is_number(raw[1], int) and 0 <= raw[1] < 1 << 62
-                and (raw[0] == "" or valid_name(raw[0]))):  # fmt: skip
-            raise WireError("bad_value", "credit must be [learner, epoch]")
-        credit = (raw[0], int(raw[1]))
     return TransitionMsg(
-        worker, incarnation, _uint(obj, "seq"), _uint(obj, "env_steps"), t, episodes, most, credit
+        worker, incarnation, seq, _uint(obj, "env_steps"), t, episodes, most, credit
     )
 
 

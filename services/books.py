@@ -22,7 +22,7 @@ GONE_EXPIRE_S = 600.0  # a gone worker's books are kept this long, then forgotte
 
 PUBLIC_WORKER_FIELDS = (
     "alive", "transitions", "last_seq", "gaps", "outage_gaps", "messages", "bytes", "env_steps",
-    "version", "lag", "limit", "silent", "hellos",
+    "version", "lag", "limit", "silent", "hellos", "refused",
 )  # fmt: skip
 
 
@@ -41,6 +41,7 @@ class WorkerInfo:
     last_seq: int = -1
     hello: tuple[str, int] = ("", 0)  # (incarnation, counter) of its last hello taken
     hellos: int = 0  # hellos taken from this id
+    refused: int = 0  # transitions it sent, signed, that were refused (booked against credit)
     gaps: int = 0  # messages missing in seq order while it was alive throughout
     outage_gaps: int = 0  # missing across a time it was gone or silent (link cut, stop)
     messages: int = 0

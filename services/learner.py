@@ -247,6 +247,8 @@ class Learner:
             msg = wire.decode_transitions(data, self.spec, self.cfg.env.obs_bound)
         except wire.WireError as e:
             self.rejected(e.reason, f"{e.detail} (from {key})")
+            if e.sent is not None and e.sent.worker == key.rsplit("/", 1)[-1]:
+                self.book_refused(e.sent)  # signed, so its sender's: it spent that credit
             return
         if key.rsplit("/", 1)[-1] != msg.worker:
             self.rejected("worker_mismatch", f"worker {msg.worker!r} published on {key}")
@@ -308,6 +310,25 @@ class Learner:
             # Inside the lock, so a status snapshot sees the worker's count and the insert
             # together (the per-worker transitions sum to the inserted ones).
             self.core.add(msg.transitions)
+
+    def book_refused(self, sent: wire.Sent) -> None:
+        """A signed batch refused for what it holds: its rows are booked against the credit
+        they were sent under and its seq is used, as the worker counts them, so a refusal
+        neither starves the worker nor shows as a gap. Only a booked worker's."""
+        with self.lock:
+            info = self.workers.get(sent.worker)
+            if info is None:
+                return
+            if sent.incarnation != info.incarnation:  # its first message seen: the baseline
+                info.incarnation, info.last_seq = sent.incarnation, sent.seq - 1
+            if sent.seq <= info.last_seq:
+                return
+            missing = sent.seq - info.last_seq - 1
+            if missing <= wire.MAX_SEQ_JUMP:
+                info.gaps += missing
+            info.last_seq = sent.seq
+            self.books.charge(info, sent.credit, sent.n)
+            info.refused += sent.n
 
     def on_hello(self, key: str, hello: wire.HelloMsg) -> None:
         """A worker says it waits for credit: booked (and credited from the next grant) if

@@ -120,3 +120,23 @@ def test_a_predecessor_learners_credit_buys_the_slack_once(tmp_path: Path) -> No
     assert books.send("w2", 1, ("", 0))  # a sender that does not say: the same allowance
     assert not books.send("w2", 1, ("", 0))
     assert books.refused() == {"over_credit": 2}
+
+
+def test_a_refused_signed_batch_is_booked_against_the_grant_and_is_no_gap(tmp_path: Path) -> None:
+    """A worker whose batch the learner refuses for what it holds (here an observation beyond
+    env.obs_bound) spent that credit as the worker counts it: the learner books it, so the
+    worker's room on both sides agrees and nothing starves; the next batch is no gap."""
+    books = Books(tmp_path)
+    books.join("w1")
+    label, limit = books.grant("w1")
+    t = random_transitions(50, books.learner.spec, seed=9)
+    t.obs[0][3, 0] = 2e6
+    bad = wire.TransitionMsg("w1", "inc", 0, 0, t, [], 1, label)
+    books.seq["w1"] = 1
+    books.learner.handle("marl/default/transitions/w1", wire.encode_transitions(bad))
+    assert books.refused() == {"obs_bound": 1}
+    w1 = books.learner.workers["w1"]
+    assert (w1.credited, w1.refused, w1.last_seq) == (50, 50, 0)
+    assert books.send("w1", limit - 50, label)  # exactly the room the worker counts
+    assert not books.send("w1", 1, label)
+    assert w1.gaps == 0

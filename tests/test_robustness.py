@@ -76,15 +76,15 @@ def test_an_outsiders_eval_record_cannot_stop_marl_up(procs, small_config, tmp_p
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     up = procs("up", ["up", "--config", str(small_config), "--run-dir", str(tmp_path / "run"),
                       "--listen", endpoint, "--workers", "1", "--every", "0.5",
-                      "--set", "learner.max_seconds=14"])  # fmt: skip
-    wait_for(lambda: "training" in up.output(), 60, "marl up's first progress line")
+                      "--set", "learner.max_seconds=8"])  # fmt: skip
+    wait_for(lambda: " steps " in up.output(), 60, "marl up's first progress line")
     session = bus.open_client(bus.Link((endpoint,), wait_s=10))
     try:
         pub = bus.metrics_publisher(session, bus.Keys("default").metrics("eval"))
         for body in (b'{"return": 1' + b"0" * 400 + b"}", b'{"return": NaN}', b"[]"):
             bus.put(pub, body)
-        lines = up.output().count("training")
-        wait_for(lambda: up.output().count("training") > lines + 1, 30, "progress lines after")
+        lines = up.output().count(" steps ")
+        wait_for(lambda: up.output().count(" steps ") > lines + 1, 30, "progress lines after")
     finally:
         session.close()
     assert up.wait(60) == 0, up.output()[-2000:]

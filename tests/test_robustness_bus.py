@@ -91,7 +91,7 @@ def test_a_flood_of_large_junk_keeps_the_learners_memory_bounded(
     junk = os.urandom(60 << 20)  # unsigned: the login, not the run secret
     # Three senders at once, each its own session, as fast as BLOCK lets them.
     links = [bus.open_client(bus.Link((endpoint,), wait_s=10)) for _ in range(3)]
-    each = 20
+    each = 8  # 1.4 GB in all: far past the bound the test allows (400 MB over the base)
     sent = each * len(links)
 
     def flood(session: Any) -> None:
