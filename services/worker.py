@@ -458,15 +458,24 @@ def _loop(
         nonlocal pending, pending_n, episodes, seq
         if not pending_n:
             return
-        msg = wire.TransitionMsg(
-            worker, me, seq, rollout.steps - pending_n, concat(pending), episodes, k,
-            pending_credit,
-        )  # fmt: skip
-        data = wire.encode_transitions(msg)
-        bus.put(pub, data, signer.tag(key, data))
-        credit.spend(pending_n, pending_credit)
-        seq += 1
-        pending, pending_n, episodes = [], 0, []
+        t = concat(pending)
+        # The env's own bad data, checked once per batch: dropped here, so no credit is spent
+        # on what the learner would refuse.
+        good, defects = wire.row_defects(t, cfg.env.obs_bound)
+        for reason, count in defects.items():
+            bad_data.count(reason, count)
+        if defects:
+            t = select(t, good)
+        if len(t):
+            msg = wire.TransitionMsg(
+                worker, me, seq, rollout.steps - pending_n, t, episodes, k, pending_credit
+            )
+            data = wire.encode_transitions(msg)
+            bus.put(pub, data, signer.tag(key, data))
+            credit.spend(len(t), pending_credit)
+            seq += 1
+            episodes = []
+        pending, pending_n = [], 0
 
     def report() -> None:
         """Metrics every worker.metrics_every_s, waiting for credit or not."""
@@ -529,11 +538,6 @@ def _loop(
         if not pending_n:
             pending_credit = epoch
         t, done = rollout.step()
-        good, defects = wire.row_defects(t, cfg.env.obs_bound)
-        if defects:  # the env's own bad data: dropped here, so no credit is spent on refusals
-            for reason, count in defects.items():
-                bad_data.count(reason, count)
-            t = select(t, good)
         pending.append(t)
         pending_n += len(t)
         for e in done:
