@@ -224,7 +224,8 @@ class LearnerCore:
     def save(self, path: Path, extra: dict[str, Any] | None = None) -> None:
         """Write a checkpoint atomically; NonFinite (and nothing written) where an acting
         parameter is not finite, so the last good checkpoint stays."""
-        if not finite_params(self.policy_arrays()):
+        policies = self.policy_arrays()
+        if not finite_params(policies):
             raise NonFinite(f"{path} not written: some actor parameters are not finite")
         path.parent.mkdir(parents=True, exist_ok=True)
         source = self.source.state()
@@ -235,7 +236,7 @@ class LearnerCore:
             "teams": {lr.team.name: lr.state_dict() for lr in self.learners},
             "policies": {
                 team: [{k: torch.from_numpy(v) for k, v in member.items()} for member in params]
-                for team, params in self.policy_arrays().items()
+                for team, params in policies.items()
             },
             "counters": {
                 "inserted": source["inserted"],
