@@ -169,7 +169,7 @@ def main() -> int:
         "best_at_s": best["wall_s"], "time_to_minus_20_s": to_20,
         "steps": last["transitions"], "updates": last["updates"],
         "samples_per_insert": last["samples_per_insert"], "wall_s": last["elapsed_s"],
-        "gaps": last["gaps"], "rejected": last["rejected"],
+        "gaps": last["gaps"], "rejected": last["rejected"], "rollouts": last.get("rollouts", {}),
         "versions": cpu_steal.versions(),
         "cpu_steal": cpu_steal.recorded(out / "host.json"),
     }  # fmt: skip

@@ -31,7 +31,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from marl_zenoh import config as config_mod  # noqa: E402
-from marl_zenoh.learner import LearnerCore, torch_threads  # noqa: E402
+from marl_zenoh.compute import torch_threads  # noqa: E402
+from marl_zenoh.learner import LearnerCore  # noqa: E402
 from marl_zenoh.specs import env_spec  # noqa: E402
 from tests.helpers import random_transitions  # noqa: E402
 

@@ -51,7 +51,8 @@ class Agent:
 
     def __init__(self, agents: str | Iterable[str] | None = None, **settings: Any):
         self.agents = [agents] if isinstance(agents, str) else list(agents or [])
-        hints = typing.get_type_hints(config_mod.AlgoConfig)
+        cls = registry.get(self.kind).config_class() if self.kind else config_mod.AlgoConfig
+        hints = typing.get_type_hints(cls)
         for key, value in settings.items():
             where = f"{type(self).__name__}({key}=...)"
             if key in config_mod.RUN_WIDE:
@@ -59,8 +60,11 @@ class Agent:
                     f"{where}: {key} holds for the whole run; pass MARL(algo={{{key!r}: ...}})"
                 )
             if key not in hints or key == "name":
+                others = config_mod.kind_keys().get(key)
+                if others:
+                    raise ConfigError(f"{where}: {key} is a setting of {', '.join(others[2])}")
                 raise ConfigError(f"{where}: unknown setting{_suggest(key, set(hints) - {'name'})}")
-            bounds = config_mod.field_bounds(config_mod.AlgoConfig)[key]
+            bounds = config_mod.field_bounds(cls)[key]
             config_mod.check_value(where, value, hints[key], bounds)
         self.settings = settings
 

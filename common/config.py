@@ -64,6 +64,9 @@ class EnvConfig:
 
 @dataclass(frozen=True)
 class AlgoConfig:
+    """The settings every trainable kind reads. A kind's own keys extend this class in the
+    kind's module (registry.Kind.config); a team's settings are an instance of its kind's."""
+
     name: str = "maddpg"
     """The kind that trains every agent when the run has no roster (a roster team's `kind` wins):
     maddpg (centralised critics), ddpg (each critic sees only its own obs and action), matd3
@@ -83,24 +86,12 @@ class AlgoConfig:
     """Transitions per update, the same indices for every agent."""
     grad_clip: float = bounded(0.5, ge=0)
     """Max gradient norm for actor and critic steps (0 disables)."""
-    logit_reg: float = bounded(1e-3, ge=0)
-    """Weight of mean(logits^2) in the actor loss (the reference code's regulariser)."""
     box_head: str = bounded("sigmoid", choices=("sigmoid", "softmax"))
     """How actors fill a Box(0, 1) action: "sigmoid", each component on its own (the whole box,
     so an MPE agent can push along x and y at once), or "softmax", a point of the simplex (the
     paper's code; it halves the diagonal force and caps speaker-listener near -16.7, as
     benchmarks/ceiling.py measures). Discrete
     actions are always categorical."""
-    temperature: float = bounded(1.0, gt=0)
-    """Temperature of sampled (soft) actions: Gumbel-softmax, or for the sigmoid head its
-    two-class analogue, the relaxed Bernoulli sigmoid((logits + logistic noise) / T)."""
-    discrete_relaxation: str = bounded("soft", choices=("soft", "straight_through"))
-    """Categorical actions in maddpg/ddpg/matd3 losses: "soft", Gumbel-softmax samples inside
-    the simplex (the paper's code); "straight_through", their one-hot in the forward pass with
-    the soft sample's gradient, like the one-hot actions replay stores."""
-    gumbel_in_loss: bool = True
-    """Sampled actions in the actor loss and critic target (the paper's code); False: the
-    deterministic actions evaluation acts with, the noise only for exploration."""
     layer_norm: bool = False
     """Layer normalisation of the hidden layers of actors and critics."""
     obs_norm: bool = False
@@ -113,13 +104,6 @@ class AlgoConfig:
     """Agents of one team (agent_0, agent_1, ...: the same name up to _<n> and the same spaces)
     share one actor and one centralised critic, trained on all members' transitions; each
     member's critic input puts its own observation and action first."""
-    batch_critics: bool = True
-    """maddpg, ddpg, matd3: run a team's critics of one shape (and MATD3's twins) as one stack,
-    a batched matmul per layer instead of a loop over agents, with the same arithmetic. It
-    applies where the team has several critics of one input size and its groups are alike in
-    size (unshared centralised critics: always). On the development CPU: 19% more updates/s
-    with three 128-unit critics, none with two 256-unit ones (docs/speed.md). False: one
-    critic at a time."""
     others_actions: str = bounded("replay", choices=("replay", "current", "joint"))
     """The other agents' actions in an actor's loss: "replay", those in the sampled batch (the
     paper); "current", what their current actors do in the sampled states; "joint", the same
@@ -140,23 +124,12 @@ class AlgoConfig:
     the whole run explores one consistent, observation-dependent deviation (long enough for a
     teammate to learn what it means); "" the kind's default (sac explores by sampling its
     stochastic policy and takes nothing else)."""
-    exploration_period: int = bounded(50_000, gt=0)
-    """exploration = "parameter": env steps of the run between new perturbations."""
-    exploration_hold: str = bounded("step", choices=("step", "episode"))
-    """dqn: how long an exploration draw lasts: "step", drawn anew every step; "episode", drawn
-    once per env at each episode's start and held to its end (boltzmann: the same Gumbel
-    perturbation of Q / T; epsilon: whether the episode explores, and its random action), so an
-    agent whose observation barely changes explores with one consistent choice per episode."""
     noise_sigma: float = bounded(0.2, ge=0)
     """Scale of OU and Gaussian noise, on actions in [0, 1] ..."""
     noise_sigma_final: float = bounded(0.0, ge=0)
     """... decaying linearly to this ..."""
     noise_decay_steps: int = bounded(0, ge=0)
     """... over this many env steps of the whole run (0: sigma stays noise_sigma)."""
-    ou_theta: float = bounded(0.15, ge=0, le=1)
-    """OU mean reversion per step: x <- x + theta (mu - x) + sigma N(0, 1); reset each episode."""
-    ou_mu: float = 0.0
-    """OU long-run mean."""
     epsilon_start: float = bounded(1.0, ge=0, le=1)
     """Epsilon-greedy: the chance of a random action at the start ..."""
     epsilon_final: float = bounded(0.05, ge=0, le=1)
@@ -165,24 +138,6 @@ class AlgoConfig:
     """... reached after this many env steps of the whole run ..."""
     epsilon_decay: str = bounded("linear", choices=("linear", "exponential"))
     """... along a "linear" or "exponential" path."""
-    hysteresis: float = bounded(1.0, ge=0, le=1)
-    """dqn: the weight, relative to 1, of the loss terms whose target lies below the current
-    Q value (hysteretic Q-learning, Matignon et al., 2007; Omidshafiei et al., 2017): below 1 an
-    independent learner lowers its values slowly, so an action that failed while its teammates
-    were still exploring or adapting is not written off at once. 1: plain DQN."""
-    double_q: bool = True
-    """dqn: the online network picks the next action, the target network values it (van
-    Hasselt et al., 2016); False: the target network's max."""
-    critic_input: str = bounded("all", choices=("all", "own"))
-    """sac: what its critics see: "all" agents' observations and actions (centralised, as
-    MADDPG's) or only its "own"."""
-    alpha_lr: float = bounded(3e-4, gt=0)
-    """sac: learning rate of the entropy temperature, tuned toward the target entropy ..."""
-    init_alpha: float = bounded(0.1, gt=0)
-    """... starting from this temperature ..."""
-    target_entropy: float = bounded(0.0, ge=0)
-    """... whose target is this times the default (-dim for Box, 0.6 log(n) per categorical
-    component for Discrete); 0 means 1."""
     lr_final_fraction: float = bounded(1.0, gt=0)
     """Learning rates decay linearly to this fraction of their start value ..."""
     lr_decay_updates: int = bounded(0, ge=0)
@@ -198,14 +153,51 @@ class AlgoConfig:
     critic sees, from that agent's observations and the actions replay holds (maximum
     likelihood, section 4.2), and its critic target takes the approximation's a' instead of the
     other's own policy (also where none can be asked: a human)."""
-    infer_entropy: float = bounded(1e-3, ge=0)
-    """Weight of the entropy bonus in the inferred policies' loss (the paper's 1e-3)."""
     infer_window: int = bounded(4096, ge=0)
     """The inferred policies learn from the latest samples, as in the paper: each update's
     approximation step takes batch_size rows drawn from the last `infer_window` transitions
     inserted, so it follows the others' policies as they are now, not replay's mixture of
     their past ones. 0: the update's own batch, drawn from the whole replay. One window serves
     the run (set it in [algo])."""
+
+
+@dataclass(frozen=True)
+class RolloutConfig(AlgoConfig):
+    """AlgoConfig and the keys of a rollout queue (sources.RolloutSource), which the settings of
+    every on-policy kind (registry.Kind.data "rollout") extend."""
+
+    rollout_rows: int = bounded(3200, gt=0)
+    """Joint transitions that make one iteration's batch (more, up to twice this, where workers
+    delivered more while the last iteration trained)."""
+    max_lag: int = bounded(1, ge=0)
+    """Transitions acted with a policy more than this many iterations old are dropped (and
+    counted) instead of trained on."""
+
+
+@dataclass(frozen=True)
+class AlgoSection(AlgoConfig):
+    """The [algo] table: AlgoConfig's keys, and keys of particular kinds (each checked against
+    the kinds that declare it), which apply to every team of a kind that has them."""
+
+    kind_keys: Mapping[str, Any] = field(default_factory=dict)
+
+
+def kind_keys() -> dict[str, tuple[Any, Mapping[str, Any], tuple[str, ...]]]:
+    """The keys trainable kinds add to AlgoConfig: key -> (type, bounds, the kinds that have
+    it). Where two kinds declare one key, the first registered gives its type and bounds."""
+    base = {f.name for f in dataclasses.fields(AlgoConfig)}
+    out: dict[str, tuple[Any, Mapping[str, Any], tuple[str, ...]]] = {}
+    for kind in registry.kinds():
+        if not kind.trainable:
+            continue
+        cls = kind.config_class()
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            if f.name in base:
+                continue
+            hint, bounds, owners = out.get(f.name, (hints[f.name], f.metadata, ()))
+            out[f.name] = (hint, bounds, (*owners, kind.name))
+    return out
 
 
 @dataclass(frozen=True)
@@ -256,7 +248,7 @@ class LearnerConfig:
 
 @dataclass(frozen=True)
 class WorkerConfig:
-    envs: int = bounded(8, gt=0)
+    envs: int = bounded(8, gt=0, le=65535)
     """Envs stepped in lockstep per worker, with one batched inference per step."""
     batch_transitions: int = bounded(200, gt=0)
     """Joint transitions per published message."""
@@ -303,7 +295,7 @@ class RunConfig:
     seed: int = bounded(0, ge=0)
     """Fixes network init, sampling and every worker's env seeds."""
     env: EnvConfig = field(default_factory=EnvConfig)
-    algo: AlgoConfig = field(default_factory=AlgoConfig)
+    algo: AlgoSection = field(default_factory=AlgoSection)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     worker: WorkerConfig = field(default_factory=WorkerConfig)
@@ -313,9 +305,33 @@ class RunConfig:
 
 
 def team_algo(run: RunConfig, team: TeamConfig) -> AlgoConfig:
-    """A team's settings: [algo] with the team's own keys on top, and its kind as the name."""
-    name = team.kind if registry.get(team.kind).trainable else run.algo.name
-    return dataclasses.replace(run.algo, **{**team.algo, "name": name})
+    """A team's settings, an instance of its kind's settings class: [algo]'s keys that its kind
+    has, the team's own keys on top, and its kind as the name. A kind that never trains reads
+    AlgoConfig's keys under the run's default kind (algo.name)."""
+    kind = registry.get(team.kind)
+    cls = kind.config_class()
+    own = {f.name for f in dataclasses.fields(cls)}
+    values = {f.name: getattr(run.algo, f.name) for f in dataclasses.fields(AlgoConfig)}
+    values.update({k: v for k, v in run.algo.kind_keys.items() if k in own})
+    name = team.kind if kind.trainable else run.algo.name
+    return typing.cast(AlgoConfig, cls(**{**values, **team.algo, "name": name}))
+
+
+def check_kind_keys(run: RunConfig) -> None:
+    """Every key of a particular kind in [algo] is one that some team of the run reads: a
+    ConfigError naming the kinds that have it otherwise (a --set that would change nothing)."""
+    kinds = [t.kind for t in run.roster.values()] or [run.algo.name]
+    trained = [k for k in kinds if registry.get(k).trainable]
+    if not trained:
+        return
+    read = {f.name for k in trained for f in dataclasses.fields(registry.get(k).config_class())}
+    owners = kind_keys()
+    for key in run.algo.kind_keys:
+        if key not in read:
+            raise ConfigError(
+                f"algo.{key} is a key of {', '.join(owners[key][2])}, and no team of this run "
+                f"is of that kind (kinds: {', '.join(dict.fromkeys(trained))})"
+            )
 
 
 def check_value(name: str, value: Any, hint: Any, bounds: Mapping[str, Any] | None = None) -> Any:
@@ -390,29 +406,46 @@ def _build_team(name: str, data: Any) -> TeamConfig:
         raise ConfigError(f"{where}: checkpoint and source are for frozen teams only")
     if kind != "scripted" and "function" in own:
         raise ConfigError(f"{where}: function is for scripted teams only")
-    hints = typing.get_type_hints(AlgoConfig)
+    settings = registry.get(kind).config_class()
+    hints = typing.get_type_hints(settings)
     algo: dict[str, Any] = {}
     for key, value in data.items():
         if key in RUN_WIDE:
             raise ConfigError(f"{where}.{key}: {key} holds for the whole run; set it in [algo]")
         if key not in hints or key == "name":
+            others = kind_keys().get(key)
+            if others:
+                raise ConfigError(
+                    f"{where}.{key} is a key of {', '.join(others[2])}, not of kind {kind}"
+                )
             known = sorted(
                 {"agents", "kind", "function", "checkpoint", "source", *hints} - {"name"}
             )
             raise ConfigError(f"unknown key '{where}.{key}' (known: {', '.join(known)})")
-        algo[key] = check_value(f"{where}.{key}", value, hints[key], field_bounds(AlgoConfig)[key])
+        algo[key] = check_value(f"{where}.{key}", value, hints[key], field_bounds(settings)[key])
     return TeamConfig(tuple(agents), kind, algo=types.MappingProxyType(algo), **own)
 
 
 def _build(cls: type, data: Mapping[str, Any], section: str) -> Any:
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
+    if cls is AlgoSection:
+        del fields["kind_keys"]
     kwargs: dict[str, Any] = {}
-    for key, value in data.items():
+    by_kind: dict[str, Any] = {}
+    # The roster first: a roster naming another package's kind imports it, and with it the
+    # keys that kind adds to [algo].
+    for key, value in sorted(data.items(), key=lambda kv: kv[0] != "roster"):
         name = f"{section}.{key}" if section else key
+        extra = kind_keys() if cls is AlgoSection else {}
+        if key not in fields and key in extra:
+            hint, bounds, _ = extra[key]
+            by_kind[key] = check_value(name, value, hint, bounds)
+            continue
         if key not in fields:
             where = f" in [{section}]" if section else ""
-            raise ConfigError(f"unknown key {name!r} (known{where}: {', '.join(sorted(fields))})")
+            known = ", ".join(sorted({*fields, *extra}))
+            raise ConfigError(f"unknown key {name!r} (known{where}: {known})")
         hint = hints[key]
         if cls is RunConfig and key == "roster":
             if not isinstance(value, Mapping):
@@ -426,6 +459,8 @@ def _build(cls: type, data: Mapping[str, Any], section: str) -> Any:
             kwargs[key] = _build(hint, value, name)  # type: ignore[arg-type]
         else:
             kwargs[key] = check_value(name, value, hint, fields[key].metadata)
+    if by_kind:
+        kwargs["kind_keys"] = types.MappingProxyType(by_kind)
     return cls(**kwargs)
 
 
@@ -462,7 +497,9 @@ def from_dict(
         keys, value = _parse_override(text)
         _merge(merged, keys, value)
     try:
-        return typing.cast(RunConfig, _build(RunConfig, merged, ""))
+        run = typing.cast(RunConfig, _build(RunConfig, merged, ""))
+        check_kind_keys(run)
+        return run
     except ConfigError as e:
         raise ConfigError(f"{source}: {e}" if source else str(e)) from None
 
@@ -488,7 +525,9 @@ def to_dict(cfg: Any) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for f in dataclasses.fields(cfg):
         v = getattr(cfg, f.name)
-        if dataclasses.is_dataclass(v):
+        if f.name == "kind_keys":
+            out.update(v)
+        elif dataclasses.is_dataclass(v):
             out[f.name] = to_dict(v)
         elif f.name == "roster":
             out[f.name] = {name: _team_dict(team) for name, team in v.items()}

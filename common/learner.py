@@ -6,7 +6,6 @@ in-process rollout); only where transitions come from differs.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import io
 import os
@@ -21,9 +20,11 @@ import torch
 
 from marl_zenoh import checkpoint, wire
 from marl_zenoh import config as config_mod
-from marl_zenoh.algorithms.base import Batch, Params, TeamLearner, to_batch
+from marl_zenoh.algorithms import registry
+from marl_zenoh.algorithms.base import Batch, Params, TeamLearner, settings, to_batch
 from marl_zenoh.algorithms.kinds import learner_for
-from marl_zenoh.config import ConfigError, LearnerConfig, RunConfig
+from marl_zenoh.compute import ThreadTuner, autocast, bf16_hardware, learner_device, torch_threads
+from marl_zenoh.config import ConfigError, RolloutConfig, RunConfig
 from marl_zenoh.replay import JointReplay, Transitions, select
 from marl_zenoh.rollout import (
     EVALUATE,
@@ -37,79 +38,8 @@ from marl_zenoh.rollout import (
     team_seed,
 )
 from marl_zenoh.roster import Team, digest, resolve
-from marl_zenoh.sources import ReplaySource
+from marl_zenoh.sources import ReplaySource, RolloutSource
 from marl_zenoh.specs import EnvSpec, env_spec
-
-
-def torch_threads(lc: LearnerConfig) -> int:
-    """The learner's most torch threads: as configured, or every core this process may use, up
-    to 8 (beyond that small MLPs gain little)."""
-    if lc.threads:
-        return lc.threads
-    return max(1, min(8, len(os.sched_getaffinity(0))))
-
-
-class ThreadTuner:
-    """Chooses the learner's torch threads from what is free now, by measuring: more threads
-    pay on idle cores and lose badly on busy ones (2 threads ran 15 updates/s where 1 ran 20
-    with the cores shared). Every `every_s` it times `probe` updates with the other choice
-    and keeps whichever ran faster. Only the time inside updates counts, not the waits for
-    data between them."""
-
-    def __init__(self, most: int, every_s: float = 30.0, probe: int = 10):
-        self.choices = sorted({1, most})
-        self.current = self.choices[-1]
-        self.every_s, self.probe = every_s, probe
-        self.rates: dict[int, float] = {}
-        self.busy = 0.0  # seconds inside updates in this window
-        self.count = 0
-        self.trying: int | None = None  # the choice being probed
-        self.last_probe = time.perf_counter()
-        torch.set_num_threads(self.current)
-
-    def after_update(self, seconds: float) -> None:
-        """One update took `seconds`."""
-        if len(self.choices) == 1:
-            return
-        self.count += 1
-        self.busy += seconds
-        if self.count < self.probe:
-            return
-        now = time.perf_counter()
-        measured = self.trying if self.trying is not None else self.current
-        self.rates[measured] = self.count / max(self.busy, 1e-9)
-        if self.trying is not None:  # a probe ended: keep the faster
-            self.current = max(self.rates, key=lambda c: self.rates[c])
-            self.trying = None
-            self.last_probe = now
-        elif now - self.last_probe >= self.every_s or len(self.rates) < len(self.choices):
-            self.trying = next(c for c in self.choices if c != self.current)
-        torch.set_num_threads(self.trying if self.trying is not None else self.current)
-        self.count, self.busy = 0, 0.0
-
-
-def learner_device(lc: LearnerConfig) -> torch.device:
-    if lc.device == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("learner.device = 'cuda' but torch sees no CUDA device")
-    if lc.device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(lc.device)
-
-
-def bf16_hardware(device: torch.device) -> bool:
-    """Whether `device` has bf16 matrix units that make autocast pay."""
-    if device.type == "cuda":
-        return bool(torch.cuda.is_bf16_supported())
-    cpu = torch.cpu
-    return bool(cpu._is_amx_tile_supported() or cpu._is_avx512_bf16_supported())
-
-
-def autocast(device: torch.device, enabled: bool) -> contextlib.AbstractContextManager[object]:
-    """bf16 autocast for one update's forward and backward passes (entered anew each update:
-    autocast caches casts of the weights, which the optimiser then changes in place)."""
-    if not enabled:
-        return contextlib.nullcontext()
-    return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
 class NonFinite(RuntimeError):
@@ -127,12 +57,14 @@ DIVERGED_AFTER = 5
 
 
 class LearnerCore:
-    """Every team's learner, the data source they draw from, and the counters. The source
-    (sources.ReplaySource) holds samples-per-insert to `learner.samples_per_insert`: `ready()`
-    says whether an update may run now, `insert_limit()` how many transitions may have been
-    inserted in total so far (what workers are granted as credit). One update draws one joint
-    batch and hands it to every trainable team (the same indices for every agent, as in the
-    paper)."""
+    """Every team's learner, the data sources they draw from, and the counters. The replay
+    (sources.ReplaySource) serves the off-policy teams at `learner.samples_per_insert`; each
+    on-policy team has its rollout queue (sources.RolloutSource). `ready()` says whether an
+    update may run now, `insert_limit()` how many transitions may have been inserted in total
+    so far: the smallest limit of the sources, what workers are granted as credit. A replay
+    update draws one joint batch and hands it to every off-policy team (the same indices for
+    every agent, as in the paper); an on-policy iteration trains one team on its queue's
+    batch, and its new policy is handed out at once."""
 
     def __init__(self, cfg: RunConfig, spec: EnvSpec, device: str | None = None):
         self.cfg = cfg
@@ -148,7 +80,9 @@ class LearnerCore:
             learner_for(spec, team, team_seed(cfg.seed, j), self.device)
             for j, team in enumerate(self.teams)
         ]
-        self.updates = 0
+        self.updates = 0  # replay updates and on-policy iterations
+        self.replay_updates = 0
+        self.policy_changed = False  # the last update was an on-policy iteration
         self.non_finite_weights = 0  # hand-outs skipped: an update left weights non-finite
         self.bad_streak = 0  # ... of those, in a row
         self.version = 0  # of the actor weights last handed out
@@ -156,7 +90,14 @@ class LearnerCore:
         self.tuner = ThreadTuner(torch_threads(lc)) if lc.threads == 0 else None
         # Approximations of the others' policies learn from the latest transitions.
         self.infers = any(getattr(learner, "pairs", ()) for learner in self.learners)
-        self.source = ReplaySource(cfg, spec, bool(self.trainable), self.infers)
+        data = [registry.get(t.kind).data if t.trainable else "" for t in self.teams]
+        replay_trains = "replay" in data
+        self.source = ReplaySource(cfg, spec, replay_trains, self.infers)
+        self.rollouts: dict[int, RolloutSource] = {}
+        for j, learner in enumerate(self.learners):
+            if data[j] == "rollout":
+                queue = settings(learner.team, RolloutConfig)
+                self.rollouts[j] = RolloutSource(queue.rollout_rows, queue.max_lag)
 
     @property
     def replay(self) -> JointReplay:
@@ -168,33 +109,60 @@ class LearnerCore:
 
     @property
     def sampled(self) -> int:
-        return self.updates * self.cfg.algo.batch_size
+        return self.replay_updates * self.cfg.algo.batch_size
 
     @property
     def trainable(self) -> list[TeamLearner]:
         return [learner for learner in self.learners if learner.trainable]
 
-    def add(self, t: Transitions) -> None:
+    def add(self, t: Transitions, sender: str = "") -> None:
+        """Transitions from `sender` (a worker's id): into replay and every rollout queue."""
         self.source.add(t)
+        for queue in self.rollouts.values():
+            queue.add(t, sender)
 
     def ready(self) -> bool:
-        return self.source.ready(self.updates)
+        return self.source.ready(self.replay_updates) or any(
+            q.ready() for q in self.rollouts.values()
+        )
 
     def insert_limit(self) -> int:
-        return self.source.insert_limit(self.updates)
+        limits = [self.inserted + q.room() for q in self.rollouts.values()]
+        return min([self.source.insert_limit(self.replay_updates), *limits])
 
     def achieved_ratio(self) -> float:
         """Samples drawn per transition inserted since learning started."""
-        return self.source.achieved_ratio(self.updates)
+        return self.source.achieved_ratio(self.replay_updates)
 
     def update(self) -> dict[str, float]:
+        """An on-policy iteration where a queue has a batch ready (their data ages), else a
+        replay update where the ratio allows; {} where neither could run after all."""
+        self.policy_changed = False
+        for j, queue in self.rollouts.items():
+            drawn = queue.draw() if queue.ready() else None
+            if drawn is not None:
+                learner = self.learners[j]
+                name = learner.team.name
+                metrics = learner.learn_from(*drawn)
+                self.updates += 1
+                self.policy_changed = True
+                labelled = {k if "/" in k else f"{name}/{k}": v for k, v in metrics.items()}
+                return {**labelled, f"{name}/batch_rows": float(len(drawn[0]))}
+        if not self.source.ready(self.replay_updates):
+            return {}
         started = time.perf_counter()
         sample, recent = self.source.draw()
-        metrics = joint_update(self.learners, sample, self.device, self.bf16, recent)
+        replay = [lr for j, lr in enumerate(self.learners) if j not in self.rollouts]
+        metrics = joint_update(self.learners, sample, self.device, self.bf16, recent, replay)
         self.updates += 1
+        self.replay_updates += 1
         if self.tuner is not None:
             self.tuner.after_update(time.perf_counter() - started)
         return metrics
+
+    def rollout_stats(self) -> dict[str, dict[str, Any]]:
+        """Per on-policy team: transitions queued and trained on, and dropped by reason."""
+        return {self.teams[j].name: q.state() for j, q in self.rollouts.items()}
 
     def close(self) -> None:
         """Stop the source's prefetching thread (an unfinished sample is dropped)."""
@@ -206,7 +174,12 @@ class LearnerCore:
     def next_weights(self) -> tuple[int, dict[str, Params]]:
         """A new version of every trainable team's acting parameters to hand out."""
         self.version += 1
+        self._published()
         return self.version, self.policy_arrays()
+
+    def _published(self) -> None:
+        for j, queue in self.rollouts.items():
+            queue.published(self.version, self.learners[j].updates)
 
     def fresh_weights(self) -> tuple[int, dict[str, Params]] | None:
         """next_weights, unless an update left some acting parameter non-finite: then None,
@@ -219,6 +192,7 @@ class LearnerCore:
             return None
         self.bad_streak = 0
         self.version += 1
+        self._published()
         return self.version, arrays
 
     def save(self, path: Path, extra: dict[str, Any] | None = None) -> None:
@@ -241,6 +215,7 @@ class LearnerCore:
             "counters": {
                 "inserted": source["inserted"],
                 "updates": self.updates,
+                "replay_updates": self.replay_updates,
                 "version": self.version,
                 "base_inserted": source["base_inserted"],
                 "base_sampled": source["base_sampled"],
@@ -280,7 +255,9 @@ class LearnerCore:
                 ) from None
         c = state["counters"]
         self.version, self.updates = c["version"], c["updates"]
-        self.source.restore(c, state["rng"], path.with_suffix(".replay.npz"), self.updates)
+        self.replay_updates = c.get("replay_updates", self.updates)
+        replay = path.with_suffix(".replay.npz")
+        self.source.restore(c, state["rng"], replay, self.replay_updates)
         return dict(state["extra"])
 
 
@@ -298,9 +275,14 @@ class Schedule:
         return self.core.ready()
 
     def update(self) -> tuple[dict[str, float], bool]:
-        """One update's metrics, and whether new weights are due after it."""
-        metrics = self.core.update()
-        return metrics, self.core.updates % self.lc.publish_every == 0
+        """One update's metrics, and whether new weights are due after it: after every
+        on-policy iteration, and every `publish_every` replay updates."""
+        core = self.core
+        before = core.replay_updates
+        metrics = core.update()
+        replayed = core.replay_updates != before
+        due = replayed and core.replay_updates % self.lc.publish_every == 0
+        return metrics, core.policy_changed or due
 
     def budget_reached(self, elapsed_s: float) -> str:
         """Why the run is over ("" while it is not)."""
@@ -317,11 +299,13 @@ def joint_update(
     device: torch.device | str = "cpu",
     bf16: bool = False,
     recent: Transitions | None = None,
+    train: list[TeamLearner] | None = None,
 ) -> dict[str, float]:
-    """One update of every trainable team on one sampled joint batch. Each critic's a' comes
-    from the next actions of every team, asked before any team changes; the others' current
-    actions (for "current" and "joint" actor losses) likewise, once, when first wanted.
-    `recent`: the latest transitions, for the approximations of inferred policies."""
+    """One update of the trainable teams of `train` (default: all) on one sampled joint batch.
+    Each critic's a' comes from the next actions of every team, asked before any team changes;
+    the others' current actions (for "current" and "joint" actor losses) likewise, once, when
+    first wanted. `recent`: the latest transitions, for the approximations of inferred
+    policies."""
     device = torch.device(device)
     for learner in learners:
         learner.prepare(sample)
@@ -329,10 +313,12 @@ def joint_update(
     if recent is not None:
         batch = batch._replace(recent=to_batch(recent, device))
     with autocast(device, bf16):
-        return _joint_update(learners, batch)
+        return _joint_update(learners, batch, learners if train is None else train)
 
 
-def _joint_update(learners: list[TeamLearner], batch: Batch) -> dict[str, float]:
+def _joint_update(
+    learners: list[TeamLearner], batch: Batch, train: list[TeamLearner]
+) -> dict[str, float]:
     next_actions = list(batch.act)
     for learner in learners:
         for i, a in zip(learner.members, learner.next_actions(batch), strict=True):
@@ -348,7 +334,7 @@ def _joint_update(learners: list[TeamLearner], batch: Batch) -> dict[str, float]
         return asked
 
     metrics: dict[str, float] = {}
-    for learner in learners:
+    for learner in train:
         if learner.trainable:
             for k, v in learner.update(batch, next_actions, current).items():
                 # agent-labelled keys (speaker_0/critic_loss) are unique; the rest get the team
@@ -443,7 +429,7 @@ class LocalRun:
                         for reason, n in defects.items():
                             self.bad_data[reason] = self.bad_data.get(reason, 0) + n
                         t = select(t, good)
-                    core.add(t)
+                    core.add(t, LOCAL)
                     if episodes and on_episodes:
                         on_episodes(episodes)
         finally:

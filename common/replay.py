@@ -32,6 +32,8 @@ class Transitions(NamedTuple):
     version: np.ndarray  # [n] int64: weight version of the policy that chose the action
     steps: np.ndarray  # [n] uint8: env steps the transition spans (n-step returns; 1 plain)
     policy_index: tuple[np.ndarray, ...]  # [n] uint8: the sub-policy that acted (ensembles; 0)
+    logp: tuple[np.ndarray, ...]  # [n] float32: log-probability of the action (on-policy kinds)
+    env: np.ndarray  # [n] uint16: the env of its sender's VectorEnv it was stepped in
 
     def __len__(self) -> int:
         return int(self.trunc.shape[0])
@@ -75,6 +77,11 @@ FIELDS: tuple[Field, ...] = (
     # Which of the agent's sub-policies acted (algo.ensemble; drawn per episode): sub-policy k
     # trains on the rows holding k. 0 for one policy, and from senders before ensembles.
     Field("policy_index", "u1", True, default=0, limit=MAX_ENSEMBLE, tensor="int64", extra=True),
+    # log pi_b(a|o) of the policy that acted, for the on-policy kinds' importance ratios.
+    Field("logp", "<f4", True, finite=True, default=0, tensor="float32", extra=True),
+    # Which of the sender's envs: a transition's successor in its episode is the next row of
+    # the same sender and env (on-policy advantages follow these chains).
+    Field("env", "<u2", False, default=0),
 )
 assert tuple(f.name for f in FIELDS) == Transitions._fields, "FIELDS must follow Transitions"
 

@@ -226,6 +226,7 @@ class VectorEnv:
             "next_obs": tuple(stacked),
             "term": tuple(term_a[:, i] for i in range(spec.n_agents)),
             "trunc": trunc_a,
+            "env": np.arange(self.n, dtype=np.uint16),
         }
 
         def column(f: Field, agent: AgentSpec | None) -> Any:

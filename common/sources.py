@@ -4,8 +4,9 @@ A DataSource takes in transitions, says whether an update may draw now, hands ou
 update's rows, and says how many transitions may have been inserted in all so far: workers
 are granted credit up to the smallest such limit of the run's sources, so no source is
 flooded beyond what it can use. `ReplaySource` is the off-policy one: uniform replay held at
-a samples-per-insert rate, the way Reverb's rate limiter does. An on-policy source (a rollout
-queue with a staleness bound, used for a few epochs and dropped) implements the same calls.
+a samples-per-insert rate, the way Reverb's rate limiter does. `RolloutSource` is the
+on-policy one: a queue of fresh transitions per on-policy team, with a staleness bound, each
+batch used for its team's epochs and then dropped.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from marl_zenoh.config import RunConfig
-from marl_zenoh.replay import JointReplay, Transitions
+from marl_zenoh.replay import JointReplay, Transitions, concat, select
 from marl_zenoh.specs import EnvSpec
 
 Draw = tuple[Transitions, Transitions | None]
@@ -153,3 +154,105 @@ class ReplaySource:
         else:
             self.base_inserted = self.inserted
             self.base_sampled = updates * self.cfg.algo.batch_size
+
+
+class RolloutSource:
+    """The rollout queue of one on-policy team. Transitions acted with a policy more than
+    `max_lag` of the team's iterations old are dropped and counted (by reason: "stale", or
+    "unknown_version" for a version this learner never handed out, e.g. from before a
+    restart), on arrival and again when a batch is drawn. A batch is ready at `rows`
+    transitions and takes all queued ones; the queue holds at most twice `rows`, and workers
+    are granted credit for its free room only: more workers fill bigger batches, never staler
+    ones."""
+
+    def __init__(self, rows: int, max_lag: int):
+        self.rows, self.capacity, self.max_lag = rows, 2 * rows, max_lag
+        self.parts: list[tuple[str, Transitions]] = []
+        self.queued = 0
+        self.used = 0  # ... trained on
+        self.dropped: dict[str, int] = {}
+        self.iterations = 0  # of the team, as last told
+        self.iteration_of: dict[int, int] = {}  # weights version -> iterations when handed out
+        self.first = -1  # the first version handed out here; -1 before any
+
+    def published(self, version: int, iterations: int) -> None:
+        """Weights `version` hold the team's policy after `iterations` iterations."""
+        self.iterations = iterations
+        self.iteration_of[version] = iterations
+        if self.first < 0:
+            self.first = version
+        for v in [v for v, it in self.iteration_of.items() if it < iterations - self.max_lag]:
+            del self.iteration_of[v]
+
+    def _keep(self, t: Transitions) -> Transitions:
+        """`t` less (and counting) its rows acted too long ago, or with a version this learner
+        never handed out (from before it started, or not yet made)."""
+        versions = t.version.tolist()
+        latest = max(self.iteration_of, default=-1)
+        fresh = np.array([v in self.iteration_of for v in versions], np.bool_)
+        unknown = np.array([v < self.first or v > latest for v in versions], np.bool_)
+        self._count("unknown_version", int(unknown.sum()))
+        self._count("stale", int((~fresh & ~unknown).sum()))
+        return t if fresh.all() else select(t, np.flatnonzero(fresh))
+
+    def _count(self, reason: str, n: int) -> None:
+        if n:
+            self.dropped[reason] = self.dropped.get(reason, 0) + n
+
+    def add(self, t: Transitions, sender: str = "") -> None:
+        t = self._keep(t)
+        room = self.capacity - self.queued
+        if len(t) > room:  # beyond the credit granted: only a misbehaving sender
+            self._count("full", len(t) - room)
+            t = select(t, slice(0, room))
+        if len(t):
+            self.parts.append((sender, t))
+            self.queued += len(t)
+
+    def ready(self) -> bool:
+        return self.queued >= self.rows
+
+    def draw(self) -> tuple[Transitions, np.ndarray] | None:
+        """Every queued transition still fresh enough, and each one's successor (chains), or
+        None where too few are left; the queue is emptied either way only in the first case."""
+        parts = [(sender, self._keep(t)) for sender, t in self.parts]
+        parts = [(sender, t) for sender, t in parts if len(t)]
+        self.parts, self.queued = parts, sum(len(t) for _, t in parts)
+        if self.queued < self.rows:
+            return None
+        self.parts, self.queued = [], 0
+        t = concat([t for _, t in parts])
+        senders = [sender for sender, part in parts for _ in range(len(part))]
+        self.used += len(t)
+        return t, chains(t, senders)
+
+    def room(self) -> int:
+        """Transitions the queue can take now: what workers may be granted beyond the
+        transitions inserted so far."""
+        return self.capacity - self.queued
+
+    def state(self) -> dict[str, Any]:
+        return {"queued": self.queued, "used": self.used, "dropped": dict(self.dropped)}
+
+
+def chains(t: Transitions, senders: list[str]) -> np.ndarray:
+    """For each row, the row that follows it in its episode (-1: none here): the next row of
+    the same sender and env, where the episode did not end there and that row starts from the
+    observation this one ended in (anything lost in between breaks the chain)."""
+    out = np.full(len(t), -1, np.int64)
+    last: dict[tuple[str, int], int] = {}
+    before, after = [], []
+    for r, (sender, env) in enumerate(zip(senders, t.env.tolist(), strict=True)):
+        p = last.get((sender, env))
+        if p is not None:
+            before.append(p)
+            after.append(r)
+        last[(sender, env)] = r
+    if not before:
+        return out
+    prev, succ = np.array(before), np.array(after)
+    ok = ~(np.all(np.stack(t.term)[:, prev], axis=0) | t.trunc[prev])
+    for obs, next_obs in zip(t.obs, t.next_obs, strict=True):
+        ok &= np.all(next_obs[prev] == obs[succ], axis=1)
+    out[prev[ok]] = succ[ok]
+    return out

@@ -150,6 +150,15 @@ def learner_scalars(
     for field in ("updates", "version", "episodes", "workers_alive", "gaps",
                   "non_finite_metrics"):  # fmt: skip
         out[f"learner/{field}"] = record.get(field)
+    rollouts = record.get("rollouts")
+    for team, q in rollouts.items() if isinstance(rollouts, Mapping) else ():
+        if isinstance(q, Mapping):
+            prefix = f"rollout/{_clean(str(team))}"
+            out[f"{prefix}/queued"] = q.get("queued")
+            out[f"{prefix}/used"] = q.get("used")
+            dropped = q.get("dropped")
+            for reason, n in dropped.items() if isinstance(dropped, Mapping) else ():
+                out[f"{prefix}/dropped_{_clean(str(reason))}"] = n
     rejected = record.get("rejected")
     if isinstance(rejected, Mapping):
         out["learner/rejected"] = sum(v for v in rejected.values() if number(v) is not None)

@@ -782,7 +782,7 @@ def decode_status(data: bytes) -> dict[str, Any]:
             _get(w, key, typ)
     if not all(_is_number(v, int) for v in obj["rejected"].values()):
         raise WireError("bad_type", "rejected counts must be integers")
-    for key in ("return_recent", "teams"):
+    for key in ("return_recent", "teams", "rollouts"):
         if key in obj and not isinstance(obj[key], dict):
             raise WireError("bad_type", f"{key} is not an object")
     recent = [*obj.get("return_recent", {}).values(), obj.get("return_recent_total")]

@@ -200,6 +200,10 @@ def progress_line(st: dict[str, Any], ev: dict[str, Any] | None) -> str:
     )
     if st["rejected"]:
         line += f"  rejected {sum(st['rejected'].values())}"
+    queues = st.get("rollouts") or {}
+    if queues:  # on-policy teams: transitions dropped as too old (or beyond the room granted)
+        dropped = sum(sum(q.get("dropped", {}).values()) for q in queues.values())
+        line += f"  dropped {dropped}"
     if ev:
         with contextlib.suppress(KeyError, TypeError, ValueError, AttributeError):
             line += f"  | eval {summary(ev)}"

@@ -21,8 +21,9 @@ import torch
 
 from marl_zenoh import bus, tblog, wire
 from marl_zenoh import config as config_mod
+from marl_zenoh.compute import torch_threads
 from marl_zenoh.config import ConfigError, RunConfig
-from marl_zenoh.learner import DIVERGED_AFTER, LearnerCore, NonFinite, Schedule, torch_threads
+from marl_zenoh.learner import DIVERGED_AFTER, LearnerCore, NonFinite, Schedule
 from marl_zenoh.services.books import WorkerBooks, WorkerInfo
 from marl_zenoh.services.runtime import OncePerReason, StopFlag, incarnation, load_secret, log
 from marl_zenoh.specs import env_spec
@@ -144,7 +145,7 @@ class Learner:
         self.elapsed_before = 0.0  # wall time of earlier runs of a resumed learner
         self.weights_bytes = b""
         self.loss_sums: dict[str, float] = {}
-        self.loss_count = 0
+        self.loss_counts: dict[str, int] = {}
         self.rates = {"t": time.monotonic(), "inserted": 0, "updates": 0}  # window start
         self.last_rates = (0.0, 0.0)  # (updates/s, transitions/s) of the last full window
         self.done_reason = ""
@@ -309,7 +310,7 @@ class Learner:
             self.episodes += len(msg.episodes)
             # Inside the lock, so a status snapshot sees the worker's count and the insert
             # together (the per-worker transitions sum to the inserted ones).
-            self.core.add(msg.transitions)
+            self.core.add(msg.transitions, f"{msg.worker}/{msg.incarnation}")
 
     def book_refused(self, sent: wire.Sent) -> None:
         """A signed batch refused for what it holds: its rows are booked against the credit
@@ -448,6 +449,7 @@ class Learner:
             "rejected": {**self.rejected.snapshot(), **self.refused_ids.snapshot()},
             "non_finite_metrics": self.non_finite,
             "non_finite_weights": core.non_finite_weights,
+            "rollouts": core.rollout_stats(),
             # Those dropped on arrival (too large, no room) included: every message counts.
             "messages_in": self.messages_in + self.inbox.dropped,
             "unverified_tokens": len(self.tokens),
@@ -466,9 +468,9 @@ class Learner:
         # Its own window's rates: with metrics_every_s under 1 s every window "just began", and
         # the rates stayed at the first window's (0) for the whole run.
         st = self.status(window_end=True)
-        losses = (
-            {k: v / self.loss_count for k, v in self.loss_sums.items()} if self.loss_count else {}
-        )
+        # Each key's mean over the updates that reported it: replay updates and on-policy
+        # iterations report different keys.
+        losses = {k: v / self.loss_counts[k] for k, v in self.loss_sums.items()}
         record = {**{k: v for k, v in st.items() if k != "workers"}, "losses": losses}
         record["workers_alive"] = sum(w["alive"] for w in st["workers"].values())
         record["gaps"] = sum(w["gaps"] for w in st["workers"].values())
@@ -486,7 +488,7 @@ class Learner:
             self.record_tensorboard(record, st)
         except OSError as e:
             self.write_failed("TensorBoard events", e)
-        self.loss_sums, self.loss_count = {}, 0
+        self.loss_sums, self.loss_counts = {}, {}
         self.last_rates = (st["updates_per_s"], st["transitions_per_s"])
         self.rates = {
             "t": time.monotonic(),
@@ -584,7 +586,7 @@ class Learner:
                 metrics, publish = self.schedule.update()
                 for k, v in metrics.items():
                     self.loss_sums[k] = self.loss_sums.get(k, 0.0) + v
-                self.loss_count += 1
+                    self.loss_counts[k] = self.loss_counts.get(k, 0) + 1
                 did += 1
                 if publish:
                     self.publish_weights()

@@ -175,6 +175,15 @@ def _learner(st: dict[str, Any]) -> list[RenderableType]:
         f" (target {_num(st['target_samples_per_insert'], 'g')})"
         f"  episodes {st['episodes']}\n"
     )
+    rollouts = st.get("rollouts")
+    for team, q in rollouts.items() if isinstance(rollouts, dict) else ():
+        if not isinstance(q, dict):
+            continue
+        dropped = q.get("dropped")
+        counts = dropped if isinstance(dropped, dict) else {}
+        gone = ", ".join(f"{k} {v}" for k, v in sorted(counts.items())) or "none dropped"
+        lines.append(f"rollout {team}: queued {q.get('queued', '-')}  trained on "
+                     f"{q.get('used', '-')}  {gone}\n")  # fmt: skip
     rejected = st["rejected"]
     lines.append("rejected ")
     if rejected:

@@ -163,6 +163,8 @@ def random_transitions(
             return rng.integers(1, 4, n).astype(np.uint8)
         if f.name == "version":
             return np.zeros(n, np.int64)
+        if f.name == "env":
+            return np.zeros(n, np.uint16)
         if f.name == "policy_index":
             return (
                 rng.integers(0, ensemble, n).astype(np.uint8)

@@ -346,7 +346,10 @@ def test_learner_checkpoints_on_a_crash_and_reports_nan(tmp_path, small_config) 
     learner.weights_pub = learner.credit_pub = learner.stop_pub = Pub()
     metrics = learner.metrics_pub = Pub()
     learner.core.add(random_transitions(64, spec=learner.spec))
-    learner.loss_sums, learner.loss_count = {"all/critic_loss": float("nan")}, 1
+    learner.loss_sums, learner.loss_counts = (
+        {"all/critic_loss": float("nan")},
+        {"all/critic_loss": 1},
+    )
     with (tmp_path / "m.jsonl").open("w") as f:
         learner.record_metrics(f)
     assert learner.non_finite == 1 and b"null" in metrics.sent[-1]

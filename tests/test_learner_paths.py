@@ -8,8 +8,9 @@ import pytest
 import torch
 
 from marl_zenoh import config
+from marl_zenoh.compute import ThreadTuner, learner_device
 from marl_zenoh.config import ConfigError
-from marl_zenoh.learner import LearnerCore, ThreadTuner, learner_device
+from marl_zenoh.learner import LearnerCore
 from marl_zenoh.networks import Critic
 from marl_zenoh.specs import env_spec
 from tests.helpers import random_transitions

@@ -18,6 +18,7 @@ from marl_zenoh.algorithms.maddpg import (
     group_actions,
     soft_update,
 )
+from marl_zenoh.algorithms.maddpg.settings import MADDPGConfig
 from marl_zenoh.networks import Actor, as_actors, gumbel_softmax, make_actors, relaxed_bernoulli
 from marl_zenoh.specs import AgentSpec, EnvSpec, env_spec
 from tests.helpers import SPEC, maddpg, random_transitions, update
@@ -87,7 +88,7 @@ def test_targets_stay_frozen_until_the_soft_update() -> None:
     algo = make()
     before = copy.deepcopy(algo.target_critics.state_dict())
     online_before = copy.deepcopy(algo.critics.state_dict())
-    algo.cfg = config.AlgoConfig(hidden=16, tau=0.0)  # tau 0: the soft update changes nothing
+    algo.cfg = MADDPGConfig(hidden=16, tau=0.0)  # tau 0: the soft update changes nothing
     update(algo, random_transitions(64, SPEC))
     after = algo.target_critics.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)

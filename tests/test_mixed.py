@@ -14,7 +14,8 @@ from typing import Any
 import pytest
 import torch
 
-from marl_zenoh import bus
+from marl_zenoh import bus, config
+from marl_zenoh.algorithms import registry
 from tests.helpers import ROOT, status, wait_for
 
 pytestmark = pytest.mark.process  # every test here runs `marl up`
@@ -54,10 +55,24 @@ def last_record(run_dir: Path) -> dict[str, Any]:
     return dict(json.loads(lines[-1]))
 
 
+def small_rollouts(path: Path) -> list[str]:
+    """--set arguments giving the config's on-policy teams small batches (the key exists only
+    for those kinds, so it goes where each team takes it)."""
+    cfg = config.load(path)
+    teams = dict(cfg.roster) or {"": config.TeamConfig(("*",), cfg.algo.name)}
+    out = []
+    for name, team in teams.items():
+        if registry.get(team.kind).data == "rollout":
+            where = f"roster.{name}" if name else "algo"
+            out += ["--set", f"{where}.rollout_rows=500", "--set", f"{where}.epochs=2"]
+    return out
+
+
 @pytest.mark.parametrize("config", CONFIGS, ids=[c.stem for c in CONFIGS])
 def test_every_shipped_config_trains_through_up(config: Path, tmp_path: Path, endpoint: str):
     run_dir = tmp_path / "run"
-    proc = up(config, run_dir, endpoint, "--set", "learner.max_env_steps=2500")
+    extra = small_rollouts(config)
+    proc = up(config, run_dir, endpoint, "--set", "learner.max_env_steps=2500", *extra)
     out = finish(proc)
     assert proc.returncode == 0, out
     record = last_record(run_dir)

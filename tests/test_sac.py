@@ -19,6 +19,7 @@ from marl_zenoh import config
 from marl_zenoh.algorithms.base import Batch, to_batch
 from marl_zenoh.algorithms.sac import (
     SAC,
+    SACConfig,
     StochasticActors,
     actor_loss,
     alpha_loss,
@@ -43,7 +44,7 @@ RANDOM, ORACLE = -36.5, -6.2  # simple_v3 on the 100 evaluation seeds: uniform r
 
 
 def team_of(spec: EnvSpec, members: Sequence[int] | None = None, **algo: Any) -> Team:
-    cfg = config.AlgoConfig(**{"name": "sac", "hidden": 16, **algo})
+    cfg = SACConfig(**{"name": "sac", "hidden": 16, **algo})
     chosen = tuple(range(spec.n_agents)) if members is None else tuple(members)
     return Team("t", "sac", chosen, cfg, config.TeamConfig(("*",), "sac"))
 

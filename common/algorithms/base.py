@@ -12,13 +12,13 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
-from typing import Any, ClassVar, NamedTuple, Protocol, runtime_checkable
+from typing import Any, ClassVar, NamedTuple, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 import torch
 
 from marl_zenoh.algorithms import registry
-from marl_zenoh.config import ConfigError
+from marl_zenoh.config import AlgoConfig, ConfigError
 from marl_zenoh.replay import FIELDS, Transitions
 from marl_zenoh.roster import Team
 from marl_zenoh.specs import AgentSpec, EnvSpec
@@ -34,6 +34,7 @@ class Batch(NamedTuple):
     term: tuple[torch.Tensor, ...]  # float 0/1
     steps: torch.Tensor  # float: env steps each transition spans (n-step returns)
     policy_index: tuple[torch.Tensor, ...]  # int64: the sub-policy that acted (algo.ensemble)
+    logp: tuple[torch.Tensor, ...]  # log-probability of the action (on-policy kinds)
     next_policy: dict[int, Callable[[], torch.Tensor]]
     """What the learner knows of agent k's policy at next_obs, for the quality metrics of the
     other teams' inferred policies (algo.infer_policies): the probabilities of a categorical
@@ -107,6 +108,18 @@ def uniform_actions(agent: AgentSpec, n: int, rng: np.random.Generator) -> np.nd
         out[np.arange(n), start + rng.integers(0, size, n)] = 1.0
         start += size
     return out
+
+
+Settings = TypeVar("Settings", bound=AlgoConfig)
+
+
+def settings(team: Team, cls: type[Settings]) -> Settings:
+    """The team's settings as its kind's settings class (registry.Kind.config)."""
+    if not isinstance(team.algo, cls):
+        raise TypeError(
+            f"team {team.name}: settings {type(team.algo).__name__}, not {cls.__name__}"
+        )
+    return team.algo
 
 
 def check_options(team: Team) -> None:
@@ -220,6 +233,11 @@ class TeamLearner(ABC):
     ) -> dict[str, float]:
         """One update on the joint batch; next_actions and current() hold every agent's."""
         return {}
+
+    def learn_from(self, t: Transitions, chains: np.ndarray) -> dict[str, float]:
+        """An on-policy kind's iteration (registry.Kind.data "rollout") on its rollout queue's
+        batch: `chains[r]`, the row after row r in its episode (-1: none)."""
+        raise NotImplementedError(f"kind {self.team.kind} trains from replay, not a rollout")
 
     def policy_arrays(self) -> Params:
         """What this team's workers load (nothing for kinds that do not train)."""

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -37,14 +38,38 @@ from marl_zenoh.algorithms.base import (
     adam,
     arrays_of,
     one_hot,
+    settings,
     uniform_actions,
 )
 from marl_zenoh.algorithms.training import lr_scale, optimizer_step, soft_update, stacked
-from marl_zenoh.config import AlgoConfig, ConfigError
+from marl_zenoh.config import AlgoConfig, ConfigError, bounded
 from marl_zenoh.networks import agent_groups, mlp
 from marl_zenoh.replay import Transitions
 from marl_zenoh.roster import Team
 from marl_zenoh.specs import AgentSpec, EnvSpec
+
+
+@dataclass(frozen=True)
+class DQNConfig(AlgoConfig):
+    """config.AlgoConfig and the keys dqn adds."""
+
+    temperature: float = bounded(1.0, gt=0)
+    """exploration = "boltzmann": T of the softmax(Q / T) that actions are drawn from."""
+    exploration_period: int = bounded(50_000, gt=0)
+    """exploration = "parameter": env steps of the run between new perturbations."""
+    exploration_hold: str = bounded("step", choices=("step", "episode"))
+    """how long an exploration draw lasts: "step", drawn anew every step; "episode", drawn
+    once per env at each episode's start and held to its end (boltzmann: the same Gumbel
+    perturbation of Q / T; epsilon: whether the episode explores, and its random action), so an
+    agent whose observation barely changes explores with one consistent choice per episode."""
+    hysteresis: float = bounded(1.0, ge=0, le=1)
+    """the weight, relative to 1, of the loss terms whose target lies below the current
+    Q value (hysteretic Q-learning, Matignon et al., 2007; Omidshafiei et al., 2017): below 1 an
+    independent learner lowers its values slowly, so an action that failed while its teammates
+    were still exploring or adapting is not written off at once. 1: plain DQN."""
+    double_q: bool = True
+    """the online network picks the next action, the target network values it (van
+    Hasselt et al., 2016); False: the target network's max."""
 
 
 def check_supported(spec: EnvSpec, team: Team) -> None:
@@ -167,7 +192,7 @@ class DQN(TeamLearner):
     def __init__(self, spec: EnvSpec, team: Team, seed: int, device: torch.device | str = "cpu"):
         super().__init__(spec, team, seed, torch.device(device))
         check_supported(spec, team)
-        cfg = self.cfg = team.algo
+        cfg = self.cfg = settings(team, DQNConfig)
         torch.manual_seed(seed)
         # Agents of one group share a Q network (algo.share_params); else one each.
         self.groups = agent_groups(spec, cfg.share_params, self.members)
@@ -273,7 +298,7 @@ class GreedyQ(TeamPolicy):
     def __init__(self, spec: EnvSpec, team: Team, seed: int):
         super().__init__(spec, team, seed)
         check_supported(spec, team)
-        self.cfg = team.algo
+        self.cfg = settings(team, DQNConfig)
         # Acting needs no sharing: one network per member, loaded with its group's weights.
         self.q = nn.ModuleList(q_network(spec, i, self.cfg) for i in team.members)
         self.q.requires_grad_(False)

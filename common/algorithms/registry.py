@@ -21,6 +21,9 @@ SPACES = ("box", "discrete", "multidiscrete")
 """The action spaces a kind can act in: a Box, one categorical, one categorical per part."""
 OPTIONS = ("ensemble", "infer_policies")
 """The paper's extensions a kind may support: policy ensembles, inferred policies."""
+DATA = ("replay", "rollout")
+"""Where a trainable kind learns from: uniform replay (off-policy), or a rollout queue of fresh
+transitions used once and dropped (on-policy)."""
 
 
 class UnknownKind(LookupError):
@@ -49,10 +52,19 @@ class Kind:
     """One line on what it is (the API class's docstring)."""
     interactive: bool = False
     """Played by a person through `marl play` (MPE movement only), never by a worker."""
+    data: str = "replay"
+    """Of DATA: the source its learner trains from (sources.ReplaySource or RolloutSource)."""
+    config: str = "marl_zenoh.config:AlgoConfig"
+    """Its settings, as "package.module:Class": a frozen dataclass extending config.AlgoConfig
+    (the keys every kind reads) with the kind's own keys, their bounds in field metadata."""
 
     def classes(self) -> tuple[type, type]:
         """(policy class, learner class), imported now."""
         return _load(self.policy), _load(self.learner)
+
+    def config_class(self) -> type:
+        """Its settings class, imported now."""
+        return _load(self.config) if self.trainable else _load(Kind.config)
 
 
 _KINDS: dict[str, Kind] = {}
@@ -63,8 +75,10 @@ def register(kind: Kind) -> Kind:
     unknown = [s for s in kind.spaces if s not in SPACES] + [
         o for o in kind.options if o not in OPTIONS
     ]
-    if unknown or not kind.spaces:
-        raise ValueError(f"kind {kind.name}: spaces from {SPACES}, options from {OPTIONS}")
+    if unknown or not kind.spaces or kind.data not in DATA:
+        raise ValueError(
+            f"kind {kind.name}: spaces from {SPACES}, options from {OPTIONS}, data from {DATA}"
+        )
     old = _KINDS.get(kind.name)
     if old is not None and old != kind:
         raise ValueError(f"kind {kind.name!r} is registered twice, differently")
@@ -107,20 +121,32 @@ def _load(path: str) -> Any:
 _ALGO = "marl_zenoh.algorithms"
 _MADDPG = (f"{_ALGO}.maddpg:DeterministicActors", f"{_ALGO}.maddpg:MADDPG")
 _FIXED = f"{_ALGO}.fixed:FixedLearner"
+_MADDPG_CONFIG = f"{_ALGO}.maddpg.settings:MADDPGConfig"
 _ENSEMBLE = ("policy_index",)  # the sub-policy that acted, per agent
 # fmt: off
 register(Kind("maddpg", *_MADDPG, True, SPACES, OPTIONS, _ENSEMBLE, "MADDPG",
-              "Decentralised actors, one centralised critic per agent (Lowe et al., 2017)."))
+              "Decentralised actors, one centralised critic per agent (Lowe et al., 2017).",
+              config=_MADDPG_CONFIG))
 register(Kind("ddpg", *_MADDPG, True, SPACES, ("ensemble",), _ENSEMBLE, "DDPG",
-              "Independent DDPG: each critic sees only its own agent's observation and action."))
+              "Independent DDPG: each critic sees only its own agent's observation and action.",
+              config=_MADDPG_CONFIG))
 register(Kind("matd3", *_MADDPG, True, SPACES, OPTIONS, _ENSEMBLE, "MATD3",
-              "MADDPG with twin critics, clipped double-Q targets and delayed actor updates."))
+              "MADDPG with twin critics, clipped double-Q targets and delayed actor updates.",
+              config=_MADDPG_CONFIG))
 register(Kind("dqn", f"{_ALGO}.dqn:GreedyQ", f"{_ALGO}.dqn:DQN", True,
               ("discrete", "multidiscrete"), (), (), "DQN",
-              "Independent double DQN with a target network, for categorical actions."))
+              "Independent double DQN with a target network, for categorical actions.",
+              config=f"{_ALGO}.dqn:DQNConfig"))
 register(Kind("sac", f"{_ALGO}.sac:StochasticActors", f"{_ALGO}.sac:SAC", True,
               ("box", "discrete"), (), (), "SAC",
-              "Soft actor-critic, temperature tuned automatically; centralised or local critic."))
+              "Soft actor-critic, temperature tuned automatically; centralised or local critic.",
+              config=f"{_ALGO}.sac:SACConfig"))
+register(Kind("ippo", f"{_ALGO}.ppo:SampledActors", f"{_ALGO}.ppo:PPO", True, SPACES, (),
+              ("logp",), "IPPO", "Independent PPO: clipped surrogate, GAE, a value function of "
+              "the agent's own observation.", data="rollout", config=f"{_ALGO}.ppo:PPOConfig"))
+register(Kind("mappo", f"{_ALGO}.ppo:SampledActors", f"{_ALGO}.ppo:PPO", True, SPACES, (),
+              ("logp",), "MAPPO", "PPO with a centralised value function of every agent's "
+              "observation (Yu et al., 2022).", data="rollout", config=f"{_ALGO}.ppo:PPOConfig"))
 register(Kind("random", f"{_ALGO}.random:RandomPolicy", _FIXED, False, SPACES, (), (), "Random",
               "Uniform over the agent's action space; never trains."))
 register(Kind("scripted", f"{_ALGO}.scripted:ScriptedPolicy", _FIXED, False, SPACES, (), (),

@@ -11,6 +11,9 @@ actions (Christodoulou, 2019), the critic run once per own action on one stacked
 
 SAC is off-policy: it trains on the shared replay like the other kinds, and explores on
 workers by sampling its own policy (algo.exploration stays empty).
+
+Long because the kind is one module: its settings, its actors for both action forms, twin
+critics with their targets, the temperature, and the losses that join them.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -33,6 +37,7 @@ from marl_zenoh.algorithms.base import (
     TeamPolicy,
     adam,
     arrays_of,
+    settings,
 )
 from marl_zenoh.algorithms.training import (
     critic_groups,
@@ -43,7 +48,7 @@ from marl_zenoh.algorithms.training import (
     soft_update,
     stacked,
 )
-from marl_zenoh.config import ConfigError
+from marl_zenoh.config import AlgoConfig, ConfigError, bounded
 from marl_zenoh.exploration import categorical_entropy_target
 from marl_zenoh.networks import agent_groups, critic_inputs, make_critics, mlp, shared_modules
 from marl_zenoh.roster import Team
@@ -55,9 +60,25 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 LOG2 = math.log(2.0)
 
 
+@dataclass(frozen=True)
+class SACConfig(AlgoConfig):
+    """config.AlgoConfig and the keys sac adds."""
+
+    critic_input: str = bounded("all", choices=("all", "own"))
+    """what its critics see: "all" agents' observations and actions (centralised, as
+    MADDPG's) or only its "own"."""
+    alpha_lr: float = bounded(3e-4, gt=0)
+    """learning rate of the entropy temperature, tuned toward the target entropy ..."""
+    init_alpha: float = bounded(0.1, gt=0)
+    """... starting from this temperature ..."""
+    target_entropy: float = bounded(0.0, ge=0)
+    """... whose target is this times the default (-dim for Box, 0.6 log(n) per categorical
+    component for Discrete); 0 means 1."""
+
+
 def check(spec: EnvSpec, team: Team) -> None:
     """The settings SAC cannot honour, refused in one line that names the team."""
-    cfg, where = team.algo, f"team {team.name} (kind sac)"
+    cfg, where = settings(team, SACConfig), f"team {team.name} (kind sac)"
     if cfg.exploration:
         raise ConfigError(f"{where}: sac explores by sampling its own policy; leave "
                           f"algo.exploration empty, not {cfg.exploration!r}")  # fmt: skip
@@ -309,7 +330,7 @@ class SAC(TeamLearner):
     def __init__(self, spec: EnvSpec, team: Team, seed: int, device: torch.device | str = "cpu"):
         super().__init__(spec, team, seed, torch.device(device))
         check(spec, team)
-        cfg = self.cfg = team.algo
+        cfg = self.cfg = settings(team, SACConfig)
         torch.manual_seed(seed)
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(seed + 1)

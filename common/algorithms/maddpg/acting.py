@@ -8,7 +8,8 @@ import numpy as np
 from torch import nn
 
 from marl_zenoh import exploration
-from marl_zenoh.algorithms.base import TeamPolicy, stored
+from marl_zenoh.algorithms.base import TeamPolicy, settings, stored
+from marl_zenoh.algorithms.maddpg.settings import MADDPGConfig
 from marl_zenoh.config import ConfigError
 from marl_zenoh.networks import ArrayForward, actor_action_np, as_actors, make_actors
 from marl_zenoh.roster import Team
@@ -28,7 +29,7 @@ class DeterministicActors(TeamPolicy):
 
     def __init__(self, spec: EnvSpec, team: Team, seed: int):
         super().__init__(spec, team, seed)
-        algo = self.cfg = team.algo
+        algo = self.cfg = settings(team, MADDPGConfig)
         self.temperature = algo.temperature
         self.process = algo.exploration or "relaxed"
         if self.process in ("epsilon", "boltzmann", "parameter"):

@@ -17,8 +17,8 @@ from torch import nn
 from marl_zenoh.algorithms.base import Batch
 from marl_zenoh.algorithms.maddpg.ensembles import rows_of
 from marl_zenoh.algorithms.maddpg.losses import actor_inputs, actor_loss, actor_objective
+from marl_zenoh.algorithms.maddpg.settings import MADDPGConfig
 from marl_zenoh.algorithms.training import optimizer_step
-from marl_zenoh.config import AlgoConfig
 from marl_zenoh.networks import Actor, Critic, CriticStack
 
 
@@ -26,7 +26,7 @@ def actor_step(
     batch: Batch,
     acts: Sequence[torch.Tensor],
     *,
-    cfg: AlgoConfig,
+    cfg: MADDPGConfig,
     groups: Sequence[Sequence[int]],
     seen: Mapping[int, Sequence[int]],
     actors: Sequence[Mapping[int, Actor]],

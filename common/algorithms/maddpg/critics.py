@@ -11,8 +11,8 @@ from torch import nn
 
 from marl_zenoh.algorithms.base import Batch
 from marl_zenoh.algorithms.maddpg.losses import backup, critic_input, critic_target, next_picker
+from marl_zenoh.algorithms.maddpg.settings import MADDPGConfig
 from marl_zenoh.algorithms.training import critic_loss, optimizer_step
-from marl_zenoh.config import AlgoConfig
 from marl_zenoh.networks import Critic, CriticStack
 
 
@@ -21,7 +21,7 @@ def critic_step(
     next_actions: Sequence[torch.Tensor],
     inferred: Mapping[tuple[int, int], torch.Tensor] | None,
     *,
-    cfg: AlgoConfig,
+    cfg: MADDPGConfig,
     groups: Sequence[Sequence[int]],
     seen: Mapping[int, Sequence[int]],
     labels: Sequence[str],
@@ -60,7 +60,7 @@ def _stacked_critics(
     batch: Batch,
     next_actions: Sequence[torch.Tensor],
     inferred: Mapping[tuple[int, int], torch.Tensor] | None,
-    cfg: AlgoConfig,
+    cfg: MADDPGConfig,
     groups: Sequence[Sequence[int]],
     seen: Mapping[int, Sequence[int]],
     labels: Sequence[str],

@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from marl_zenoh.algorithms.base import Batch
-from marl_zenoh.config import AlgoConfig
+from marl_zenoh.algorithms.maddpg.settings import MADDPGConfig
 from marl_zenoh.networks import Normalised, mlp, soft_action, straight_through
 from marl_zenoh.specs import AgentSpec, EnvSpec
 
@@ -112,7 +112,7 @@ def update_inferred(
     batch: Batch,
     infer_of: Mapping[tuple[int, int], InferredPolicy],
     opt: torch.optim.Optimizer,
-    cfg: AlgoConfig,
+    cfg: MADDPGConfig,
     spec: EnvSpec,
 ) -> dict[str, float]:
     """One maximum-likelihood step of every approximation on the latest transitions' (o_j,

@@ -20,6 +20,7 @@ from marl_zenoh.algorithms.base import (
     TeamLearner,
     adam,
     arrays_of,
+    settings,
 )
 from marl_zenoh.algorithms.maddpg.actor_updates import actor_step
 from marl_zenoh.algorithms.maddpg.critics import critic_step
@@ -31,6 +32,7 @@ from marl_zenoh.algorithms.maddpg.inference import (
     update_inferred,
 )
 from marl_zenoh.algorithms.maddpg.losses import group_actions
+from marl_zenoh.algorithms.maddpg.settings import MADDPGConfig
 from marl_zenoh.algorithms.training import critic_groups, lr_scale, soft_update
 from marl_zenoh.networks import (
     Actor,
@@ -79,7 +81,7 @@ class MADDPG(TeamLearner):
 
     def __init__(self, spec: EnvSpec, team: Team, seed: int, device: torch.device | str = "cpu"):
         super().__init__(spec, team, seed, torch.device(device))
-        cfg = self.cfg = team.algo
+        cfg = self.cfg = settings(team, MADDPGConfig)
         torch.manual_seed(seed)
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(seed + 1)
