@@ -27,7 +27,8 @@ SMALL = [
     "learner.insert_slack=1000", "learner.metrics_every_s=0.5", "learner.checkpoint_every_s=0",
     "worker.envs=2", "worker.batch_transitions=50", "eval.episodes=4", "eval.every_s=1.0",
 ]  # fmt: skip
-CONFIGS = sorted((ROOT / "configs").glob("*.toml"))
+# simple_tag_mappo has a test of its own below.
+CONFIGS = sorted(c for c in (ROOT / "configs").glob("*.toml") if c.stem != "simple_tag_mappo")
 
 
 def up(config: Path, run_dir: Path, endpoint: str, *extra: str) -> subprocess.Popen[str]:
@@ -121,3 +122,47 @@ def test_mixed_match_trains_each_team_with_its_kind(tmp_path: Path, endpoint: st
     evals = [json.loads(x) for x in (run_dir / "eval.jsonl").read_text().splitlines()]
     assert evals and {"good_success", "adversary_success"} <= set(evals[-1])
     assert set(evals[-1]["teams"]) == {"adversary", "good"}
+
+
+def test_on_policy_predators_and_off_policy_prey_share_one_learner(
+    tmp_path: Path, endpoint: str
+) -> None:
+    """configs/simple_tag_mappo.toml through `marl up`: the MAPPO predators train from their
+    rollout queue and the MADDPG prey from replay in one learner; the status, metrics and
+    TensorBoard show the queue; the checkpoint evaluates and renders, and resumes."""
+    config_path = ROOT / "configs/simple_tag_mappo.toml"
+    run_dir = tmp_path / "run"
+    quick = ["--set", "roster.predators.rollout_rows=500", "--set", "roster.predators.epochs=2"]
+    proc = up(config_path, run_dir, endpoint, "--eval", "--set", "learner.max_env_steps=3000",
+              *quick)  # fmt: skip
+    out = finish(proc)
+    assert proc.returncode == 0, out
+    records = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    last = records[-1]
+    queue = last["rollouts"]["predators"]
+    assert queue["used"] >= 1000 and queue["dropped"].get("full", 0) == 0, queue
+    losses: dict[str, float] = {}
+    for r in records:
+        losses.update(r["losses"])
+    ppo = ("clip_fraction", "approx_kl", "entropy", "explained_variance", "value_loss")
+    wanted = {*(f"adversary_0/{k}" for k in ppo), "agent_0/critic_loss"}
+    assert wanted <= set(losses), sorted(losses)
+    assert "dropped" in out  # the progress line counts the queue's drops
+    assert any((run_dir / "tb" / "learner").iterdir())
+    evals = [json.loads(x) for x in (run_dir / "eval.jsonl").read_text().splitlines()]
+    assert evals and "touches" in evals[-1] and set(evals[-1]["teams"]) == {"predators", "prey"}
+    gif = tmp_path / "tag.gif"
+    shown = subprocess.run(
+        [sys.executable, "-m", "marl_zenoh.services.cli", "eval", "--checkpoint",
+         str(run_dir / "checkpoint.pt"), "--episodes", "2", "--render", str(gif)],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert shown.returncode == 0, shown.stderr
+    assert gif.stat().st_size > 0
+    before = last["updates"]
+    proc = up(config_path, run_dir, endpoint, "--resume", "--set",
+              "learner.max_env_steps=4000", *quick)  # fmt: skip
+    out = finish(proc)
+    assert proc.returncode == 0, out
+    again = last_record(run_dir)
+    assert again["updates"] > before and again["rollouts"]["predators"]["used"] > 0
