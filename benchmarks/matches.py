@@ -1,10 +1,12 @@
 """Matches: MADDPG against DDPG on a competitive scenario, as in the paper's comparison (Lowe
-et al., 2017, section 5), through the real processes.
+et al., 2017, section 5), through the real processes; or any two kinds (--kinds).
 
     python benchmarks/matches.py --scenario simple_adversary --minutes 30 --seed 0
+    python benchmarks/matches.py --scenario simple_tag --kinds mappo,maddpg --minutes 10
 
 Four runs of `marl up`, each for --minutes, one after the other: the scenario's two sides
-trained as (A maddpg, B ddpg), (A ddpg, B maddpg), (both maddpg) and (both ddpg). Then every
+trained as (A maddpg, B ddpg), (A ddpg, B maddpg), (both maddpg) and (both ddpg), or likewise
+with the two --kinds (each side of the scenario's config given that kind). Then every
 side A of one run plays every side B of another (16 pairings), without noise, each side's
 actors loaded from its run's checkpoint as a `frozen` team, over eval.episodes fixed seeds.
 One line per pairing:
@@ -55,7 +57,15 @@ SIDES: dict[str, tuple[tuple[str, str], tuple[str, str]]] = {
 }
 # Sides whose task measure is better when lower (the prey is touched less).
 LOWER_IS_BETTER = {("simple_tag", "prey")}
-ASSIGNMENTS = (("maddpg", "ddpg"), ("ddpg", "maddpg"), ("maddpg", "maddpg"), ("ddpg", "ddpg"))
+
+
+def assignments(kinds: tuple[str, str]) -> list[tuple[str, str]]:
+    """(side A's kind, side B's kind) of the four runs: each way round, then each alone."""
+    x, y = kinds
+    return [(x, y), (y, x), (x, x), (y, y)]
+
+
+ASSIGNMENTS = assignments(("maddpg", "ddpg"))
 
 
 def run_label(kinds: tuple[str, str]) -> str:
@@ -147,25 +157,34 @@ def main() -> int:
         "--out", help="results folder (default benchmarks/out/matches-<scenario>-s<seed>)"
     )
     ap.add_argument("--set", action="append", default=[], help="config override (repeatable)")
-    labels = [run_label(k) for k in ASSIGNMENTS]
-    ap.add_argument("--runs", default=",".join(labels), help="role assignments (default all)")
+    ap.add_argument("--kinds", default="maddpg,ddpg", help="the two kinds compared")
+    ap.add_argument(
+        "--runs", default="", help="role assignments, e.g. ddpg-vs-maddpg (default all)"
+    )
     ap.add_argument("--evaluate-only", action="store_true",
                     help="do not train: play the pairings of the runs in --out")  # fmt: skip
     a = ap.parse_args()
+    pair = tuple(k.strip() for k in a.kinds.split(","))
+    if len(pair) != 2 or pair[0] == pair[1]:
+        print(f"--kinds: two different kinds, not {a.kinds!r}", file=sys.stderr)
+        return 2
     if a.minutes <= 0 or a.ensemble < 1 or a.workers < 1:
         print("--minutes, --ensemble and --workers must be positive", file=sys.stderr)
         return 2
-    wanted = [x.strip() for x in a.runs.split(",") if x.strip()]
+    roles = assignments((pair[0], pair[1]))
+    labels = [run_label(k) for k in roles]
+    wanted = [x.strip() for x in (a.runs or ",".join(labels)).split(",") if x.strip()]
     unknown = [x for x in wanted if x not in labels]
     if unknown or not wanted:
         print(f"--runs: {', '.join(unknown) or 'none given'}; choose from {', '.join(labels)}",
               file=sys.stderr)  # fmt: skip
         return 2
-    assignments = [k for k in ASSIGNMENTS if run_label(k) in wanted]
-    out = Path(a.out or ROOT / "benchmarks" / "out" / f"matches-{a.scenario}-s{a.seed}")
+    chosen = [k for k in roles if run_label(k) in wanted]
+    which = "" if pair == ("maddpg", "ddpg") else f"-{pair[0]}-{pair[1]}"
+    out = Path(a.out or ROOT / "benchmarks" / "out" / f"matches-{a.scenario}{which}-s{a.seed}")
     (side_a, measure_a), (side_b, measure_b) = SIDES[a.scenario]
     sides = (side_a, side_b)
-    runs = {kinds: out / run_label(kinds) / "run" for kinds in assignments}
+    runs = {kinds: out / run_label(kinds) / "run" for kinds in chosen}
     try:
         base = config_mod.to_dict(config_mod.load(ROOT / "configs" / f"{a.scenario}.toml"))
         if not a.evaluate_only:
@@ -174,7 +193,7 @@ def main() -> int:
                 print(f"{', '.join(taken)} exist: pass another --out (or --evaluate-only)",
                       file=sys.stderr)  # fmt: skip
                 return 2
-            for kinds in assignments:
+            for kinds in chosen:
                 started = time.time()
                 code = train(a, sides, kinds, out)
                 if code != 0:

@@ -123,7 +123,7 @@ def load(path: str | Path) -> dict[str, Any]:
 
 def saved_run(path: Path, state: dict[str, Any]) -> tuple[RunConfig, EnvSpec, list[Team]]:
     """The config, env spec and teams a checkpoint was trained with."""
-    cfg = config_mod.from_dict(state["config"], source=str(path))
+    cfg = config_mod.from_dict(state["config"], source=str(path), saved=True)
     spec = spec_from_dict(state["spec"])
     return cfg, spec, resolve(cfg, spec)
 

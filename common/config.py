@@ -317,21 +317,35 @@ def team_algo(run: RunConfig, team: TeamConfig) -> AlgoConfig:
     return typing.cast(AlgoConfig, cls(**{**values, **team.algo, "name": name}))
 
 
+def _trained_kinds(run: RunConfig) -> list[str]:
+    """The run's default kind (algo.name) and its teams' kinds that train, each once."""
+    kinds = [run.algo.name, *(t.kind for t in run.roster.values())]
+    return list(dict.fromkeys(k for k in kinds if registry.get(k).trainable))
+
+
 def check_kind_keys(run: RunConfig) -> None:
-    """Every key of a particular kind in [algo] is one that some team of the run reads: a
-    ConfigError naming the kinds that have it otherwise (a --set that would change nothing)."""
-    kinds = [t.kind for t in run.roster.values()] or [run.algo.name]
-    trained = [k for k in kinds if registry.get(k).trainable]
-    if not trained:
-        return
+    """Every key of a particular kind in [algo] belongs to the run's default kind (algo.name)
+    or to the kind of some team of the run: a ConfigError naming the kinds that have it
+    otherwise (a --set that would change nothing)."""
+    trained = _trained_kinds(run)
     read = {f.name for k in trained for f in dataclasses.fields(registry.get(k).config_class())}
     owners = kind_keys()
     for key in run.algo.kind_keys:
-        if key not in read:
+        if trained and key not in read:
             raise ConfigError(
                 f"algo.{key} is a key of {', '.join(owners[key][2])}, and no team of this run "
-                f"is of that kind (kinds: {', '.join(dict.fromkeys(trained))})"
+                f"is of that kind (kinds: {', '.join(trained)})"
             )
+
+
+def unread_kind_keys_dropped(run: RunConfig) -> RunConfig:
+    """The run less the [algo] keys no kind of it reads: a saved config of a checkpoint, which
+    may hold every kind's keys (written so before each kind had its own settings)."""
+    read = {f.name for k in _trained_kinds(run) for f in dataclasses.fields(
+        registry.get(k).config_class())}  # fmt: skip
+    kept = {k: v for k, v in run.algo.kind_keys.items() if k in read}
+    algo = dataclasses.replace(run.algo, kind_keys=types.MappingProxyType(kept))
+    return dataclasses.replace(run, algo=algo)
 
 
 def check_value(name: str, value: Any, hint: Any, bounds: Mapping[str, Any] | None = None) -> Any:
@@ -489,15 +503,19 @@ def _merge(data: dict[str, Any], keys: list[str], value: Any) -> None:
 
 
 def from_dict(
-    data: Mapping[str, Any], overrides: Iterable[str] = (), source: str = ""
+    data: Mapping[str, Any], overrides: Iterable[str] = (), source: str = "", saved: bool = False
 ) -> RunConfig:
-    """Build a RunConfig from nested mappings plus 'section.key=value' overrides."""
+    """Build a RunConfig from nested mappings plus 'section.key=value' overrides. `saved`: a
+    config a checkpoint holds, whose [algo] keys of kinds the run lacks are dropped, not
+    refused."""
     merged = _to_plain(data)
     for text in overrides:
         keys, value = _parse_override(text)
         _merge(merged, keys, value)
     try:
         run = typing.cast(RunConfig, _build(RunConfig, merged, ""))
+        if saved:
+            return unread_kind_keys_dropped(run)
         check_kind_keys(run)
         return run
     except ConfigError as e:

@@ -1,12 +1,12 @@
-"""Where a learner's updates draw their data from, behind one interface.
+"""Where a learner's updates draw their data from.
 
-A DataSource takes in transitions, says whether an update may draw now, hands out the
-update's rows, and says how many transitions may have been inserted in all so far: workers
-are granted credit up to the smallest such limit of the run's sources, so no source is
-flooded beyond what it can use. `ReplaySource` is the off-policy one: uniform replay held at
-a samples-per-insert rate, the way Reverb's rate limiter does. `RolloutSource` is the
-on-policy one: a queue of fresh transitions per on-policy team, with a staleness bound, each
-batch used for its team's epochs and then dropped.
+Every transition goes to every source. Each source says whether an update may draw now,
+hands out the update's rows, and bounds how far the workers may run ahead: they are granted
+credit up to the smallest such limit of the run's sources (LearnerCore.insert_limit), so no
+source is flooded beyond what it can use. `ReplaySource` serves the off-policy teams: uniform
+replay held at a samples-per-insert rate, the way Reverb's rate limiter does. `RolloutSource`
+serves one on-policy team: a queue of fresh transitions with a staleness bound, each batch
+used for the team's epochs and then dropped.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import threading
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
@@ -26,23 +26,6 @@ from marl_zenoh.specs import EnvSpec
 
 Draw = tuple[Transitions, Transitions | None]
 """One update's rows: the batch, and the latest transitions where a team infers policies."""
-
-
-class DataSource(Protocol):
-    inserted: int
-    """Transitions taken in so far, in all."""
-
-    def add(self, t: Transitions) -> None: ...
-
-    def ready(self, updates: int) -> bool:
-        """Whether the next update may draw, after `updates` updates in all."""
-        ...
-
-    def draw(self) -> Draw: ...
-
-    def insert_limit(self, updates: int) -> int:
-        """How many transitions may have been inserted in all, after `updates` updates."""
-        ...
 
 
 class Prefetcher:

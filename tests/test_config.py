@@ -107,3 +107,16 @@ def test_a_scenario_version_the_installed_mpe2_lacks_names_the_one_it_has() -> N
 def test_non_finite_numbers_are_refused(key: str, value: str) -> None:
     with pytest.raises(ConfigError, match=rf"{key} must be a finite number, got -?(nan|inf)"):
         config.from_dict({}, [f"{key}={value}"])
+
+
+def test_a_saved_config_with_every_kinds_keys_loads_and_a_written_one_is_refused() -> None:
+    """Checkpoints written before each kind had its own settings hold every kind's keys in
+    [algo]; reading one drops the keys its kinds lack. A config a person writes is refused
+    for such a key, naming the kinds that have it."""
+    old = config.to_dict(config.from_dict({}))
+    old["algo"].update({"hysteresis": 1.0, "double_q": True, "alpha_lr": 3e-4,
+                        "critic_input": "all", "logit_reg": 1e-3})  # fmt: skip
+    cfg = config.from_dict(old, saved=True)
+    assert dict(cfg.algo.kind_keys) == {"logit_reg": 1e-3}
+    with pytest.raises(config.ConfigError, match=r"algo.hysteresis is a key of dqn, and no team"):
+        config.from_dict(old)
