@@ -75,7 +75,7 @@ def test_the_recorded_log_probability_is_the_learners(discrete: bool) -> None:
     obs = torch.randn(64, 4)
     out = actor(obs).detach()
     act = actor.sample(out, torch.Generator().manual_seed(0)).detach()
-    logp, entropy = actor.log_prob(out, act)
+    logp, entropy = actor.log_prob(out, act), actor.entropy(out, torch.Generator().manual_seed(1))
     if discrete:
         expected = torch.log_softmax(out, -1)[torch.arange(64), act.argmax(-1)]
         np.testing.assert_allclose(logp.detach(), expected, rtol=1e-5)
@@ -85,7 +85,10 @@ def test_the_recorded_log_probability_is_the_learners(discrete: bool) -> None:
         normal = torch.distributions.Normal(out.double(), std).log_prob(u)
         expected = (normal - torch.log(act.double() * (1 - act.double()))).sum(-1)
         np.testing.assert_allclose(logp.detach().double(), expected, rtol=1e-3, atol=1e-3)
-    assert bool((entropy > 0).all())
+    if discrete:
+        assert bool((entropy > 0).all())
+    else:  # a density on (0, 1)^5 has entropy at most 0 (the uniform's); a draw's -log p
+        assert float(entropy.mean()) < 0
 
 
 def version_rows(n: int, version: int, seed: int = 0):

@@ -23,7 +23,8 @@ unclipped surrogate's gradient is the policy gradient.
 Box actions: a = sigmoid(u), u ~ N(mean(o), exp(log_std)), u held within +-U_BOUND: a squashed
 Gaussian rather than a clipped one, because the log-density of the executed action is then
 exact (a clipped Gaussian puts mass on the bounds that its density does not see, which biases
-the gradient where MPE actions saturate). The entropy bonus is the Gaussian's, of u. Discrete
+the gradient where MPE actions saturate). The entropy bonus is that of a itself, estimated at
+one reparameterised draw (the Gaussian's, of u, grows without bound with the std). Discrete
 and MultiDiscrete actions are one categorical per component.
 """
 
@@ -111,27 +112,37 @@ class StochasticActor(nn.Module):
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.body(obs)
 
-    def log_prob(self, out: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(log pi(act|o), entropy) per row, from the network's output on o and stored actions
-        (one-hot per component, or a Box action in (0, 1))."""
+    def log_prob(self, out: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """log pi(act|o) per row, from the network's output on o and stored actions (one-hot
+        per component, or a Box action in (0, 1))."""
         if self.discrete:
             logp = out.new_zeros(len(out))
-            entropy = out.new_zeros(len(out))
             start = 0
             for n in self.segments:
                 log_sm = F.log_softmax(out[:, start : start + n], dim=-1)
                 logp = logp + (log_sm * act[:, start : start + n]).sum(-1)
-                entropy = entropy - (log_sm.exp() * log_sm).sum(-1)
                 start += n
-            return logp, entropy
+            return logp
         low = torch.sigmoid(torch.tensor(-U_BOUND))
         a = act.clamp(low, 1 - low)
         u = torch.log(a) - torch.log1p(-a)
         std = self.log_std.exp()
         normal = -0.5 * ((u - out) / std) ** 2 - self.log_std - 0.5 * math.log(2 * math.pi)
-        logp = (normal - torch.log(a) - torch.log1p(-a)).sum(-1)  # da/du = a (1 - a)
-        entropy = (self.log_std + 0.5 * math.log(2 * math.pi * math.e)).sum().expand(len(out))
-        return logp, entropy
+        return (normal - torch.log(a) - torch.log1p(-a)).sum(-1)  # da/du = a (1 - a)
+
+    def entropy(self, out: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+        """The policy's entropy per row: exact for categoricals; for a Box, of the squashed
+        action a itself, -log pi(a|o) at one reparameterised draw. (The Gaussian's entropy of u
+        would grow without bound as the std does, while a saturates at the bounds.)"""
+        if self.discrete:
+            entropy = out.new_zeros(len(out))
+            start = 0
+            for n in self.segments:
+                log_sm = F.log_softmax(out[:, start : start + n], dim=-1)
+                entropy = entropy - (log_sm.exp() * log_sm).sum(-1)
+                start += n
+            return entropy
+        return -self.log_prob(out, self.sample(out, generator))
 
     def sample(self, out: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
         """Stored-form actions drawn from the policy (one-hot, or a Box action)."""
@@ -199,7 +210,7 @@ class SampledActors(TeamPolicy):
                     continue
                 a = sample_np(actor, raw.numpy(), self.rng)
                 # the log-probability as the learner computes it from the stored action
-                logp, _ = actor.log_prob(raw, torch.from_numpy(a))
+                logp = actor.log_prob(raw, torch.from_numpy(a))
                 out.append(a)
                 self.logp.append(logp.numpy().astype(np.float32))
         return out
@@ -329,7 +340,8 @@ class PPO(TeamLearner):
         cfg = self.cfg
         actor, critic = self.actors[g], self.critics[g]
         assert isinstance(actor, StochasticActor)
-        logp, entropy = actor.log_prob(actor(d["obs"]), d["act"])
+        out = actor(d["obs"])
+        logp, entropy = actor.log_prob(out, d["act"]), actor.entropy(out, self.generator)
         policy_loss, stats = clipped_surrogate(logp, d["logp"], d["adv"], cfg.clip)
         loss = policy_loss - cfg.entropy_coef * entropy.mean()
         actor_norm = optimizer_step(self.actor_opt, loss, actor.parameters(), cfg.grad_clip)
