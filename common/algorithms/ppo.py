@@ -58,6 +58,7 @@ from marl_zenoh.specs import AgentSpec, EnvSpec
 
 U_BOUND = 8.0  # |u| of a Box action before the sigmoid: a in [3.4e-4, 1 - 3.4e-4]
 LOG_STD_INIT = -0.5
+OUTPUT_GAIN = 0.01
 
 
 @dataclass(frozen=True)
@@ -106,6 +107,13 @@ class StochasticActor(nn.Module):
         self.discrete = agent.discrete
         self.segments = agent.segments
         self.body = mlp(agent.obs_dim, agent.act_dim, hidden, layer_norm)
+        # The output layer starts near zero, so the first policy is near uniform (categorical)
+        # or centred (Box) whatever the observation (Andrychowicz et al., 2021; MAPPO's gain).
+        last = self.body[-1]
+        assert isinstance(last, nn.Linear)
+        with torch.no_grad():
+            last.weight.mul_(OUTPUT_GAIN)
+            last.bias.zero_()
         if not self.discrete:
             self.log_std = nn.Parameter(torch.full((agent.act_dim,), LOG_STD_INIT))
 
