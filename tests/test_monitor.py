@@ -121,3 +121,17 @@ def test_bad_window_is_a_clear_error() -> None:
         assert out.returncode == 2, out.stderr
         assert "--window must be a positive number of seconds" in out.stderr
         assert "Traceback" not in out.stderr
+
+
+def test_a_rollout_queue_shows_on_the_dashboard_and_the_progress_line() -> None:
+    from marl_zenoh.services.launcher import progress_line
+
+    st = {"run": "r", "state": "training", "version": 3, "updates": 2, "transitions": 6400,
+          "replay_size": 6400, "samples_per_insert": 0.0, "target_samples_per_insert": 20.0,
+          "updates_per_s": 1.0, "transitions_per_s": 3000.0, "episodes": 10, "workers": {},
+          "rejected": {}, "elapsed_s": 5.0, "env": "simple_spread_v3", "learner": "l",
+          "rollouts": {"all": {"queued": 12, "used": 6400, "dropped": {"stale": 3}}}}  # fmt: skip
+    snap = {"run": "r", "time": time.time(), "status": st, "topics": {}, "alive": {},
+            "metrics": {}}  # fmt: skip
+    assert "rollout all: queued 12  trained on 6400  stale 3" in render(snap)
+    assert progress_line(st, None).endswith("dropped 3")

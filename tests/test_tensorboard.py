@@ -135,3 +135,14 @@ def test_a_run_writes_event_files(procs, router, client, endpoint, small_config,
     metrics = (run_dir / "metrics.jsonl").read_text().splitlines()
     assert json.loads(metrics[-1])["state"] == "done"
     assert len(got["learner/updates"]) == len(metrics)
+
+
+def test_an_on_policy_teams_queue_and_metrics_have_their_tags() -> None:
+    queue = {"queued": 5, "used": 3200, "dropped": {"stale": 7}}
+    record = {"losses": {"speaker_0/clip_fraction": 0.1, "speaker_0/value_loss": 0.2,
+                         "speaker_0/actor_grad": 0.3, "all/batch_rows": 3200.0},
+              "rollouts": {"all": queue}}  # fmt: skip
+    tags = tblog.learner_scalars(record, {}, {})
+    assert tags["rollout/all/dropped_stale"] == 7 and tags["rollout/all/used"] == 3200
+    assert {"train/speaker_0/clip_fraction", "loss/speaker_0/value_loss",
+            "grad_norm/speaker_0/actor_grad", "train/all/batch_rows"} <= set(tags)  # fmt: skip

@@ -359,8 +359,8 @@ class PPO(TeamLearner):
             self.critic_opt, value_loss, critic.parameters(), cfg.grad_clip
         )
         return {**stats, "policy_loss": policy_loss.item(), "value_loss": value_loss.item(),
-                "entropy": entropy.mean().item(), "actor_grad_norm": actor_norm,
-                "critic_grad_norm": critic_norm}  # fmt: skip
+                "entropy": entropy.mean().item(), "actor_grad": actor_norm,
+                "critic_grad": critic_norm}  # fmt: skip
 
     def policy_arrays(self) -> Params:
         """One actor per member (shared ones repeated), as workers load them."""
