@@ -202,7 +202,9 @@ def progress_line(st: dict[str, Any], ev: dict[str, Any] | None) -> str:
         line += f"  rejected {sum(st['rejected'].values())}"
     queues = st.get("rollouts") or {}
     if queues:  # on-policy teams: transitions dropped as too old (or beyond the room granted)
-        dropped = sum(sum(q.get("dropped", {}).values()) for q in queues.values())
+        counts = [q.get("dropped") for q in queues.values() if isinstance(q, dict)]
+        dropped = sum(n for c in counts if isinstance(c, dict) for n in c.values()
+                      if isinstance(n, int))  # fmt: skip
         line += f"  dropped {dropped}"
     if ev:
         with contextlib.suppress(KeyError, TypeError, ValueError, AttributeError):
