@@ -170,10 +170,9 @@ class RolloutSource:
     def _keep(self, t: Transitions) -> Transitions:
         """`t` less (and counting) its rows acted too long ago, or with a version this learner
         never handed out (from before it started, or not yet made)."""
-        versions = t.version.tolist()
         latest = max(self.iteration_of, default=-1)
-        fresh = np.array([v in self.iteration_of for v in versions], np.bool_)
-        unknown = np.array([v < self.first or v > latest for v in versions], np.bool_)
+        fresh = np.isin(t.version, np.fromiter(self.iteration_of, np.int64))
+        unknown = (t.version < self.first) | (t.version > latest)
         self._count("unknown_version", int(unknown.sum()))
         self._count("stale", int((~fresh & ~unknown).sum()))
         return t if fresh.all() else select(t, np.flatnonzero(fresh))

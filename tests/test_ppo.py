@@ -12,7 +12,7 @@ import torch
 from marl_zenoh import MAPPO, MARL, Frozen, config
 from marl_zenoh.algorithms.ppo import StochasticActor, clipped_surrogate, gae, value_error
 from marl_zenoh.config import ConfigError
-from marl_zenoh.learner import LearnerCore, Schedule, learn
+from marl_zenoh.learner import LearnerCore, learn
 from marl_zenoh.replay import Transitions
 from marl_zenoh.sources import RolloutSource, chains
 from marl_zenoh.specs import AgentSpec, EnvSpec, env_spec
@@ -173,8 +173,8 @@ def test_a_mixed_run_trains_both_families_from_their_own_sources() -> None:
     assert any("listener_0/critic_loss" in m for m in seen)
     stats = core.rollout_stats()["speaker"]
     assert stats["used"] >= 200 * core.learners[0].updates and stats["dropped"] == {}
-    # every iteration's new policy is handed out at once: the schedule says so
-    assert Schedule(core).update_due() == core.ready()
+    # each iteration's policy was handed out at once: the queue heard of the latest one
+    assert core.rollouts[0].iterations == core.learners[0].updates
 
 
 def test_a_saved_mappo_system_loads_evaluates_and_plays_frozen(tmp_path: Path) -> None:
