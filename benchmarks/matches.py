@@ -21,8 +21,10 @@ better).
 
 --ensemble K gives every trained team K sub-policies (algo.ensemble; evaluation draws one per
 episode, or --sub-policy k plays sub-policy k); --infer turns on algo.infer_policies for the
-maddpg teams (ddpg's critic sees no one to infer). --set passes any other override to the
-training runs, e.g. --set learner.learning_starts=2000 for a short check.
+maddpg teams (ddpg's critic sees no one to infer). --kind-set mappo.epochs=10 sets a roster
+key on every side of that kind (a kind's own settings, which the other kind may not have).
+--set passes any other override to the training runs, e.g. --set learner.learning_starts=2000
+for a short check.
 """
 
 from __future__ import annotations
@@ -82,6 +84,7 @@ def train(a: argparse.Namespace, sides: tuple[str, str], kinds: tuple[str, str],
         overrides.append(f"roster.{side}.kind={kind}")
         if a.infer and kind == "maddpg":
             overrides.append(f"roster.{side}.infer_policies=true")
+        overrides += [f"roster.{side}.{kv}" for k, kv in a.kind_set if k == kind]
     if a.ensemble > 1:
         overrides.append(f"algo.ensemble={a.ensemble}")
     overrides += a.set
@@ -159,6 +162,10 @@ def main() -> int:
     ap.add_argument("--set", action="append", default=[], help="config override (repeatable)")
     ap.add_argument("--kinds", default="maddpg,ddpg", help="the two kinds compared")
     ap.add_argument(
+        "--kind-set", action="append", default=[], metavar="KIND.KEY=VALUE",
+        help="a roster setting for every side of KIND, e.g. mappo.epochs=10",
+    )  # fmt: skip
+    ap.add_argument(
         "--runs", default="", help="role assignments, e.g. ddpg-vs-maddpg (default all)"
     )
     ap.add_argument("--evaluate-only", action="store_true",
@@ -168,6 +175,14 @@ def main() -> int:
     if len(pair) != 2 or pair[0] == pair[1]:
         print(f"--kinds: two different kinds, not {a.kinds!r}", file=sys.stderr)
         return 2
+    kind_set = [tuple(x.split(".", 1)) for x in a.kind_set]
+    wrong = [x for x, k in zip(a.kind_set, kind_set, strict=True)
+             if len(k) != 2 or k[0] not in pair or "=" not in k[1]]  # fmt: skip
+    if wrong:
+        print(f"--kind-set: {', '.join(wrong)}: give KIND.KEY=VALUE with KIND one of --kinds",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    a.kind_set = kind_set
     if a.minutes <= 0 or a.ensemble < 1 or a.workers < 1:
         print("--minutes, --ensemble and --workers must be positive", file=sys.stderr)
         return 2
