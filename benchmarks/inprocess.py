@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from marl_zenoh import MARL, ConfigError, config
-from marl_zenoh.evaluation import result_line
+from marl_zenoh.report import result_line
 
 
 def perfect_speaker(obs: np.ndarray) -> int:

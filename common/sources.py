@@ -55,7 +55,8 @@ class ReplaySource:
     """Uniform replay at learner.samples_per_insert: an update draws while the samples drawn
     (batch_size per update) stay within samples_per_insert times the transitions inserted past
     learning_starts, and inserts may run insert_slack ahead of what that ratio allows. With no
-    team to train, data is only counted and workers run free.
+    team to train from it (only on-policy or fixed kinds), data is only counted, not stored,
+    and workers run free of its ratio.
 
     `infers`: also draw batch_size rows of the last algo.infer_window transitions, for the
     teams that infer the others' policies."""
@@ -73,8 +74,9 @@ class ReplaySource:
         self.prefetcher = Prefetcher(self.sample, self.lock) if cfg.learner.prefetch else None
 
     def add(self, t: Transitions) -> None:
-        with self.lock:
-            self.replay.add(t)
+        if self.trains:
+            with self.lock:
+                self.replay.add(t)
         self.inserted += len(t)
 
     def sample(self) -> Draw:

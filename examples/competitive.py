@@ -17,7 +17,7 @@ import time
 import mpe2.simple_adversary_v3 as adversary
 
 from marl_zenoh import DDPG, MADDPG, MARL
-from marl_zenoh.evaluation import result_line
+from marl_zenoh.report import result_line
 
 
 def main() -> None:

@@ -21,7 +21,7 @@ import mpe2.simple_speaker_listener_v4 as speaker_listener
 import numpy as np
 
 from marl_zenoh import DQN, MADDPG, MARL
-from marl_zenoh.evaluation import result_line
+from marl_zenoh.report import result_line
 
 
 def main() -> None:

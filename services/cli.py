@@ -322,9 +322,10 @@ def _eval_checkpoint(a: argparse.Namespace) -> int:
     """`marl eval --checkpoint`: evaluate once without noise, print a table (or with --json one
     JSON object), and with --render write the episode on the first seed as a GIF."""
     from marl_zenoh import checkpoint
-    from marl_zenoh.evaluation import evaluate, table
+    from marl_zenoh.evaluation import evaluate
     from marl_zenoh.learner import policy_from_checkpoint
     from marl_zenoh.render import check_gif_path, render_env, render_episode
+    from marl_zenoh.report import table
 
     if a.episodes is not None and a.episodes < 1:
         raise ConfigError(f"--episodes must be >= 1, got {a.episodes}")

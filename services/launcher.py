@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from marl_zenoh import bus, wire
-from marl_zenoh.evaluation import summary
+from marl_zenoh.report import summary
 from marl_zenoh.services.runtime import PARENT_ENV, OncePerReason, StopFlag, load_secret, log
 
 SECRET_FILE = "run.secret"  # in the run dir, mode 0600: what a hand-started process needs
@@ -191,11 +191,13 @@ def returns_text(st: dict[str, Any]) -> str:
 def progress_line(st: dict[str, Any], ev: dict[str, Any] | None) -> str:
     alive = sum(w["alive"] for w in st["workers"].values())
     gaps = sum(w["gaps"] for w in st["workers"].values())
+    # The replay ratio only where some team trains from replay.
+    spi = f"spi {st['samples_per_insert']:.1f}  " if st.get("replay_trains") is not False else ""
     line = (
         f"[{st['elapsed_s']:7.1f}s] {st['state']:<8} steps {st['transitions']:>9} "
         f"({st['transitions_per_s']:>7.0f}/s)  "
         f"updates {st['updates']:>7} ({st['updates_per_s']:>5.1f}/s)"
-        f"  v{st['version']}  spi {st['samples_per_insert']:.1f}  "
+        f"  v{st['version']}  {spi}"
         f"{returns_text(st)}  workers {alive}  gaps {gaps}"
     )
     if st["rejected"]:

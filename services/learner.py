@@ -431,6 +431,7 @@ class Learner:
             "updates": core.updates,
             "transitions": inserted,
             "replay_size": replay_size,
+            "replay_trains": core.source.trains,  # false: only on-policy or fixed teams
             "samples_per_insert": round(core.achieved_ratio(), 3),
             "target_samples_per_insert": self.cfg.learner.samples_per_insert,
             "learning_starts": self.cfg.learner.learning_starts,

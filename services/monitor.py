@@ -24,7 +24,7 @@ from rich.text import Text
 
 from marl_zenoh import bus, wire
 from marl_zenoh.config import ConfigError
-from marl_zenoh.evaluation import summary
+from marl_zenoh.report import summary
 from marl_zenoh.services.runtime import OncePerReason, StopFlag
 
 MAX_METRICS_SOURCES = 1024  # metrics keys remembered; more are counted, not kept
@@ -167,13 +167,16 @@ def _learner(st: dict[str, Any]) -> list[RenderableType]:
     lines.append(str(st["state"]), style=state_style)
     lines.append(f"  elapsed {_num(st['elapsed_s'], '.0f')} s  env {st['env']}"
                  f"  weights v{st['version']}\n")  # fmt: skip
+    replay = (  # only where some team trains from replay
+        f"  replay {st['replay_size']}  spi {_num(st['samples_per_insert'], '.2f')}"
+        f" (target {_num(st['target_samples_per_insert'], 'g')})"
+        if st.get("replay_trains") is not False
+        else ""
+    )
     lines.append(
         f"updates {st['updates']} ({_num(st['updates_per_s'], '.1f')}/s)"
         f"  steps {st['transitions']} ({_num(st['transitions_per_s'], '.0f')}/s)"
-        f"  replay {st['replay_size']}"
-        f"  spi {_num(st['samples_per_insert'], '.2f')}"
-        f" (target {_num(st['target_samples_per_insert'], 'g')})"
-        f"  episodes {st['episodes']}\n"
+        f"{replay}  episodes {st['episodes']}\n"
     )
     rollouts = st.get("rollouts")
     for team, q in rollouts.items() if isinstance(rollouts, dict) else ():

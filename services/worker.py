@@ -22,8 +22,9 @@ import torch
 from marl_zenoh import bus, tblog, wire
 from marl_zenoh.algorithms import registry
 from marl_zenoh.config import ConfigError, RunConfig
-from marl_zenoh.evaluation import evaluate, summary
+from marl_zenoh.evaluation import evaluate
 from marl_zenoh.replay import Transitions, concat, select
+from marl_zenoh.report import summary
 from marl_zenoh.rollout import EVALUATE, JointPolicy, Rollout, VectorEnv, env_seeds, joint_policy
 from marl_zenoh.roster import Team, digest, resolve
 from marl_zenoh.services.runtime import OncePerReason, StopFlag, incarnation, load_secret, log

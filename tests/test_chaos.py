@@ -60,12 +60,15 @@ def test_sigstopped_worker_costs_only_its_share(procs, router, client, endpoint,
         # Status keeps answering and updates go on while w0 is stopped; w0 is marked gone
         # once it has held credit silently for worker_timeout_s (2 s).
         worst, gone_after, before = 0.0, None, st["updates"]
+        # Until w0 is marked gone and w1 alone has fed 100 more updates, or 8 s.
         while time.monotonic() - stopped < 8.0:
             t = time.monotonic()
             st = status(client)
             worst = max(worst, time.monotonic() - t if st else 99.0)
             if st and gone_after is None and not st["workers"]["w0"]["alive"]:
                 gone_after = time.monotonic() - stopped
+            if gone_after is not None and st and st["updates"] - before > 100:
+                break
         updates_during = st["updates"] - before
     finally:
         os.kill(w0.popen.pid, signal.SIGCONT)
@@ -143,12 +146,15 @@ def test_partitioned_worker_costs_only_its_share(procs, netns, small_config, tmp
         cut_at, before = time.monotonic(), st["updates"]
         worst, gone_after = 0.0, None
         try:
+            # Until the learner has dropped the cut worker and trained on without it, or 12 s.
             while time.monotonic() - cut_at < 12.0:
                 t = time.monotonic()
                 st = status(session)
                 worst = max(worst, time.monotonic() - t if st else 99.0)
                 if st and gone_after is None and not st["workers"]["cut"]["alive"]:
                     gone_after = time.monotonic() - cut_at
+                if gone_after is not None and st and st["updates"] - before > 150:
+                    break
         finally:
             _sh("ip", "netns", "exec", ns, "ip", "link", "set", dev, "up")
         assert worst < 1.0, f"a status query took {worst:.2f} s during the cut"

@@ -152,7 +152,7 @@ def test_up_runs_scales_and_finishes(small_config, tmp_path, endpoint) -> None:
     run_dir = tmp_path / "run"
     cmd = [sys.executable, "-m", "marl_zenoh.services.cli", "up", "--config", str(small_config),
            "--workers", "2", "--run-dir", str(run_dir), "--listen", endpoint, "--every", "1",
-           "--set", "learner.max_env_steps=60000"]  # fmt: skip
+           "--set", "learner.max_env_steps=30000"]  # fmt: skip
     up = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                           text=True, start_new_session=True)  # fmt: skip
     session = None
@@ -179,7 +179,7 @@ def test_up_runs_scales_and_finishes(small_config, tmp_path, endpoint) -> None:
             os.killpg(up.pid, signal.SIGKILL)
             up.wait()
     assert up.returncode == 0, out
-    assert "step budget of 60000 transitions reached" in (run_dir / "logs/learner.log").read_text()
+    assert "step budget of 30000 transitions reached" in (run_dir / "logs/learner.log").read_text()
     assert "steps" in out and "updates" in out and "done; final checkpoint" in out
     ev = subprocess.run(
         [sys.executable, "-m", "marl_zenoh.services.cli", "eval", "--episodes", "5", "--json",

@@ -134,4 +134,9 @@ def test_a_rollout_queue_shows_on_the_dashboard_and_the_progress_line() -> None:
     snap = {"run": "r", "time": time.time(), "status": st, "topics": {}, "alive": {},
             "metrics": {}}  # fmt: skip
     assert "rollout all: queued 12  trained on 6400  stale 3" in render(snap)
-    assert progress_line(st, None).endswith("dropped 3")
+    assert progress_line(st, None).endswith("dropped 3") and " spi 0.0 " in progress_line(st, None)
+    assert "replay 6400  spi 0.00" in render(snap)
+    # with no team training from replay, neither shows the replay or its ratio
+    st["replay_trains"] = False
+    assert " spi " not in progress_line(st, None)
+    assert " spi " not in render(snap) and "replay 6400" not in render(snap)

@@ -210,6 +210,8 @@ def test_a_resumed_core_refuses_rows_of_the_old_incarnation(tmp_path: Path) -> N
     old.version[:] = again.version
     again.add(old)
     assert again.ready()
+    # no team trains from replay: the rows are counted, never stored there
+    assert again.inserted == 200 and len(again.replay) == 0
 
 
 @pytest.mark.learning
