@@ -207,6 +207,8 @@ def _array(raw: Any, key: str, dtype: str, shape: tuple[int, ...], finite: bool)
 MAX_ABS_REWARD = 1e6
 MAX_ABS_RETURN = 1e9
 MAX_ABS_OBS = 1e6  # the default of env.obs_bound
+# An acting policy's log-probability of its action: far inside this for any real policy.
+MAX_ABS_LOGP = 1e3
 
 
 def row_defects(
@@ -214,8 +216,8 @@ def row_defects(
 ) -> tuple[np.ndarray, dict[str, int]]:
     """Which rows a learner takes (a mask), and the rest counted by reason: a non-finite
     number, an observation beyond obs_bound, a reward beyond MAX_ABS_REWARD, an action outside
-    the stored form's [0, 1]. Workers drop the bad rows before sending; the learner refuses a
-    message holding any."""
+    the stored form's [0, 1], a log-probability beyond MAX_ABS_LOGP. Workers drop the bad rows
+    before sending; the learner refuses a message holding any."""
     good = np.ones(len(t), np.bool_)
     counts: dict[str, int] = {}
 
@@ -228,7 +230,7 @@ def row_defects(
     for per_agent in (t.obs, t.next_obs, t.act):
         for x in per_agent:
             flag("non_finite", ~np.isfinite(x).all(axis=1))
-    for r in t.rew:
+    for r in (*t.rew, *t.logp):
         flag("non_finite", ~np.isfinite(r))
     for per_agent in (t.obs, t.next_obs):
         for x in per_agent:
@@ -237,6 +239,8 @@ def row_defects(
         flag("rew_bound", np.abs(r) > MAX_ABS_REWARD)
     for a in t.act:
         flag("act_range", ((a < 0.0) | (a > 1.0)).any(axis=1))
+    for lp in t.logp:
+        flag("logp_bound", np.abs(lp) > MAX_ABS_LOGP)
     return good, counts
 
 
@@ -359,6 +363,9 @@ def _decode_rows(
             raise WireError("bad_value", f"{a.name}.act outside [0, 1]")
         if rew.size and np.abs(rew).max() > MAX_ABS_REWARD:
             raise WireError("bad_value", f"{a.name}.rew beyond {MAX_ABS_REWARD:g}")
+    for a, lp in zip(spec.agents, t.logp, strict=True):
+        if lp.size and np.abs(lp).max() > MAX_ABS_LOGP:
+            raise WireError("bad_value", f"{a.name}.logp beyond {MAX_ABS_LOGP:g}")
     for a, obs, nxt in zip(spec.agents, t.obs, t.next_obs, strict=True):
         if obs.size and max(np.abs(obs).max(), np.abs(nxt).max()) > obs_bound:
             raise WireError("obs_bound", f"{a.name} observations beyond {obs_bound:g}")

@@ -3,6 +3,7 @@ bound and chains, their settings, and a short learning check on a toy env."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -57,6 +58,12 @@ def test_the_clipped_surrogate_by_hand() -> None:
     assert stats["approx_kl"] == pytest.approx(expected_kl)
     plain, _ = clipped_surrogate(torch.log(ratio), logp_old, adv, clip=0.0)
     assert plain.item() == pytest.approx(-(0.5 - 0.9 + 1.1 + 1.5) / 4)
+    # a recorded log-probability far off (a rogue row): the ratio is bounded, the loss finite
+    logp = torch.zeros(2, requires_grad=True)
+    far, stats = clipped_surrogate(logp, torch.tensor([-900.0, 900.0]), -torch.ones(2), 0.2)
+    far.backward()
+    assert torch.isfinite(far) and math.isfinite(stats["approx_kl"])
+    assert torch.isfinite(logp.grad).all()
 
 
 def test_value_clipping_takes_the_larger_error() -> None:

@@ -126,14 +126,18 @@ def test_bad_rows_are_found_and_told_apart() -> None:
     t.obs[0][1, 0] = np.nan
     t.next_obs[1][2, 1] = 2e6
     t.rew[1][3] = 5e6
+    t.logp[0][4] = -1e30
     good, counts = wire.row_defects(t, obs_bound=1e6)
-    assert good.tolist() == [True, False, False, False, True, True]
-    assert counts == {"non_finite": 1, "obs_bound": 1, "rew_bound": 1}
+    assert good.tolist() == [True, False, False, False, False, True]
+    assert counts == {"non_finite": 1, "obs_bound": 1, "rew_bound": 1, "logp_bound": 1}
     clean = wire.TransitionMsg("w", "i", 0, 0, select(t, good), [], 1, ("", 0))
     data = wire.encode_transitions(clean)
-    assert len(wire.decode_transitions(data, spec, 1e6).transitions) == 3
+    assert len(wire.decode_transitions(data, spec, 1e6).transitions) == 2
     with pytest.raises(wire.WireError, match=r"observations beyond 0\.5"):
         wire.decode_transitions(data, spec, obs_bound=0.5)
+    rogue = wire.TransitionMsg("w", "i", 0, 0, select(t, slice(4, 5)), [], 1, ("", 0))
+    with pytest.raises(wire.WireError, match=r"a\.logp beyond 1000"):
+        wire.decode_transitions(wire.encode_transitions(rogue), spec, 1e6)
 
 
 def test_non_finite_weights_are_never_handed_out_or_saved(tmp_path: Path) -> None:

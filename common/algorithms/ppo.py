@@ -59,6 +59,9 @@ from marl_zenoh.specs import AgentSpec, EnvSpec
 U_BOUND = 8.0  # |u| of a Box action before the sigmoid: a in [3.4e-4, 1 - 3.4e-4]
 LOG_STD_INIT = -0.5
 OUTPUT_GAIN = 0.01
+# |log r| at most this in the surrogate: a ratio past e^20 means the acting policy's recorded
+# log-probability is far off (a rogue or corrupted row), and exp would overflow to inf.
+LOG_RATIO_BOUND = 20.0
 
 
 @dataclass(frozen=True)
@@ -409,7 +412,7 @@ def clipped_surrogate(
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """-mean(min(r A, clip(r, 1 - clip, 1 + clip) A)), r = exp(logp - logp_old) (clip 0: the
     unclipped -mean(r A)); with the clipped fraction and the approximate KL (Schulman's k3)."""
-    log_ratio = logp - logp_old
+    log_ratio = (logp - logp_old).clamp(-LOG_RATIO_BOUND, LOG_RATIO_BOUND)
     ratio = log_ratio.exp()
     if clip > 0:
         surrogate = torch.min(ratio * adv, ratio.clamp(1 - clip, 1 + clip) * adv)
