@@ -261,13 +261,13 @@ def encode_transitions(m: TransitionMsg) -> bytes:
         "most": m.most,
         "credit": [m.credit[0], m.credit[1]],
     }
+    # A field with a default is left out where every row holds it (e.g. the log-probabilities
+    # of a team whose kind records none): the decoder fills the default back, so nothing is lost.
     for f in FIELDS:
         value = getattr(t, f.name)
-        if f.per_agent:
-            for i in range(n_agents):
-                agents[i][f.name] = np.ascontiguousarray(value[i], f.dtype).tobytes()
-        else:
-            obj[f.name] = np.ascontiguousarray(value, f.dtype).tobytes()
+        for where, a in zip(agents, value, strict=True) if f.per_agent else [(obj, value)]:
+            if f.default is None or (a != f.default).any():
+                where[f.name] = np.ascontiguousarray(a, f.dtype).tobytes()
     return _pack(obj)
 
 

@@ -128,9 +128,10 @@ def test_malformed_fields_are_refused_with_a_reason(name: str) -> None:
 
 
 def test_transitions_without_steps_are_one_step() -> None:
-    """A worker from before n-step returns sends no steps: its transitions span one step."""
+    """Steps are left out where all are 1 (and a worker from before n-step returns sends none):
+    such transitions span one step."""
     obj = _valid_obj()
-    del obj["steps"]
+    assert "steps" not in obj
     out = wire.decode_transitions(msgpack.packb(obj), SPEC)
     assert out.transitions.steps.tolist() == [1, 1, 1, 1]
 
@@ -194,3 +195,16 @@ def test_json_codec() -> None:
     # never NaN on the wire (JSON has none): non-finite numbers go as null
     assert wire.decode_json(wire.encode_json({"x": float("nan"), "y": [float("inf"), 1.0]})) == {
         "x": None, "y": [None, 1.0]}  # fmt: skip
+
+
+def test_a_field_at_its_default_everywhere_is_left_out_and_restored() -> None:
+    t = random_transitions(5, SPEC, 3)
+    t.logp[0][:] = 0.0  # agent a's kind records no log-probabilities
+    t.logp[1][:] = np.float32(-1.5)
+    t.env[:] = 0
+    obj = msgpack.unpackb(wire.encode_transitions(wire.TransitionMsg("w", "i", 0, 0, t, [])))
+    assert "logp" not in obj["agents"][0] and "logp" in obj["agents"][1] and "env" not in obj
+    assert "obs" in obj["agents"][0]  # a field without a default is always sent
+    out = wire.decode_transitions(msgpack.packb(obj), SPEC).transitions
+    assert out.logp[0].tolist() == [0.0] * 5 and out.logp[1].tolist() == [-1.5] * 5
+    assert out.env.dtype == t.env.dtype and out.env.tolist() == [0] * 5
