@@ -1,9 +1,12 @@
 """The code's shape, checked: no import cycle among the package's modules (imports inside
-functions included), and no module past MAX_LINES without its reason at the top."""
+functions included), no module past MAX_LINES without its reason at the top, and no torch in
+the processes that only supervise."""
 
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 from tests.conftest import ROOT
@@ -86,3 +89,14 @@ def test_long_modules_say_why_at_the_top() -> None:
             if "Long because" not in doc:
                 long[name] = len(lines)
     assert not long, f"over {MAX_LINES} lines without 'Long because ...' in the docstring: {long}"
+
+
+def test_the_supervisor_and_the_monitor_start_without_torch() -> None:
+    """`marl up`'s own process, `marl monitor` and `marl scale` only supervise and read the bus:
+    importing torch would add seconds to every start."""
+    code = ("import sys, marl_zenoh.services.launcher, marl_zenoh.services.monitor, "
+            "marl_zenoh.services.cli; print('torch' in sys.modules)")  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=ROOT, timeout=60)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False", "torch is imported by the supervisor"
