@@ -151,26 +151,26 @@ def test_monitor_once_json(procs, router, client, endpoint, small_config, tmp_pa
 def test_up_runs_scales_and_finishes(small_config, tmp_path, endpoint) -> None:
     run_dir = tmp_path / "run"
     cmd = [sys.executable, "-m", "marl_zenoh.services.cli", "up", "--config", str(small_config),
-           "--workers", "2", "--run-dir", str(run_dir), "--listen", endpoint, "--every", "1",
+           "--workers", "1", "--run-dir", str(run_dir), "--listen", endpoint, "--every", "1",
            "--set", "learner.max_env_steps=30000"]  # fmt: skip
     up = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                           text=True, start_new_session=True)  # fmt: skip
     session = None
     try:
         session = bus.open_client(bus.Link((endpoint,), wait_s=30))
-        workers_where(session, lambda s: len(s["workers"]) == 2, "two workers")
+        workers_where(session, lambda s: len(s["workers"]) == 1, "the first worker")
         # `marl up` made the run's secret; an operator signs with it (run.secret, mode 0600).
         secret = run_dir / "run.secret"
         assert secret.stat().st_mode & 0o077 == 0
         scale = subprocess.run(
-            [sys.executable, "-m", "marl_zenoh.services.cli", "scale", "3", "--connect", endpoint],
+            [sys.executable, "-m", "marl_zenoh.services.cli", "scale", "2", "--connect", endpoint],
             cwd=ROOT, capture_output=True, text=True, timeout=60,
             env={**os.environ, "MARL_RUN_SECRET_FILE": str(secret)},
         )  # fmt: skip
         assert scale.returncode == 0, scale.stderr
-        st = workers_where(session, lambda s: sum(w["alive"] for w in s["workers"].values()) == 3,
-                           "a third worker after `marl scale 3`")  # fmt: skip
-        assert "w2" in st["workers"]
+        st = workers_where(session, lambda s: sum(w["alive"] for w in s["workers"].values()) == 2,
+                           "a second worker after `marl scale 2`")  # fmt: skip
+        assert "w1" in st["workers"]
         out, _ = up.communicate(timeout=120)
     finally:
         if session is not None:

@@ -72,7 +72,8 @@ def small_rollouts(path: Path) -> list[str]:
 @pytest.mark.parametrize("config", CONFIGS, ids=[c.stem for c in CONFIGS])
 def test_every_shipped_config_trains_through_up(config: Path, tmp_path: Path, endpoint: str):
     run_dir = tmp_path / "run"
-    extra = small_rollouts(config)
+    # One sample per transition: a few updates of every team are the point, not many.
+    extra = ["--set", "learner.samples_per_insert=1.0", *small_rollouts(config)]
     proc = up(config, run_dir, endpoint, "--set", "learner.max_env_steps=2500", *extra)
     out = finish(proc)
     assert proc.returncode == 0, out
