@@ -296,9 +296,12 @@ def _scale(a: argparse.Namespace) -> int:
             "`marl up` printed?"
         )
     else:
+        # The answer travels DROP like all control: a launcher may have scaled and its answer
+        # been lost, and asking again for the same N is harmless (it answers "now has N").
         why = (
             f"no launcher of run {a.run!r} answered within {a.timeout:g} s: is `marl up --run "
-            f"{a.run}` running behind {', '.join(a.connect)}?"
+            f"{a.run}` running behind {', '.join(a.connect)}? (If it is, run the same command "
+            "again: asking twice for N workers is harmless.)"
         )
     print(f"marl scale: error: {why}", file=sys.stderr)
     return 1
