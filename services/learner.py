@@ -44,7 +44,8 @@ CREDIT_HEARTBEAT_S = 1.0
 # The latest weights again, for a worker whose copy was dropped (DROP: see common/bus.py).
 WEIGHTS_HEARTBEAT_S = 2.0
 STOP_REPEATS = 5  # copies of ctl/stop at the end of a run ...
-STOP_EVERY_S = 0.25  # ... this far apart
+STOP_EVERY_S = 0.25  # ... this far apart, while someone may still be listening
+STOP_POLL_S = 0.05
 
 
 class Inbox:
@@ -554,14 +555,30 @@ class Learner:
 
     def send_stop(self) -> None:
         # ctl/stop is DROP like all control (no stalled worker may hold the learner), so it goes
-        # out STOP_REPEATS times over about a second: a queue full for a moment loses one copy,
-        # not the message. Workers take the first and ignore the rest.
+        # out up to STOP_REPEATS times over about a second: a queue full for a moment loses one
+        # copy, not the message. Workers take the first and ignore the rest; once no worker or
+        # evaluator token is left, nobody is listening and the repeats end.
         stop_msg = wire.encode_json({"reason": self.done_reason or "stopped",
                                      "learner": self.incarnation})  # fmt: skip
-        for i in range(STOP_REPEATS):
-            if i:
-                time.sleep(STOP_EVERY_S)
+        for _ in range(STOP_REPEATS):
             self.put(self.stop_pub, self.keys.ctl("stop"), stop_msg)
+            deadline = time.monotonic() + STOP_EVERY_S
+            while self.listeners_left():
+                if time.monotonic() >= deadline:
+                    break
+                time.sleep(STOP_POLL_S)
+            else:
+                return
+
+    def listeners_left(self) -> bool:
+        """Whether a worker's or evaluator's token is still there (True when it cannot tell)."""
+        try:
+            return any(
+                bus.alive_now(self.session, self.keys.alive_role(role), timeout_s=STOP_POLL_S)
+                for role in ("worker", "evaluator")
+            )
+        except Exception:  # a closing or cut session: repeat as if someone were there
+            return True
 
     def _loop(self, stop: StopFlag, metrics_file: Any) -> None:
         lc = self.cfg.learner

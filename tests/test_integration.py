@@ -149,10 +149,12 @@ def test_monitor_once_json(procs, router, client, endpoint, small_config, tmp_pa
 
 
 def test_up_runs_scales_and_finishes(small_config, tmp_path, endpoint) -> None:
+    """`marl up`, `marl scale 2` with the run's secret, then Ctrl-C: the final checkpoint scores
+    under `marl eval`. (A step budget's clean end is in test_mixed's shipped configs.)"""
     run_dir = tmp_path / "run"
     cmd = [sys.executable, "-m", "marl_zenoh.services.cli", "up", "--config", str(small_config),
-           "--workers", "1", "--run-dir", str(run_dir), "--listen", endpoint, "--every", "1",
-           "--set", "learner.max_env_steps=30000"]  # fmt: skip
+           "--workers", "1", "--run-dir", str(run_dir), "--listen", endpoint,
+           "--every", "1"]  # fmt: skip
     up = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                           text=True, start_new_session=True)  # fmt: skip
     session = None
@@ -171,6 +173,7 @@ def test_up_runs_scales_and_finishes(small_config, tmp_path, endpoint) -> None:
         st = workers_where(session, lambda s: sum(w["alive"] for w in s["workers"].values()) == 2,
                            "a second worker after `marl scale 2`")  # fmt: skip
         assert "w1" in st["workers"]
+        up.send_signal(signal.SIGINT)  # a terminal's Ctrl-C reaches the launcher alone
         out, _ = up.communicate(timeout=120)
     finally:
         if session is not None:
@@ -178,9 +181,9 @@ def test_up_runs_scales_and_finishes(small_config, tmp_path, endpoint) -> None:
         if up.poll() is None:
             os.killpg(up.pid, signal.SIGKILL)
             up.wait()
-    assert up.returncode == 0, out
-    assert "step budget of 30000 transitions reached" in (run_dir / "logs/learner.log").read_text()
-    assert "steps" in out and "updates" in out and "done; final checkpoint" in out
+    assert up.returncode == 130, out
+    assert "stopped: signal SIGINT" in (run_dir / "logs/learner.log").read_text()
+    assert "steps" in out and "updates" in out and "stopped by signal; final checkpoint" in out
     ev = subprocess.run(
         [sys.executable, "-m", "marl_zenoh.services.cli", "eval", "--episodes", "5", "--json",
          "--checkpoint", str(run_dir / "checkpoint.pt")],

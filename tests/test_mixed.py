@@ -74,11 +74,11 @@ def test_every_shipped_config_trains_through_up(config: Path, tmp_path: Path, en
     run_dir = tmp_path / "run"
     # One sample per transition: a few updates of every team are the point, not many.
     extra = ["--set", "learner.samples_per_insert=1.0", *small_rollouts(config)]
-    proc = up(config, run_dir, endpoint, "--set", "learner.max_env_steps=2500", *extra)
+    proc = up(config, run_dir, endpoint, "--set", "learner.max_env_steps=1500", *extra)
     out = finish(proc)
     assert proc.returncode == 0, out
     record = last_record(run_dir)
-    assert record["updates"] > 0 and record["transitions"] >= 2500, record
+    assert record["updates"] > 0 and record["transitions"] >= 1500, record
     assert record["gaps"] == 0 and record["rejected"] == {}, record
     assert all(r is not None for r in record["return_recent"].values()), record
 

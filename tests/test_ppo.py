@@ -95,7 +95,7 @@ def test_the_recorded_log_probability_is_the_learners(discrete: bool) -> None:
     if discrete:
         assert bool((entropy > 0).all())
     else:  # a density on (0, 1)^5 has entropy at most 0 (the uniform's); a draw's -log p
-        assert float(entropy.mean()) < 0
+        assert float(entropy.detach().mean()) < 0
 
 
 def version_rows(n: int, version: int, seed: int = 0):

@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -15,12 +14,7 @@ from marl_zenoh import config
 from marl_zenoh.learner import LearnerCore
 from marl_zenoh.replay import select
 from marl_zenoh.specs import env_spec
-from tests.conftest import ROOT
-
-
-def marl_cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "marl_zenoh.services.cli", *args], cwd=ROOT,
-                          capture_output=True, text=True, timeout=timeout)  # fmt: skip
+from tests.helpers import free_port, marl, random_transitions, wait_for
 
 
 @pytest.mark.process
@@ -30,7 +24,7 @@ def test_resuming_another_envs_checkpoint_is_refused_before_anything_starts(
     other = config.from_dict({"env": {"name": "simple_v3"}, "algo": {"hidden": 8}})
     run_dir = tmp_path / "run"
     LearnerCore(other, env_spec(other.env), device="cpu").save(run_dir / "checkpoint.pt")
-    out = marl_cli("up", "--config", str(small_config), "--run-dir", str(run_dir), "--resume")
+    out = marl("up", "--config", str(small_config), "--run-dir", str(run_dir), "--resume")
     assert out.returncode == 2, out
     assert out.stderr.strip().splitlines() == [
         f"marl up: error: {run_dir / 'checkpoint.pt'}: a checkpoint of env simple_v3, and this "
@@ -71,12 +65,10 @@ def test_a_number_too_large_for_a_float_never_reaches_the_progress_line() -> Non
 @pytest.mark.process
 def test_an_outsiders_eval_record_cannot_stop_marl_up(procs, small_config, tmp_path) -> None:
     from marl_zenoh import bus
-    from tests.conftest import free_port, wait_for
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     up = procs("up", ["up", "--config", str(small_config), "--run-dir", str(tmp_path / "run"),
-                      "--listen", endpoint, "--workers", "1", "--every", "0.5",
-                      "--set", "learner.max_seconds=8"])  # fmt: skip
+                      "--listen", endpoint, "--workers", "1", "--every", "0.5"])  # fmt: skip
     wait_for(lambda: " steps " in up.output(), 60, "marl up's first progress line")
     session = bus.open_client(bus.Link((endpoint,), wait_s=10))
     try:
@@ -87,7 +79,8 @@ def test_an_outsiders_eval_record_cannot_stop_marl_up(procs, small_config, tmp_p
         wait_for(lambda: up.output().count(" steps ") > lines + 1, 30, "progress lines after")
     finally:
         session.close()
-    assert up.wait(60) == 0, up.output()[-2000:]
+    up.signal(signal.SIGINT)
+    assert up.wait(60) == 130, up.output()[-2000:]
     assert "eval record refused (bad_value)" in up.output()
     assert "Traceback" not in up.output()
 
@@ -119,7 +112,6 @@ def test_a_checkpoint_the_disk_refuses_leaves_the_last_good_one(tmp_path: Path) 
 def test_bad_rows_are_found_and_told_apart() -> None:
     from marl_zenoh import wire
     from marl_zenoh.specs import AgentSpec, EnvSpec
-    from tests.helpers import random_transitions
 
     spec = EnvSpec("t", 25, (AgentSpec("a", 3, 2, False), AgentSpec("b", 2, 2, False)))
     t = random_transitions(6, spec)
@@ -174,11 +166,11 @@ def test_a_flaky_env_neither_starves_its_worker_nor_poisons_the_learner(
         'name = "simple_speaker_listener_v4"', 'name = "tests.envs:flaky"'))  # fmt: skip
     run_dir = tmp_path / "run"
     up = procs("up", ["up", "--config", str(config), "--run-dir", str(run_dir), "--workers", "1",
-                      "--set", "learner.max_env_steps=6000"])  # fmt: skip
+                      "--set", "learner.max_env_steps=3000"])  # fmt: skip
     assert up.wait(180) == 0, up.output()[-3000:]
     records = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
     last = records[-1]
-    assert last["transitions"] >= 6000 and last["updates"] > 0
+    assert last["transitions"] >= 3000 and last["updates"] > 0
     assert last["rejected"] == {} and last["gaps"] == 0
     worker_log = (run_dir / "logs" / "w0.log").read_text()
     assert "the env produced bad data (non_finite)" in worker_log

@@ -378,3 +378,37 @@ def test_a_token_alone_gets_no_books_and_a_replayed_hello_is_refused(tmp_path: P
     hello("w0", 9, inc="1-a")  # the earlier one's, replayed
     assert learner.rejected.snapshot() == {"replayed": 1, "other_learner": 1, "stale": 1}
     assert learner.workers["w0"].hellos == 2
+
+
+def test_the_stop_is_repeated_while_a_worker_may_still_be_listening(
+    client: Any, endpoint: str, tmp_path: Path
+) -> None:
+    """ctl/stop is DROP, so the learner sends copies while a worker's token is there (one that
+    is stopped or slow to leave) and ends the repeats once no worker or evaluator is left."""
+    from marl_zenoh.services import learner as learner_mod
+
+    copies: list[bytes] = []
+    watcher = bus.open_client(bus.Link((endpoint,), wait_s=10))
+    try:
+        sub = bus.subscribe(watcher, KEYS.ctl("stop"), lambda _key, data: copies.append(data))
+        learner = learner_mod.Learner(config_for_tests(), KEYS, tmp_path, session=client)
+        learner.connect()
+
+        def send_stop() -> float:
+            copies.clear()
+            t = time.monotonic()
+            learner.send_stop()
+            return time.monotonic() - t
+
+        assert send_stop() < learner_mod.STOP_EVERY_S  # nobody listens: one copy
+        wait_for(lambda: copies, 5, "the copy")
+        token = bus.declare_token(watcher, KEYS.alive("worker", "w0"))  # a worker that stays
+        wait_for(lambda: learner.listeners_left(), 5, "the learner to see the worker's token")
+        took = send_stop()
+        assert took >= (learner_mod.STOP_REPEATS - 1) * learner_mod.STOP_EVERY_S, took
+        wait_for(lambda: len(copies) == learner_mod.STOP_REPEATS, 5, "every copy")
+        assert all(wire.decode_stop(c)[0] == learner.incarnation for c in copies)
+        token.undeclare()
+        sub.undeclare()
+    finally:
+        watcher.close()
