@@ -75,7 +75,10 @@ def test_dashboard_of_a_real_run(procs, router, client, endpoint, small_config, 
 
     # To a pipe: the same tables, once per window, without terminal escape codes.
     piped = procs("piped", ["monitor", "--connect", endpoint, "--window", "0.5"])
-    wait_for(lambda: piped.output().count("marl monitor  run default") >= 2, 60, "two views")
+    # Two views, one with the learner's answer (a busy learner may miss a window).
+    wait_for(lambda: piped.output().count("marl monitor  run default") >= 2
+             and any(line.split()[:2] == ["w0", "alive"] for line in piped.output().splitlines()),
+             60, "two views, one with w0")  # fmt: skip
     piped.signal(signal.SIGINT)
     assert piped.wait(30) == 0
     out = piped.output()
@@ -83,10 +86,12 @@ def test_dashboard_of_a_real_run(procs, router, client, endpoint, small_config, 
 
     # In a terminal: one view refreshed in place (the cursor moves back over it).
     master, slave = pty.openpty()
+    # The terminal's own size, as rich reads it when COLUMNS and LINES do not say otherwise.
+    terminal_env = {k: v for k, v in os.environ.items() if k not in ("COLUMNS", "LINES")}
     fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 50, 120, 0, 0))
     live = subprocess.Popen(monitor_cmd(endpoint, "--window", "0.5"), cwd=ROOT, stdin=slave,
                             stdout=slave, stderr=slave, start_new_session=True,
-                            env={**os.environ, "TERM": "xterm-256color"})  # fmt: skip
+                            env={**terminal_env, "TERM": "xterm-256color"})  # fmt: skip
     os.close(slave)
     try:
         shown = read_pty(master, lambda o: o.count(b"outage gaps") >= 2, 60)
