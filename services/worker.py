@@ -518,7 +518,8 @@ def _loop(
             flush()  # collected under the previous epoch's credit: sent as such
         if room - pending_n < k:
             flush()  # send what credit covers, then wait for more
-            since = last_log = time.monotonic()
+            since = time.monotonic()
+            last_log = since - WAIT_LOG_S  # the first line after WAIT_LOG_S, then every 2x
             hello()
             while not stop and not credit.wait(k, 0.5):
                 hello()

@@ -51,7 +51,9 @@ def test_held_arrow_keys_drive_the_agent() -> None:
 def test_the_others_act_from_their_kinds_or_a_checkpoint(tmp_path: Path) -> None:
     from marl_zenoh.services import play
 
-    cfg = config.from_dict({**SIMPLE, "env": {"name": "simple_speaker_listener_v4"}})
+    # Short episodes: the window plays at the env's frame rate.
+    cfg = config.from_dict({**SIMPLE, "env": {"name": "simple_speaker_listener_v4",
+                                              "max_cycles": 5}})  # fmt: skip
     path = tmp_path / "c.pt"
     LearnerCore(cfg, env_spec(cfg.env)).save(path)
     results = play.run(cfg, "listener_0", path, 2)
