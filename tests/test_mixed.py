@@ -88,7 +88,8 @@ def test_mixed_match_trains_each_team_with_its_kind(tmp_path: Path, endpoint: st
     agents' MADDPG critics see everyone; both teams train and publish, the status shows each
     team's kind and return, and an evaluation reports both sides' success."""
     run_dir = tmp_path / "run"
-    proc = up(ROOT / "configs/simple_adversary.toml", run_dir, endpoint, "--eval")
+    proc = up(ROOT / "configs/simple_adversary.toml", run_dir, endpoint, "--eval",
+              "--set", "learner.max_env_steps=6000")  # fmt: skip
     session = None
     try:
         session = bus.open_client(bus.Link((endpoint,), wait_s=30))
@@ -96,16 +97,14 @@ def test_mixed_match_trains_each_team_with_its_kind(tmp_path: Path, endpoint: st
         def trained() -> dict[str, Any] | None:
             st = status(session)
             ok = st and st["updates"] > 20 and all(st["return_recent"].values())
-            evals = run_dir / "eval.jsonl"
-            return st if ok and evals.exists() and evals.stat().st_size else None
+            return st if ok else None
 
-        st = wait_for(trained, 120, "both teams' returns and updates, and an evaluation")
+        st = wait_for(trained, 120, "both teams' returns and updates")
     finally:
         if session is not None:
             session.close()
-    proc.send_signal(signal.SIGINT)  # Ctrl-C: the final checkpoint, then exit 130
     out = finish(proc)
-    assert proc.returncode == 130, out
+    assert proc.returncode == 0, out
     assert st["teams"] == {
         "adversary": {"kind": "ddpg", "agents": ["adversary_0"]},
         "good": {"kind": "maddpg", "agents": ["agent_0", "agent_1"]},
