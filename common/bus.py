@@ -14,6 +14,7 @@ path can drop a message silently too (see deploy/zenoh/router.json5).
 from __future__ import annotations
 
 import json
+import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -171,10 +172,16 @@ def open_client(link: Link) -> zenoh.Session:
                 hint += f" Are the credentials in {link.zenoh_config} right?"
             raise BusError(
                 f"cannot reach a Zenoh router at {', '.join(link.connect)} within "
-                f"{link.wait_s:.0f} s ({last_error}); {hint}"
+                f"{link.wait_s:.0f} s ({_without_source(last_error)}); {hint}"
             )
         time.sleep(delay)
         delay = min(delay * 2, 2.0)
+
+
+def _without_source(error: Exception | None) -> str:
+    """Zenoh's error text without the Rust source location it ends with (`at .../x.rs:447.`),
+    which says nothing to a user."""
+    return re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(error)).strip()
 
 
 def data_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:

@@ -62,6 +62,7 @@ def test_no_router_to_reach(small_config: Path) -> None:
     out = marl("worker", "--config", str(small_config), "--wait", "1",
                "--connect", f"tcp/127.0.0.1:{free_port()}")  # fmt: skip
     assert_clean_error(out, "cannot reach a Zenoh router at tcp/127.0.0.1:")
+    assert ".rs:" not in out.stderr  # Zenoh's Rust source location says nothing to a user
 
 
 def test_bad_checkpoint(tmp_path: Path) -> None:
