@@ -393,7 +393,7 @@ def field_bounds(cls: type) -> dict[str, Mapping[str, Any]]:
     return {f.name: f.metadata for f in dataclasses.fields(cls)}
 
 
-def _build_team(name: str, data: Any) -> TeamConfig:
+def _build_team(name: str, data: Any, roster: Mapping[str, Any]) -> TeamConfig:
     where = f"roster.{name}"
     if not isinstance(data, Mapping):
         raise ConfigError(f"[{where}] must be a table, got {data!r}")
@@ -401,6 +401,13 @@ def _build_team(name: str, data: Any) -> TeamConfig:
     agents = data.pop("agents", None)
     if isinstance(agents, str):
         agents = [agents]
+    if agents is None:  # e.g. a --set for a team the config does not have
+        teams = [t for t, d in roster.items() if isinstance(d, Mapping) and "agents" in d]
+        known = f"the config's teams are {', '.join(teams)}" if teams else "the config has no teams"
+        raise ConfigError(
+            f"{where} names no agents: {known}; a new team needs {where}.agents (a name, a "
+            "pattern or a list of them)"
+        )
     if not agents or not all(isinstance(a, str) and a for a in agents):
         raise ConfigError(f"{where}.agents must be a name, a pattern or a list of them")
     kind = data.pop("kind", None)
@@ -465,7 +472,7 @@ def _build(cls: type, data: Mapping[str, Any], section: str) -> Any:
             if not isinstance(value, Mapping):
                 raise ConfigError(f"[roster] must hold [roster.<team>] tables, got {value!r}")
             kwargs[key] = types.MappingProxyType(
-                {team: _build_team(team, entry) for team, entry in value.items()}
+                {team: _build_team(team, entry, value) for team, entry in value.items()}
             )
         elif dataclasses.is_dataclass(hint):
             if not isinstance(value, Mapping):

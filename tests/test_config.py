@@ -70,6 +70,20 @@ def test_file_errors_are_one_line(tmp_path: Path) -> None:
         config.load(typo)
 
 
+def test_a_setting_for_a_team_the_config_lacks_names_its_teams() -> None:
+    """A typo in a team's name under --set makes a team without agents: the error says which
+    teams there are."""
+    assert set(config.load(ROOT / "configs/simple_tag.toml").roster) == {"predators", "prey"}
+    with pytest.raises(
+        ConfigError,
+        match=r"roster\.predator names no agents: the config's "
+        r"teams are predators, prey; a new team needs roster\.predator\.agents",
+    ):
+        config.load(ROOT / "configs/simple_tag.toml", ["roster.predator.critic_lr=1e-3"])
+    with pytest.raises(ConfigError, match=r"roster\.x names no agents: the config has no teams"):
+        config.from_dict({}, ["roster.x.epochs=3"])
+
+
 def test_bad_override_syntax() -> None:
     with pytest.raises(ConfigError, match=r"section\.key=value"):
         config.from_dict({}, ["algo.actor_lr"])
