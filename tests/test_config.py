@@ -76,11 +76,11 @@ def test_a_setting_for_a_team_the_config_lacks_names_its_teams() -> None:
     assert set(config.load(ROOT / "configs/simple_tag.toml").roster) == {"predators", "prey"}
     with pytest.raises(
         ConfigError,
-        match=r"roster\.predator names no agents: the config's "
-        r"teams are predators, prey; a new team needs roster\.predator\.agents",
+        match=r"roster\.predator names no agents \(roster\.predator\.agents: a name, a pattern "
+        r"or a list of them\); the teams that do: predators, prey$",
     ):
         config.load(ROOT / "configs/simple_tag.toml", ["roster.predator.critic_lr=1e-3"])
-    with pytest.raises(ConfigError, match=r"roster\.x names no agents: the config has no teams"):
+    with pytest.raises(ConfigError, match=r"roster\.x names no agents .*; no team does$"):
         config.from_dict({}, ["roster.x.epochs=3"])
 
 

@@ -77,7 +77,8 @@ def test_bad_rosters_are_one_line_errors(roster: dict, message: str) -> None:
         ({"agents": "*", "kind": "maddpg", "infer_window": 9}, r"infer_window holds for the"),
         ({"agents": "*", "kind": "ddpg", "lr": 3}, r"unknown key 'roster\.t\.lr'"),
         ({"agents": "*", "kind": "ddpg", "exploration": "soft"}, r"roster\.t\.exploration must"),
-        ({"kind": "ddpg"}, r"roster\.t\.agents must be"),
+        ({"kind": "ddpg"}, r"roster\.t names no agents"),
+        ({"agents": [], "kind": "ddpg"}, r"roster\.t\.agents must be"),
     ],
 )  # fmt: skip
 def test_bad_team_tables_are_config_errors(team: dict, message: str) -> None:
