@@ -403,10 +403,10 @@ def _build_team(name: str, data: Any, roster: Mapping[str, Any]) -> TeamConfig:
         agents = [agents]
     if agents is None:  # e.g. a --set for a team the config does not have
         teams = [t for t, d in roster.items() if isinstance(d, Mapping) and "agents" in d]
-        others = f"the teams that do: {', '.join(teams)}" if teams else "no team does"
+        named = f"the teams that do: {', '.join(teams)}" if teams else "no team does"
         raise ConfigError(
             f"{where} names no agents ({where}.agents: a name, a pattern or a list of them); "
-            f"{others}"
+            f"{named}"
         )
     if not agents or not all(isinstance(a, str) and a for a in agents):
         raise ConfigError(f"{where}.agents must be a name, a pattern or a list of them")
