@@ -560,14 +560,14 @@ class Learner:
         # evaluator token is left, nobody is listening and the repeats end.
         stop_msg = wire.encode_json({"reason": self.done_reason or "stopped",
                                      "learner": self.incarnation})  # fmt: skip
-        for _ in range(STOP_REPEATS):
+        for i in range(STOP_REPEATS):
             self.put(self.stop_pub, self.keys.ctl("stop"), stop_msg)
+            if i == STOP_REPEATS - 1:
+                return
             deadline = time.monotonic() + STOP_EVERY_S
-            while self.listeners_left():
-                if time.monotonic() >= deadline:
-                    break
+            while (listening := self.listeners_left()) and time.monotonic() < deadline:
                 time.sleep(STOP_POLL_S)
-            else:
+            if not listening:
                 return
 
     def listeners_left(self) -> bool:
