@@ -21,10 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from marl_zenoh.algorithms import registry
-
-
-class ConfigError(ValueError):
-    """A configuration problem, with a message meant for the person who wrote the file."""
+from marl_zenoh.errors import ConfigError
 
 
 # The most sub-policies per agent: the index travels in one byte and every sub-policy's

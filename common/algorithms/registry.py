@@ -7,8 +7,8 @@ the options a team may set, the library API's classes) is read from here.
 
 Kinds of this package are registered at the bottom. Another package's kind registers itself
 when its module is imported; a roster names it as "package.module:kind", which imports that
-module in every process that reads the config (so a checkpoint naming one is code to run, and
-`marl eval` and `MARL.load` ask before importing it).
+module in every process that reads the config (so a checkpoint naming one is code to run:
+consent.py decides whether it may be imported).
 """
 
 from __future__ import annotations
@@ -16,6 +16,8 @@ from __future__ import annotations
 import importlib
 from dataclasses import dataclass
 from typing import Any
+
+from marl_zenoh import consent
 
 SPACES = ("box", "discrete", "multidiscrete")
 """The action spaces a kind can act in: a Box, one categorical, one categorical per part."""
@@ -92,7 +94,9 @@ def get(name: str) -> Kind:
     if ":" in name:
         module, _, short = name.partition(":")
         try:
-            importlib.import_module(module)
+            consent.import_named(module, name, f"kind = {name!r}")
+        except consent.CodeRefused:
+            raise
         except Exception as e:  # importing runs the module's code: any failure is its own
             why = f"{type(e).__name__}: {e}"
             raise UnknownKind(f"{name!r}: cannot import {module} ({why})") from None
