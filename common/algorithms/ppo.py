@@ -88,7 +88,8 @@ class PPOConfig(RolloutConfig):
     """The value function predicts returns standardised by their running mean and std."""
 
 
-def check(spec: EnvSpec, team: Team) -> None:
+def check_supported(spec: EnvSpec, team: Team) -> None:
+    """The settings ippo and mappo cannot honour, refused in one line that names the team."""
     cfg, where = settings(team, PPOConfig), f"team {team.name} (kind {team.kind})"
     if cfg.exploration:
         raise ConfigError(f"{where}: {team.kind} explores by sampling its own policy; leave "
@@ -202,7 +203,7 @@ class SampledActors(TeamPolicy):
 
     def __init__(self, spec: EnvSpec, team: Team, seed: int):
         super().__init__(spec, team, seed)
-        check(spec, team)
+        check_supported(spec, team)
         cfg = settings(team, PPOConfig)
         self.actors = nn.ModuleList(
             StochasticActor(a, cfg.hidden, cfg.layer_norm) for a in self.agents
@@ -237,7 +238,7 @@ class PPO(TeamLearner):
 
     def __init__(self, spec: EnvSpec, team: Team, seed: int, device: torch.device):
         super().__init__(spec, team, seed, device)
-        check(spec, team)
+        check_supported(spec, team)
         cfg = self.cfg = settings(team, PPOConfig)
         self.generator = torch.Generator(device=device).manual_seed(seed)
         self.rng = np.random.default_rng(seed)

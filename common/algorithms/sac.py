@@ -76,7 +76,7 @@ class SACConfig(AlgoConfig):
     component for Discrete); 0 means 1."""
 
 
-def check(spec: EnvSpec, team: Team) -> None:
+def check_supported(spec: EnvSpec, team: Team) -> None:
     """The settings SAC cannot honour, refused in one line that names the team."""
     cfg, where = settings(team, SACConfig), f"team {team.name} (kind sac)"
     if cfg.exploration:
@@ -95,9 +95,13 @@ def check(spec: EnvSpec, team: Team) -> None:
                               "acts in Box and Discrete spaces")  # fmt: skip
 
 
-class StochasticActor(nn.Module):
-    """pi_i(.|o_i): for a Box agent the mean and log-std of a Gaussian over the pre-squash x,
-    concatenated; for a Discrete agent the logits of a categorical."""
+class TanhGaussianOrCategoricalActor(nn.Module):
+    """sac's pi_i(.|o_i): for a Box agent the mean and log-std of a Gaussian over the
+    pre-squash x, both functions of the observation, concatenated (the action is
+    (tanh(x) + 1) / 2); for a Discrete agent the logits of one categorical. Unlike
+    ppo.StochasticActor (a sigmoid squash, a log-std that ignores the observation,
+    MultiDiscrete too), it only computes the distribution's parameters: sample() and mode()
+    below draw from them."""
 
     def __init__(
         self, obs_dim: int, act_dim: int, hidden: int, discrete: bool, layer_norm: bool = False
@@ -118,13 +122,13 @@ def make_stochastic_actors(
 
     def build(i: int) -> nn.Module:
         a = spec.agents[i]
-        return StochasticActor(a.obs_dim, a.act_dim, hidden, a.discrete, layer_norm)
+        return TanhGaussianOrCategoricalActor(a.obs_dim, a.act_dim, hidden, a.discrete, layer_norm)
 
     return shared_modules(groups, build)
 
 
-def as_stochastic(modules: nn.ModuleList) -> list[StochasticActor]:
-    out = [m for m in modules if isinstance(m, StochasticActor)]
+def as_stochastic(modules: nn.ModuleList) -> list[TanhGaussianOrCategoricalActor]:
+    out = [m for m in modules if isinstance(m, TanhGaussianOrCategoricalActor)]
     assert len(out) == len(modules), "not a list of stochastic actors"
     return out
 
@@ -174,11 +178,13 @@ def categorical(logits: torch.Tensor, generator: torch.Generator | None) -> Samp
     return Sample(action, F.log_softmax(logits, dim=-1))
 
 
-def sample(actor: StochasticActor, out: torch.Tensor, generator: torch.Generator | None) -> Sample:
+def sample(
+    actor: TanhGaussianOrCategoricalActor, out: torch.Tensor, generator: torch.Generator | None
+) -> Sample:
     return categorical(out, generator) if actor.discrete else squashed_gaussian(out, generator)
 
 
-def mode(actor: StochasticActor, out: torch.Tensor) -> torch.Tensor:
+def mode(actor: TanhGaussianOrCategoricalActor, out: torch.Tensor) -> torch.Tensor:
     """The policy's most likely action, what evaluation plays: (tanh(mean) + 1) / 2, or the
     one-hot of the largest logit."""
     if actor.discrete:
@@ -188,7 +194,7 @@ def mode(actor: StochasticActor, out: torch.Tensor) -> torch.Tensor:
 
 
 def group_samples(
-    actors: Mapping[int, StochasticActor],
+    actors: Mapping[int, TanhGaussianOrCategoricalActor],
     groups: Sequence[Sequence[int]],
     obs: tuple[torch.Tensor, ...],
     generator: torch.Generator | None,
@@ -271,7 +277,7 @@ def critic_target(
 def actor_loss(
     members: Sequence[int],
     batch: Batch,
-    actor: StochasticActor,
+    actor: TanhGaussianOrCategoricalActor,
     critics: Sequence[nn.Module],
     seen: Mapping[int, Sequence[int]],
     alpha: torch.Tensor,
@@ -329,7 +335,7 @@ class SAC(TeamLearner):
 
     def __init__(self, spec: EnvSpec, team: Team, seed: int, device: torch.device | str = "cpu"):
         super().__init__(spec, team, seed, torch.device(device))
-        check(spec, team)
+        check_supported(spec, team)
         cfg = self.cfg = settings(team, SACConfig)
         torch.manual_seed(seed)
         self.generator = torch.Generator(device=self.device)
@@ -487,11 +493,13 @@ class StochasticActors(TeamPolicy):
 
     def __init__(self, spec: EnvSpec, team: Team, seed: int):
         super().__init__(spec, team, seed)
-        check(spec, team)
+        check_supported(spec, team)
         algo = team.algo
         # Acting needs no sharing: one actor per member, each loading its own weights.
         self.actors = nn.ModuleList(
-            StochasticActor(a.obs_dim, a.act_dim, algo.hidden, a.discrete, algo.layer_norm)
+            TanhGaussianOrCategoricalActor(
+                a.obs_dim, a.act_dim, algo.hidden, a.discrete, algo.layer_norm
+            )
             for a in self.agents
         ).requires_grad_(False)
         self.networks = self.actors
