@@ -23,7 +23,6 @@ from typing import Any
 from marl_zenoh.algorithms import registry
 from marl_zenoh.errors import ConfigError
 
-
 # The most sub-policies per agent: the index travels in one byte and every sub-policy's
 # parameters in each weights message.
 MAX_ENSEMBLE = 64
@@ -66,9 +65,8 @@ class AlgoConfig:
 
     name: str = "maddpg"
     """The kind that trains every agent when the run has no roster (a roster team's `kind` wins):
-    maddpg (centralised critics), ddpg (each critic sees only its own obs and action), matd3
-    (MADDPG with twin critics, clipped double-Q targets and actors updated every 2nd step), dqn
-    (independent double DQN, categorical actions) or sac (soft actor-critic)."""
+    any trainable kind of algorithms/registry.py (a wrong name's error lists them; the README
+    and docs/concepts.md describe each)."""
     hidden: int = bounded(128, gt=0)
     """Units in each of the two hidden layers of actors and critics."""
     actor_lr: float = bounded(1e-3, gt=0)
@@ -336,8 +334,8 @@ def check_kind_keys(run: RunConfig) -> None:
 
 
 def unread_kind_keys_dropped(run: RunConfig) -> RunConfig:
-    """The run less the [algo] keys no kind of it reads: a saved config of a checkpoint, which
-    may hold every kind's keys (written so before each kind had its own settings)."""
+    """The run less the [algo] keys no kind of it reads: a checkpoint's saved config may hold
+    keys of kinds the run has none of, which are dropped there rather than refused."""
     read = {f.name for k in _trained_kinds(run) for f in dataclasses.fields(
         registry.get(k).config_class())}  # fmt: skip
     kept = {k: v for k, v in run.algo.kind_keys.items() if k in read}

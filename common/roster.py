@@ -1,7 +1,7 @@
 """The roster: which agents form which team, and each team's kind and settings.
 
 A team is the unit of acting and learning. Without a roster the run has one team, "all", in
-which every agent is of algo.name (MADDPG by default), exactly as before rosters existed.
+which every agent is of algo.name (MADDPG by default).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
-"""Training helpers every learning kind (maddpg, ddpg, matd3, dqn, sac) shares: a group's
-tensors on one batch axis, a critic's inputs and squared-error loss, the soft target update,
-the learning-rate schedule and one clipped optimiser step.
+"""Training helpers the learning kinds share: a group's tensors on one batch axis, a critic's
+inputs and squared-error loss, the soft target update, the learning-rate schedule and one
+clipped optimiser step (each kind's module imports the ones it uses).
 
 Owned by no kind: a kind's module imports these, and this module imports no kind's.
 """
