@@ -10,6 +10,7 @@ reads to learn what a config may say.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import json
 import math
 import tomllib
@@ -388,6 +389,23 @@ def field_bounds(cls: type) -> dict[str, Mapping[str, Any]]:
     return {f.name: f.metadata for f in dataclasses.fields(cls)}
 
 
+def unknown_key(name: str, known: Iterable[str], section: str, declared: str) -> ConfigError:
+    """The one line for a key no table has: the closest keys (a typo's did-you-mean), else the
+    section's keys where they fit in a short line, else where they are declared. `name` is the
+    dotted key, `section` its table ("" for the top level), `declared` what declares its keys."""
+    prefix, _, key = name.rpartition(".")
+    keys = sorted(set(known))
+    close = difflib.get_close_matches(key, keys, n=3, cutoff=0.6)
+    if close:
+        dotted = [f"{prefix}.{k}" if prefix else k for k in close]
+        return ConfigError(f"unknown key {name!r}; did you mean {' or '.join(dotted)}?")
+    where = f" in [{section}]" if section else ""
+    if len(", ".join(keys)) <= 80:
+        return ConfigError(f"unknown key {name!r} (known{where}: {', '.join(keys)})")
+    table = f"[{section}]" if section else "the top level"
+    return ConfigError(f"unknown key {name!r} (no key of {table} is close; {declared})")
+
+
 def _build_team(name: str, data: Any, roster: Mapping[str, Any]) -> TeamConfig:
     where = f"roster.{name}"
     if not isinstance(data, Mapping):
@@ -434,10 +452,9 @@ def _build_team(name: str, data: Any, roster: Mapping[str, Any]) -> TeamConfig:
                 raise ConfigError(
                     f"{where}.{key} is a key of {', '.join(others[2])}, not of kind {kind}"
                 )
-            known = sorted(
-                {"agents", "kind", "function", "checkpoint", "source", *hints} - {"name"}
-            )
-            raise ConfigError(f"unknown key '{where}.{key}' (known: {', '.join(known)})")
+            known = {"agents", "kind", "function", "checkpoint", "source", *hints} - {"name"}
+            declared = f"kind {kind}'s settings, {settings.__name__}, declare them"
+            raise unknown_key(f"{where}.{key}", known, where, declared)
         algo[key] = check_value(f"{where}.{key}", value, hints[key], field_bounds(settings)[key])
     return TeamConfig(tuple(agents), kind, algo=types.MappingProxyType(algo), **own)
 
@@ -459,9 +476,10 @@ def _build(cls: type, data: Mapping[str, Any], section: str) -> Any:
             by_kind[key] = check_value(name, value, hint, bounds)
             continue
         if key not in fields:
-            where = f" in [{section}]" if section else ""
-            known = ", ".join(sorted({*fields, *extra}))
-            raise ConfigError(f"unknown key {name!r} (known{where}: {known})")
+            declared = f"{cls.__name__} in common/config.py declares them"
+            if cls is AlgoSection:
+                declared = "AlgoConfig in common/config.py and each kind's settings declare them"
+            raise unknown_key(name, {*fields, *extra}, section, declared)
         hint = hints[key]
         if cls is RunConfig and key == "roster":
             if not isinstance(value, Mapping):

@@ -33,8 +33,9 @@ def test_int_accepted_for_float_but_not_the_reverse() -> None:
 @pytest.mark.parametrize(
     ("data", "message"),
     [
-        ({"algo": {"lrr": 1}}, r"unknown key 'algo.lrr' \(known in \[algo\]: actor_lr, "),
-        ({"nonsense": {}}, r"unknown key 'nonsense'"),
+        ({"algo": {"lrr": 1}}, r"unknown key 'algo.lrr' \(no key of \[algo\] is close; Algo"),
+        ({"nonsense": {}}, r"unknown key 'nonsense' \(known: algo, env, eval, learner, replay,"),
+        ({"replay": {"size": 9}}, r"unknown key 'replay.size' \(known in \[replay\]: capacity\)$"),
         ({"algo": 3}, r"\[algo\] must be a table"),
         ({"algo": {"gamma": 1.5}}, r"gamma must be in \[0, 1\]"),
         ({"algo": {"hidden": 0}}, r"hidden must be > 0"),
@@ -56,6 +57,29 @@ def test_errors_name_the_key(data: dict, message: str) -> None:
         config.from_dict(data)
 
 
+@pytest.mark.parametrize(
+    ("data", "overrides", "message"),
+    [
+        ({"algo": {"hiden": 64}}, [], "unknown key 'algo.hiden'; did you mean algo.hidden?"),
+        ({}, ["algo.hiden=64"], "unknown key 'algo.hiden'; did you mean algo.hidden?"),
+        # a key of one kind (dqn's) is among the candidates of [algo]
+        ({"algo": {"epsilon_decay_step": 9}}, [],
+         "unknown key 'algo.epsilon_decay_step'; did you mean algo.epsilon_decay_steps or "
+         "algo.epsilon_decay or algo.noise_decay_steps?"),
+        ({"learner": {"sample_per_insert": 3}}, [],
+         "unknown key 'learner.sample_per_insert'; did you mean learner.samples_per_insert?"),
+        ({"roster": {"t": {"agents": "*", "kind": "matd3", "hiden": 64}}}, [],
+         "unknown key 'roster.t.hiden'; did you mean roster.t.hidden?"),
+    ],
+)  # fmt: skip
+def test_a_typo_gets_one_short_line_with_a_did_you_mean(
+    data: dict, overrides: list[str], message: str
+) -> None:
+    with pytest.raises(ConfigError) as e:
+        config.from_dict(data, overrides)
+    assert str(e.value) == message
+
+
 def test_file_errors_are_one_line(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text("[algo\nx=1")
@@ -66,8 +90,11 @@ def test_file_errors_are_one_line(tmp_path: Path) -> None:
         config.load(tmp_path / "missing.toml")
     typo = tmp_path / "typo.toml"
     typo.write_text("[learner]\nsample_per_insert = 3\n")
-    with pytest.raises(ConfigError, match=r"typo\.toml: unknown key 'learner.sample_per_insert'"):
+    with pytest.raises(ConfigError) as e:
         config.load(typo)
+    assert str(e.value) == (
+        f"{typo}: unknown key 'learner.sample_per_insert'; did you mean learner.samples_per_insert?"
+    )
 
 
 def test_a_setting_for_a_team_the_config_lacks_names_its_teams() -> None:
