@@ -101,10 +101,24 @@ def resolve(cfg: RunConfig, spec: EnvSpec) -> list[Team]:
                 raise ConfigError(
                     f"agent {spec.agents[i].name}: kind {entry.kind} (team {name}) cannot act in "
                     f"{spec.agents[i].space_name}; kinds that can: {', '.join(able)}"
+                    f"{_discrete_hint(spec, spec.agents[i], kind)}"
                 )
         algo = team_algo(cfg, entry)
         teams.append(Team(name, entry.kind, tuple(sorted(members[name])), algo, entry))
     return sorted(teams, key=lambda t: t.members[0])
+
+
+def _discrete_hint(spec: EnvSpec, agent: AgentSpec, kind: registry.Kind) -> str:
+    """How to give a kind of categorical actions only the Discrete form of an mpe2 agent's Box:
+    a config's mpe2 scenario has Box actions unless its options say otherwise (specs.make_env),
+    where mpe2's own parallel_env() is discrete."""
+    mpe2 = ":" not in spec.env or spec.env.startswith("mpe2.")
+    if not mpe2 or space_kind(agent) != "box" or "discrete" not in kind.spaces:
+        return ""
+    return (
+        "; mpe2 gives Discrete actions with [env.options] continuous_actions = false "
+        "(continuous_actions=False in Python)"
+    )
 
 
 def digest(spec: EnvSpec, teams: list[Team]) -> str:

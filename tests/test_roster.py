@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import re
 from pathlib import Path
 
 import numpy as np
@@ -65,6 +66,45 @@ def test_bad_rosters_are_one_line_errors(roster: dict, message: str) -> None:
     with pytest.raises(ConfigError, match=message) as e:
         resolve(cfg, env_spec(cfg.env))
     assert "\n" not in str(e.value)
+
+
+MPE_HINT = (
+    "; mpe2 gives Discrete actions with [env.options] continuous_actions = false "
+    "(continuous_actions=False in Python)"
+)
+
+
+def test_a_discrete_kind_on_an_mpe2_box_is_told_how_to_get_discrete_actions() -> None:
+    """A config's mpe2 env has Box actions unless [env.options] says otherwise, while Python's
+    mpe2 parallel_env() is discrete: the refusal says which option gives Discrete actions."""
+    roster = {"a": {"agents": "speaker_0", "kind": "dqn"}, "b": {"agents": "listener_0",
+              "kind": "maddpg"}}  # fmt: skip
+    cfg = run({"env": {"name": "simple_speaker_listener_v4"}, "roster": roster})
+    with pytest.raises(ConfigError) as e:
+        resolve(cfg, env_spec(cfg.env))
+    assert str(e.value).startswith("agent speaker_0: kind dqn (team a) cannot act in Box(3); ")
+    assert str(e.value).endswith(MPE_HINT)
+    discrete = {"name": "simple_speaker_listener_v4", "options": {"continuous_actions": False}}
+    assert [t.kind for t in resolve(run({"env": discrete, "roster": roster}), env_spec(
+        config.EnvConfig(**discrete)))] == ["dqn", "maddpg"]  # fmt: skip
+
+
+def test_the_mpe2_hint_is_given_in_python_too() -> None:
+    import mpe2.simple_speaker_listener_v4 as sl
+
+    from marl_zenoh import DQN, MADDPG, MARL
+
+    env = sl.parallel_env(continuous_actions=True)
+    with pytest.raises(ConfigError, match=r"cannot act in Box\(3\); .*" + re.escape(MPE_HINT)):
+        MARL(env, agents={"speaker_0": DQN(), "listener_0": MADDPG()})
+
+
+def test_no_mpe2_hint_for_other_envs() -> None:
+    cfg = run({"env": {"name": "tests.envs:matching"},
+               "roster": {"a": {"agents": "*", "kind": "dqn"}}})  # fmt: skip
+    with pytest.raises(ConfigError, match=r"pointer_0: kind dqn \(team a\) cannot act in Box") as e:
+        resolve(cfg, env_spec(cfg.env))
+    assert "continuous_actions" not in str(e.value)
 
 
 @pytest.mark.parametrize(
