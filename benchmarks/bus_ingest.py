@@ -23,7 +23,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from marl_zenoh import bus, wire  # noqa: E402
+from marl_zenoh import bus, codec, wire  # noqa: E402
 from marl_zenoh import config as config_mod  # noqa: E402
 from marl_zenoh.replay import JointReplay  # noqa: E402
 from marl_zenoh.services.launcher import free_port  # noqa: E402
@@ -32,7 +32,7 @@ from marl_zenoh.specs import env_spec  # noqa: E402
 PUBLISHER = """
 import sys, time
 sys.path.insert(0, {root!r})
-from marl_zenoh import bus, wire, config as config_mod
+from marl_zenoh import bus, codec, config as config_mod, wire
 from marl_zenoh.specs import env_spec
 from tests.helpers import random_transitions
 cfg = config_mod.load({config!r})
@@ -103,7 +103,7 @@ def main() -> int:
             received += 1
             try:
                 msg = wire.decode_transitions(data, spec)
-            except wire.WireError:
+            except codec.WireError:
                 refused += 1
                 continue
             lost += msg.seq - last_seq.get(msg.worker, -1) - 1

@@ -47,7 +47,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from marl_zenoh import bus, wire  # noqa: E402
+from marl_zenoh import bus, codec, control, signing  # noqa: E402
 from marl_zenoh.services.launcher import free_port  # noqa: E402
 
 CONFIG = """
@@ -123,8 +123,8 @@ class Run:
 def status_of(session: Any, timeout_s: float = 1.5) -> dict[str, Any] | None:
     for _, data in bus.query(session, bus.Keys("default").status, timeout_s=timeout_s):
         try:
-            return wire.decode_status(data)
-        except wire.WireError:
+            return control.decode_status(data)
+        except codec.WireError:
             continue
     return None
 
@@ -157,8 +157,8 @@ def row_liveliness_flood(session: Any, window: float, n: int = 400) -> str:
     named: set[str] = set()
 
     def on_credit(_key: str, data: bytes) -> None:
-        with contextlib.suppress(wire.WireError):
-            named.update(wire.decode_json(data, wire.MAX_CREDIT_BYTES).get("workers", {}))
+        with contextlib.suppress(codec.WireError):
+            named.update(control.decode_json(data, control.MAX_CREDIT_BYTES).get("workers", {}))
 
     sub = bus.subscribe(session, keys.ctl("credit"), on_credit)
     before, _ = rates(session, window)
@@ -189,8 +189,8 @@ def row_replayed_credit(session: Any, window: float) -> str:
     latest: dict[str, dict[str, Any]] = {}
 
     def on_metrics(key: str, data: bytes) -> None:
-        with contextlib.suppress(wire.WireError):
-            latest[key.rsplit("/", 1)[-1]] = wire.decode_json(data)
+        with contextlib.suppress(codec.WireError):
+            latest[key.rsplit("/", 1)[-1]] = control.decode_json(data)
 
     captured: list[tuple[bytes, bytes | None]] = []
     subs = [
@@ -271,7 +271,7 @@ def hostile_rows(a: argparse.Namespace) -> int:
     # CONFIG ends in [worker]: the workers' metrics (their refusals) every second.
     cfg.write_text(CONFIG + "metrics_every_s = 1.0\n")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    run = Run(out, endpoint, {wire.SECRET_ENV: secrets.token_hex(16)})
+    run = Run(out, endpoint, {signing.SECRET_ENV: secrets.token_hex(16)})
     common = ["--config", str(cfg), "--connect", endpoint]
     run_dir = out / f"rows-{os.getpid()}"
     run.start("router", ["router", "--listen", endpoint])
@@ -315,7 +315,7 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     cfg.write_text(CONFIG)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    run = Run(out, endpoint, {wire.SECRET_ENV: secrets.token_hex(16)})
+    run = Run(out, endpoint, {signing.SECRET_ENV: secrets.token_hex(16)})
     common = ["--config", str(cfg), "--connect", endpoint]
     learner_args = ["learner", *common, "--run-dir", str(run_dir)]
     workers = [f"w{i}" for i in range(a.workers)]
@@ -354,8 +354,8 @@ def main() -> int:
             st = None
             for _, data in replies:
                 try:
-                    st = wire.decode_status(data)
-                except wire.WireError:
+                    st = control.decode_status(data)
+                except codec.WireError:
                     continue
             if t > settled_at and (st is None or took > 1.0):
                 stalls += 1

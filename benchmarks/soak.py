@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from chaos import CONFIG, Run, free_port  # noqa: E402
 
-from marl_zenoh import bus, wire  # noqa: E402
+from marl_zenoh import bus, codec, control, signing  # noqa: E402
 
 
 def rss_mb(pid: int) -> float | None:
@@ -68,7 +68,7 @@ def main() -> int:
     cfg = out / "soak.toml"
     cfg.write_text(CONFIG.replace("checkpoint_every_s = 5.0", "checkpoint_every_s = 60.0"))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    run = Run(out, endpoint, {wire.SECRET_ENV: secrets.token_hex(16)})
+    run = Run(out, endpoint, {signing.SECRET_ENV: secrets.token_hex(16)})
     common = ["--config", str(cfg), "--connect", endpoint]
     run.start("router", ["router", "--listen", endpoint])
     run.start("learner", ["learner", *common, "--run-dir", str(run_dir)])
@@ -103,8 +103,8 @@ def main() -> int:
                 if mb is not None and now - since >= a.warmup:
                     samples.setdefault(key, []).append((now - started, mb))
             for _, data in bus.query(session, bus.Keys("default").status, timeout_s=1.0):
-                with contextlib.suppress(wire.WireError):
-                    updates = wire.decode_status(data)["updates"]
+                with contextlib.suppress(codec.WireError):
+                    updates = control.decode_status(data)["updates"]
             record["updates"] = updates
             records.append(record)
             print(json.dumps(record), flush=True)

@@ -240,7 +240,7 @@ def metrics_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
 
 
 def put(publisher: zenoh.Publisher, data: bytes, tag: bytes | None = None) -> None:
-    """Put with an optional signature (wire.Signer) as the attachment."""
+    """Put with an optional signature (signing.Signer) as the attachment."""
     if tag is None:
         publisher.put(data)
     else:

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from marl_zenoh import checkpoint, wire
+from marl_zenoh import checkpoint, plausible
 from marl_zenoh import config as config_mod
 from marl_zenoh.algorithms import registry
 from marl_zenoh.algorithms.base import Batch, Params, TeamLearner, settings, to_batch
@@ -424,7 +424,7 @@ class LocalRun:
                         on_update(core, metrics)
                 else:
                     t, episodes = self.rollout.step()
-                    good, defects = wire.row_defects(t, self.cfg.env.obs_bound)
+                    good, defects = plausible.row_defects(t, self.cfg.env.obs_bound)
                     if defects:  # the env's bad data: dropped and counted, as workers do
                         for reason, n in defects.items():
                             self.bad_data[reason] = self.bad_data.get(reason, 0) + n

@@ -15,7 +15,7 @@ from typing import Any
 
 import pytest
 
-from marl_zenoh import wire
+from marl_zenoh import signing
 from tests.helpers import ROOT, SECRET, free_port, wait_for
 from tests.helpers import status as status  # re-exported: modules that import it from here
 
@@ -149,7 +149,7 @@ def client(router: Proc, endpoint: str) -> Iterator[Any]:
 
 
 @pytest.fixture
-def secret(monkeypatch: pytest.MonkeyPatch) -> wire.Signer:
+def secret(monkeypatch: pytest.MonkeyPatch) -> signing.Signer:
     """Every process this test starts holds the run secret (the procs inherit os.environ)."""
-    monkeypatch.setenv(wire.SECRET_ENV, SECRET)
-    return wire.Signer(SECRET.encode())
+    monkeypatch.setenv(signing.SECRET_ENV, SECRET)
+    return signing.Signer(SECRET.encode())

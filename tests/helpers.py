@@ -75,9 +75,9 @@ class WorkerMetrics:
         self.sub = bus.subscribe(session, "marl/default/metrics/worker/*", self.on)
 
     def on(self, key: str, data: bytes) -> None:
-        from marl_zenoh import wire
+        from marl_zenoh import control
 
-        self.latest[key.rsplit("/", 1)[-1]] = wire.decode_json(data)
+        self.latest[key.rsplit("/", 1)[-1]] = control.decode_json(data)
 
     def received(self, worker: str, topic: str) -> dict[str, int]:
         return dict(self.latest.get(worker, {}).get("received", {}).get(topic, {}))

@@ -45,12 +45,14 @@ def test_resuming_another_envs_checkpoint_is_refused_before_anything_starts(
     ],
 )
 def test_json_records_from_the_bus_hold_only_what_can_be_formatted(data, reason) -> None:
-    from marl_zenoh import wire
+    from marl_zenoh import codec, control
 
-    with pytest.raises(wire.WireError) as err:
-        wire.decode_json(data)
+    with pytest.raises(codec.WireError) as err:
+        control.decode_json(data)
     assert err.value.reason == reason
-    assert wire.decode_json(b'{"return": -12.5, "steps": 4000, "teams": {"a": 1}}')["steps"] == 4000
+    assert (
+        control.decode_json(b'{"return": -12.5, "steps": 4000, "teams": {"a": 1}}')["steps"] == 4000
+    )
 
 
 def test_a_number_too_large_for_a_float_never_reaches_the_progress_line() -> None:
@@ -110,7 +112,7 @@ def test_a_checkpoint_the_disk_refuses_leaves_the_last_good_one(tmp_path: Path) 
 
 
 def test_bad_rows_are_found_and_told_apart() -> None:
-    from marl_zenoh import wire
+    from marl_zenoh import codec, plausible, wire
     from marl_zenoh.specs import AgentSpec, EnvSpec
 
     spec = EnvSpec("t", 25, (AgentSpec("a", 3, 2, False), AgentSpec("b", 2, 2, False)))
@@ -119,16 +121,16 @@ def test_bad_rows_are_found_and_told_apart() -> None:
     t.next_obs[1][2, 1] = 2e6
     t.rew[1][3] = 5e6
     t.logp[0][4] = -1e30
-    good, counts = wire.row_defects(t, obs_bound=1e6)
+    good, counts = plausible.row_defects(t, obs_bound=1e6)
     assert good.tolist() == [True, False, False, False, False, True]
     assert counts == {"non_finite": 1, "obs_bound": 1, "rew_bound": 1, "logp_bound": 1}
     clean = wire.TransitionMsg("w", "i", 0, 0, select(t, good), [], 1, ("", 0))
     data = wire.encode_transitions(clean)
     assert len(wire.decode_transitions(data, spec, 1e6).transitions) == 2
-    with pytest.raises(wire.WireError, match=r"observations beyond 0\.5"):
+    with pytest.raises(codec.WireError, match=r"observations beyond 0\.5"):
         wire.decode_transitions(data, spec, obs_bound=0.5)
     rogue = wire.TransitionMsg("w", "i", 0, 0, select(t, slice(4, 5)), [], 1, ("", 0))
-    with pytest.raises(wire.WireError, match=r"a\.logp beyond 1000"):
+    with pytest.raises(codec.WireError, match=r"log-probability beyond 1000 in row 0"):
         wire.decode_transitions(wire.encode_transitions(rogue), spec, 1e6)
 
 

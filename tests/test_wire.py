@@ -6,10 +6,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from marl_zenoh import wire
+from marl_zenoh import codec, control, wire
+from marl_zenoh.codec import WireError
 from marl_zenoh.replay import empty
 from marl_zenoh.specs import AgentSpec, EnvSpec
-from marl_zenoh.wire import WireError
 from tests.helpers import random_transitions
 
 SPEC = EnvSpec("test", 25, (AgentSpec("a", 3, 3, False), AgentSpec("b", 11, 5, True)))
@@ -120,8 +120,8 @@ def test_malformed_fields_are_refused_with_a_reason(name: str) -> None:
         wire.decode_transitions(msgpack.packb(obj), SPEC)
     expected = {"wrong_agents": "bad_shape", "bool_field": "bad_value", "bad_worker": "bad_value",
                 "bad_episodes": "bad_value", "n_mismatch": "bad_shape",
-                "zero_steps": "bad_value", "act_outside_box": "bad_value",
-                "huge_reward": "bad_value", "episode_too_long": "bad_value",
+                "zero_steps": "bad_value", "act_outside_box": "act_range",
+                "huge_reward": "rew_bound", "episode_too_long": "bad_value",
                 "episode_huge_return": "bad_value",
                 "episode_missing_agent": "bad_value"}  # fmt: skip
     assert e.value.reason == expected.get(name, name)
@@ -138,7 +138,7 @@ def test_transitions_without_steps_are_one_step() -> None:
 
 def test_oversized_and_non_map_messages() -> None:
     with pytest.raises(WireError) as e:
-        wire.decode_transitions(b"\x00" * (wire.MAX_MESSAGE_BYTES + 1), SPEC)
+        wire.decode_transitions(b"\x00" * (codec.MAX_MESSAGE_BYTES + 1), SPEC)
     assert e.value.reason == "too_large"
     with pytest.raises(WireError) as e:
         wire.decode_transitions(msgpack.packb([1, 2, 3]), SPEC)
@@ -158,7 +158,7 @@ def test_weights_round_trip_and_checks() -> None:
     out = wire.decode_weights(data, SPEC.digest(), shapes)
     assert (out.version, out.updates, out.learner, out.steps) == (3, 10, "L1", 77)
     assert np.array_equal(out.teams["team"][0]["w"], m.teams["team"][0]["w"])
-    assert wire.peek_version(data) == 3
+    assert wire.weights_version(data) == 3
     with pytest.raises(WireError) as e:
         wire.decode_weights(data, "another-spec", shapes)
     assert e.value.reason == "spec_mismatch"
@@ -183,18 +183,19 @@ def test_weights_round_trip_and_checks() -> None:
 def test_weights_decoder_refuses_garbage(data: bytes) -> None:
     with pytest.raises(WireError):
         wire.decode_weights(data, SPEC.digest(), {"team": [{"w": (4, 3)}]})
-    assert wire.peek_version(data) is None
+    with pytest.raises(WireError):
+        wire.weights_version(data)
 
 
 def test_json_codec() -> None:
-    assert wire.decode_json(wire.encode_json({"a": [1, 2]})) == {"a": [1, 2]}
+    assert control.decode_json(control.encode_json({"a": [1, 2]})) == {"a": [1, 2]}
     for bad, reason in ((b"{", "not_json"), (b"[1]", "bad_type"), (b"\xff", "not_json")):
         with pytest.raises(WireError) as e:
-            wire.decode_json(bad)
+            control.decode_json(bad)
         assert e.value.reason == reason
     # never NaN on the wire (JSON has none): non-finite numbers go as null
-    assert wire.decode_json(wire.encode_json({"x": float("nan"), "y": [float("inf"), 1.0]})) == {
-        "x": None, "y": [None, 1.0]}  # fmt: skip
+    text = control.encode_json({"x": float("nan"), "y": [float("inf"), 1.0]})
+    assert control.decode_json(text) == {"x": None, "y": [None, 1.0]}
 
 
 def test_a_field_at_its_default_everywhere_is_left_out_and_restored() -> None:
