@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import collections
 import difflib
+import functools
 import inspect
 import re
 import sys
@@ -28,7 +29,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from marl_zenoh import checkpoint
+from marl_zenoh import checkpoint, consent
 from marl_zenoh import config as config_mod
 from marl_zenoh.algorithms import registry
 from marl_zenoh.config import ConfigError, RunConfig
@@ -238,6 +239,17 @@ def roster(agents: Mapping[str, Agent | Callable[..., Any]]) -> dict[str, dict[s
     return out
 
 
+def _consented(method: Callable[..., Any]) -> Callable[..., Any]:
+    """A method run under the system's answer on code its checkpoint names (MARL.load)."""
+
+    @functools.wraps(method)
+    def run(self: MARL, *args: Any, **kwargs: Any) -> Any:
+        with consent.within(self._consent):
+            return method(self, *args, **kwargs)
+
+    return run
+
+
 class MARL:
     """A system of agents trained in this process: `learn`, `test`, `act`, `render`, `save`,
     `load`. Arguments:
@@ -252,6 +264,9 @@ class MARL:
     - seed, and the config's sections as dicts: algo={"batch_size": 512}, learner=
       {"samples_per_insert": 40}, replay=..., worker={"envs": 8}, eval=...
     """
+
+    # Whether code its checkpoint names may be imported (MARL.load); the caller's own is.
+    _consent = consent.Scope()
 
     def __init__(
         self,
@@ -288,6 +303,7 @@ class MARL:
             data[section] = {**data.get(section, {}), **values}
         self._start(config_mod.from_dict(data))
 
+    @_consented
     def _start(self, cfg: RunConfig, resume: Path | None = None) -> None:
         self.run = LocalRun(cfg, resume=resume)
         self.config = cfg  # as given: LocalRun's own copy pins one thread and no prefetching
@@ -297,6 +313,7 @@ class MARL:
         self._latest: tuple[int, JointPolicy] | None = None
 
     @property
+    @_consented
     def policy(self) -> JointPolicy:
         """Every team's policy with the latest weights (what `save` writes, `marl eval`
         scores): the rollout's own copy takes new weights only every learner.publish_every
@@ -310,15 +327,15 @@ class MARL:
 
     @classmethod
     def load(cls, path: str | Path, allow_code: bool = False) -> MARL:
-        """A system from a checkpoint: one saved here, or a run's checkpoint.pt. One whose
-        config names code to import (a 'module:factory' env, scripted functions) is refused
-        unless `allow_code=True`: a checkpoint is data, and may come from anyone."""
+        """A system from a checkpoint: one saved here, or a run's checkpoint.pt. Code it names
+        (a 'module:kind', a 'module:factory' env, scripted functions, and what its frozen
+        teams' checkpoints name, to any depth) is refused unless `allow_code=True`, for all
+        the system builds later: a checkpoint is data, and may come from anyone."""
         p = Path(path)
-        state = checkpoint.load(p)
-        if not allow_code:
-            checkpoint.refuse_code(p, state, "allow_code=True")
-        cfg, _, _ = checkpoint.saved_run(p, state)
         system = cls.__new__(cls)
+        system._consent = consent.Scope(allow_code, "allow_code=True", str(p))
+        with consent.within(system._consent):
+            cfg, _, _ = checkpoint.saved_run(p, checkpoint.load(p))
         system._start(cfg, resume=p)
         return system
 
@@ -338,6 +355,7 @@ class MARL:
         per_agent = np.array([e.agent_returns for e in self.recent])
         return {t.name: float(per_agent[:, list(t.members)].sum(axis=1).mean()) for t in self.teams}
 
+    @_consented
     def learn(
         self,
         total_timesteps: int | None = None,
@@ -377,6 +395,7 @@ class MARL:
                 bar.close()
         return self
 
+    @_consented
     def test(self, episodes: int = 100, seed: int | None = None, **unknown: Any) -> dict[str, Any]:
         """Evaluation without exploration on `episodes` fixed seeds (the config's eval seed by
         default): the summed return's mean and std, each agent's and team's mean return, and
@@ -392,6 +411,7 @@ class MARL:
         start = self.config.eval.seed if seed is None else seed
         return evaluate(self.policy, self.config.env, self.spec, episodes, start)
 
+    @_consented
     def act(self, observations: Mapping[str, Any], explore: bool = False) -> dict[str, Any]:
         """Every agent's action, as the env takes it, for one step's observations (the dict a
         ParallelEnv's reset and step return)."""
@@ -402,6 +422,7 @@ class MARL:
         actions = self.policy.act(obs, explore)
         return {a.name: a.to_env(actions[i][0]) for i, a in enumerate(self.spec.agents)}
 
+    @_consented
     def render(self, path: str | Path, seed: int | None = None) -> int:
         """An animated GIF of one episode without exploration; returns the frames written."""
         from marl_zenoh.render import render_episode

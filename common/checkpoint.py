@@ -2,7 +2,8 @@
 by the frozen kind, algorithms/frozen.py, and by learner.policy_from_checkpoint).
 
 A checkpoint holds only tensors, numbers, strings and containers: torch.load with
-weights_only=True reads it back, so loading one cannot run code. Format 2 keeps one state per
+weights_only=True reads it back, so loading one cannot run code (the code its config names is
+imported only with consent, consent.py). Format 2 keeps one state per
 roster team and, under "policies", each trainable team's acting parameters per member (what
 evaluation, frozen opponents and users load; with a policy ensemble all K sub-policies, keyed
 "k.<parameter>", and the learner's state the sub-policies' targets and optimisers and any
@@ -20,6 +21,7 @@ import numpy as np
 import torch
 
 from marl_zenoh import config as config_mod
+from marl_zenoh import consent
 from marl_zenoh.config import ConfigError, RunConfig
 from marl_zenoh.roster import DEFAULT_TEAM, Team, resolve
 from marl_zenoh.specs import AgentSpec, EnvSpec
@@ -122,10 +124,12 @@ def load(path: str | Path) -> dict[str, Any]:
 
 
 def saved_run(path: Path, state: dict[str, Any]) -> tuple[RunConfig, EnvSpec, list[Team]]:
-    """The config, env spec and teams a checkpoint was trained with."""
-    cfg = config_mod.from_dict(state["config"], source=str(path), saved=True)
-    spec = spec_from_dict(state["spec"])
-    return cfg, spec, resolve(cfg, spec)
+    """The config, env spec and teams a checkpoint was trained with. What its config names as
+    code is the checkpoint's, imported only with the caller's consent (consent.py)."""
+    with consent.reading(str(path)):
+        cfg = config_mod.from_dict(state["config"], source=str(path), saved=True)
+        spec = spec_from_dict(state["spec"])
+        return cfg, spec, resolve(cfg, spec)
 
 
 def spec_difference(saved: dict[str, Any], spec: EnvSpec) -> str:
@@ -208,32 +212,3 @@ def check_shapes(
                     f"{path}: team {team}'s {m}.{name} has shape {tuple(have[name].shape)}, "
                     f"its network here {tuple(shape)}"
                 )
-
-
-def code_in(state: dict[str, Any]) -> list[str]:
-    """What a checkpoint's stored config would import: a 'module:factory' env, scripted
-    teams' functions, kinds of other packages. A checkpoint is data; running code named in one
-    needs its user's consent."""
-    cfg = state.get("config")
-    if not isinstance(cfg, dict):
-        return []
-    found = []
-    env = cfg.get("env")
-    if isinstance(env, dict) and ":" in str(env.get("name", "")):
-        found.append(f"env.name = {env['name']!r}")
-    roster = cfg.get("roster")
-    for name, team in roster.items() if isinstance(roster, dict) else []:
-        if isinstance(team, dict) and team.get("function"):
-            found.append(f"roster.{name}.function = {team['function']!r}")
-        if isinstance(team, dict) and ":" in str(team.get("kind", "")):
-            found.append(f"roster.{name}.kind = {team['kind']!r}")
-    return found
-
-
-def refuse_code(path: Path, state: dict[str, Any], flag: str) -> None:
-    code = code_in(state)
-    if code:
-        raise ConfigError(
-            f"{path} names code to import ({'; '.join(code)}): pass {flag} if you trust where "
-            "the checkpoint came from"
-        )

@@ -36,7 +36,8 @@ class Scope:
     """The checkpoint whose names are being read; "" for the caller's own."""
 
 
-_scope: contextvars.ContextVar[Scope] = contextvars.ContextVar("consent", default=Scope())
+_NONE = Scope()
+_scope: contextvars.ContextVar[Scope | None] = contextvars.ContextVar("consent", default=None)
 _own: set[str] = set()  # names imported for the caller's own configs
 _own_lock = threading.Lock()
 
@@ -49,9 +50,19 @@ class CodeRefused(ConfigError):
 def scope(allowed: bool, flag: str = "--allow-code", source: str = "") -> Iterator[Scope]:
     """The caller's answer for everything done inside: whether code named by checkpoints may
     be imported, and (`source`) a checkpoint whose names are read throughout."""
-    token = _scope.set(Scope(allowed, flag, source or _scope.get().source))
+    token = _scope.set(Scope(allowed, flag, source or current().source))
     try:
-        yield _scope.get()
+        yield current()
+    finally:
+        _scope.reset(token)
+
+
+@contextlib.contextmanager
+def within(answer: Scope) -> Iterator[None]:
+    """`answer` in force inside: one a caller gave earlier and an object kept (MARL.load's)."""
+    token = _scope.set(answer)
+    try:
+        yield
     finally:
         _scope.reset(token)
 
@@ -59,7 +70,8 @@ def scope(allowed: bool, flag: str = "--allow-code", source: str = "") -> Iterat
 @contextlib.contextmanager
 def reading(source: str) -> Iterator[None]:
     """Names read inside come from the checkpoint `source`, under the caller's answer."""
-    token = _scope.set(Scope(_scope.get().allowed, _scope.get().flag, source))
+    now = current()
+    token = _scope.set(Scope(now.allowed, now.flag, source))
     try:
         yield
     finally:
@@ -67,13 +79,14 @@ def reading(source: str) -> Iterator[None]:
 
 
 def current() -> Scope:
-    return _scope.get()
+    """The answer in force here (outside every scope: nothing allowed, nothing being read)."""
+    return _scope.get() or _NONE
 
 
 def check(name: str, what: str) -> None:
     """CodeRefused unless code `name` (described as `what`, e.g. "roster.b.kind = 'm:k'") may
     be imported here."""
-    s = _scope.get()
+    s = current()
     if not s.source or s.allowed:
         return
     with _own_lock:
@@ -90,7 +103,7 @@ def import_named(module: str, name: str, what: str) -> ModuleType:
     (check); its own errors propagate as the import raised them."""
     check(name, what)
     loaded = importlib.import_module(module)
-    if not _scope.get().source:
+    if not current().source:
         with _own_lock:
             _own.add(name)
     return loaded

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
+from marl_zenoh import consent
 from marl_zenoh.config import ConfigError, EnvConfig
 
 _MPE_NAME = re.compile(r"^simple(_[a-z]+)*_v\d+$")
@@ -151,7 +152,10 @@ def make_env(cfg: EnvConfig) -> Any:
     if ":" in name:
         module_name, factory_name = name.split(":", 1)
         try:
-            factory = getattr(importlib.import_module(module_name), factory_name)
+            module = consent.import_named(module_name, name, f"env.name = {name!r}")
+            factory = getattr(module, factory_name)
+        except consent.CodeRefused:
+            raise
         except (ImportError, AttributeError) as e:
             raise ConfigError(f"env.name {name!r}: cannot load {factory_name!r} ({e})") from None
         kwargs.setdefault("max_cycles", cfg.max_cycles)

@@ -3,13 +3,13 @@ takes it; the same function for every member, called once per member and env."""
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 import torch
 
+from marl_zenoh import consent
 from marl_zenoh.algorithms.fixed import FixedPolicy
 from marl_zenoh.config import ConfigError
 from marl_zenoh.roster import Team
@@ -22,7 +22,9 @@ def load_function(path: str, where: str) -> Callable[[np.ndarray], Any]:
     if not module_name or not name:
         raise ConfigError(f"{where}: function {path!r} must look like 'package.module:function'")
     try:
-        fn = getattr(importlib.import_module(module_name), name)
+        fn = getattr(consent.import_named(module_name, path, f"{where}.function = {path!r}"), name)
+    except consent.CodeRefused:
+        raise
     except Exception as e:  # an import runs arbitrary module code: any error is the user's
         raise ConfigError(f"{where}: cannot import {path!r} ({type(e).__name__}: {e})") from None
     if not callable(fn):
