@@ -1,7 +1,8 @@
 """The learner's books of its workers, without a bus: who is there (liveliness tokens, and
 the valid signed messages that book an id), each one's credit epochs and what it was granted
-and has sent, its sequence numbers and gaps. The learner service feeds it events and asks it
-for grants; tests drive it directly."""
+and has sent, its sequence numbers and gaps, and the hellos it sent. The learner service feeds
+it the messages its receive pipeline decoded and asks it for grants; a message the books
+refuse raises codec.WireError, which the pipeline counts. Tests drive it directly."""
 
 from __future__ import annotations
 
@@ -11,8 +12,14 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
+from marl_zenoh.codec import WireError
 from marl_zenoh.config import LearnerConfig
-from marl_zenoh.services.runtime import OncePerReason, log
+from marl_zenoh.receive import OncePerReason
+from marl_zenoh.services.runtime import log
+from marl_zenoh.signing import incarnation_time
+from marl_zenoh.wire import HelloMsg, Sent, TransitionMsg
+
+MAX_SEQ_JUMP = 4096  # a live worker never skips more; a bigger jump is a forgery or a bug
 
 # Worker ids known from a liveliness token alone: at most learner.max_workers of them, each
 # forgotten after this long, never booked nor granted credit until a valid signed message
@@ -64,9 +71,16 @@ class WorkerBooks:
     """Every worker id the learner knows, bounded (learner.max_workers booked, as many bare
     tokens), guarded by `lock` (the liveliness callback and the loop both write)."""
 
-    def __init__(self, lc: LearnerConfig, incarnation: str):
+    def __init__(
+        self,
+        lc: LearnerConfig,
+        incarnation: str,
+        on_booked: Callable[[str, bool], None] = lambda worker, booked: None,
+    ):
+        """`on_booked(worker, booked)`: an id was booked, or its books were dropped."""
         self.lc = lc
         self.incarnation = incarnation  # the learner's: credit it granted is charged as its own
+        self.on_booked = on_booked
         self.workers: dict[str, WorkerInfo] = {}
         # Worker ids with a liveliness token and no valid message yet -> when the token came.
         self.tokens: dict[str, float] = {}
@@ -117,6 +131,7 @@ class WorkerBooks:
         token = self.tokens.pop(worker, None) is not None
         info = WorkerInfo(alive=False, token=token, heard=time.monotonic())
         self.workers[worker] = info
+        self.on_booked(worker, True)
         if token:
             self.join(worker, info, "joined")
         return info
@@ -175,7 +190,7 @@ class WorkerBooks:
             if not w.alive and not w.token and now - max(w.gone_at, w.heard) > GONE_EXPIRE_S
         ]  # fmt: skip
         for name in expired:
-            del self.workers[name]
+            self.forget(name)
         if len(self.workers) < self.lc.max_workers:
             return True
         gone = [
@@ -185,8 +200,12 @@ class WorkerBooks:
         ]
         if not gone:
             return False
-        del self.workers[min(gone)[1]]
+        self.forget(min(gone)[1])
         return True
+
+    def forget(self, worker: str) -> None:
+        del self.workers[worker]
+        self.on_booked(worker, False)
 
     def n_alive(self) -> int:
         return sum(w.alive for w in self.workers.values())
@@ -221,3 +240,98 @@ class WorkerBooks:
                 changed = True
             limits = {name: [w.epoch, w.limit] for name, w in self.workers.items() if w.alive}
         return changed, limits
+
+    # --- messages, as the receive pipeline decoded them ----------------------------------------
+    def transitions(
+        self, msg: TransitionMsg, n_bytes: int, version_now: int, insert: Callable[[], None]
+    ) -> None:
+        """A transitions batch of a worker (stamped with versions up to `version_now`): booked,
+        its seq checked and gaps counted, its rows charged against its credit; then `insert()`
+        runs under the lock, so a status snapshot sees the worker's count and the insert
+        together. WireError for what the books refuse."""
+        with self.lock:
+            info = self.workers.get(msg.worker) or self.book(msg.worker)
+            if info is None:
+                raise WireError("too_many_workers", f"{msg.worker}: {len(self.workers)} known")
+            if msg.incarnation != info.incarnation:
+                if info.incarnation:
+                    log.info("worker %s restarted (new incarnation)", msg.worker)
+                # The first message of an incarnation this learner sees sets the baseline: a
+                # resumed learner must not count what the worker sent its predecessor as gaps.
+                info.incarnation, info.last_seq = msg.incarnation, msg.seq - 1
+            if msg.seq <= info.last_seq:
+                last = info.last_seq
+                raise WireError("stale_seq", f"seq {msg.seq} after {last} from {msg.worker}")
+            if msg.seq - info.last_seq - 1 > MAX_SEQ_JUMP:
+                last, info.last_seq = info.last_seq, msg.seq  # the next is judged from here
+                raise WireError("seq_jump", f"seq {msg.seq} after {last} from {msg.worker}")
+            missing = msg.seq - info.last_seq - 1
+            if info.outage or not info.alive:
+                info.outage_gaps += missing  # lost while it was cut off or stopped: explained
+            else:
+                info.gaps += missing
+            info.outage = not info.alive
+            if info.silent and info.token:
+                self.join(msg.worker, info, "is back")
+            info.last_seq = msg.seq
+            info.heard = time.monotonic()
+            n = len(msg.transitions)
+            if not self.charge(info, msg.credit, n):
+                learner, epoch = msg.credit
+                raise WireError(
+                    "over_credit",
+                    f"{n} transitions from {msg.worker} beyond its credit (epoch {epoch} of "
+                    f"{learner or 'no learner'}; now epoch {info.epoch}, "
+                    f"{info.limit - info.credited} left)",
+                )
+            info.most = msg.most
+            info.transitions += n
+            info.messages += 1
+            info.bytes += n_bytes
+            info.env_steps = msg.env_steps + n
+            info.lag = float(version_now - msg.transitions.version.mean())
+            info.version = int(msg.transitions.version.max())
+            insert()
+
+    def refused(self, sent: Sent) -> None:
+        """A signed batch refused for what it holds: its rows are booked against the credit
+        they were sent under and its seq is used, as the worker counts them, so a refusal
+        neither starves the worker nor shows as a gap. Only a booked worker's."""
+        with self.lock:
+            info = self.workers.get(sent.worker)
+            if info is None:
+                return
+            if sent.incarnation != info.incarnation:  # its first message seen: the baseline
+                info.incarnation, info.last_seq = sent.incarnation, sent.seq - 1
+            if sent.seq <= info.last_seq:
+                return
+            missing = sent.seq - info.last_seq - 1
+            if missing <= MAX_SEQ_JUMP:
+                info.gaps += missing
+            info.last_seq = sent.seq
+            self.charge(info, sent.credit, sent.n)
+            info.refused += sent.n
+
+    def hello(self, worker: str, hello: HelloMsg) -> None:
+        """A worker says it waits for credit: booked (and credited from the next grant) if
+        new, back if it was marked gone; WireError for a replay of an earlier hello."""
+        if hello.learner != self.incarnation:  # it acts with another learner's weights
+            raise WireError("other_learner", f"hello from {worker} for learner {hello.learner}")
+        with self.lock:
+            info = self.workers.get(worker)
+            if info is not None:
+                last_inc, last_counter = info.hello
+                if hello.incarnation == last_inc and hello.counter <= last_counter:
+                    raise WireError("replayed", f"hello {hello.counter} of {worker} again")
+                then, now = incarnation_time(last_inc), incarnation_time(hello.incarnation)
+                if last_inc and hello.incarnation != last_inc and (now or 0) < (then or 0):
+                    raise WireError("stale", f"hello of {worker}'s earlier incarnation")
+            else:
+                info = self.book(worker)
+                if info is None:
+                    raise WireError("too_many_workers", f"{worker}: {len(self.workers)} known")
+            info.hello = (hello.incarnation, hello.counter)
+            info.hellos += 1
+            info.most = hello.most
+            if not info.alive:  # a hello is sent now: the worker is there
+                self.join(worker, info, "joined" if not info.epoch else "is back")

@@ -3,17 +3,18 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import queue
 import secrets
 import socket
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
 from marl_zenoh import config as config_mod
+from marl_zenoh import consent
 from marl_zenoh.bus import BusError, Link
 from marl_zenoh.config import ConfigError
 from marl_zenoh.services.runtime import setup_logging
@@ -57,7 +58,18 @@ def _config_args(a: argparse.Namespace) -> list[str]:
     out = ["--config", a.config]
     for s in a.set:
         out += ["--set", s]
+    if getattr(a, "allow_code", False):
+        out.append("--allow-code")
     return out
+
+
+def _add_allow_code(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument(
+        "--allow-code",
+        action="store_true",
+        help=f"let {what} import the code it names (a 'module:kind', a 'module:factory' env, "
+        "scripted functions), to any depth of frozen teams' checkpoints",
+    )
 
 
 def _link(a: argparse.Namespace) -> Link:
@@ -78,12 +90,14 @@ def parser() -> argparse.ArgumentParser:
     _add_bus(p)
     p.add_argument("--run-dir", help="where metrics and checkpoints go (default runs/<run>)")
     p.add_argument("--resume", action="store_true", help="continue from <run-dir>/checkpoint.pt")
+    _add_allow_code(p, "checkpoints (frozen teams', --resume's)")
 
     p = sub.add_parser("worker", help="steps envs with the latest actors, publishes transitions")
     _add_config(p)
     _add_bus(p)
     p.add_argument("--id", help="worker id (default <host>-<pid>)")
     p.add_argument("--envs", type=int, help="envs stepped in lockstep (default: worker.envs)")
+    _add_allow_code(p, "frozen teams' checkpoints")
 
     p = sub.add_parser("eval", help="evaluate actors without noise on fixed seeds")
     p.add_argument("--checkpoint", help="evaluate this checkpoint once and print the result")
@@ -103,11 +117,7 @@ def parser() -> argparse.ArgumentParser:
         action="store_true",
         help="with --checkpoint: print one JSON object instead of the table",
     )
-    p.add_argument(
-        "--allow-code",
-        action="store_true",
-        help="let a checkpoint's config import code (a 'module:factory' env, scripted teams)",
-    )
+    _add_allow_code(p, "the checkpoint (and frozen teams' checkpoints)")
 
     p = sub.add_parser("monitor", help="live view of a run's topics, workers and learner")
     _add_bus(p)
@@ -125,12 +135,14 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--eval", action="store_true", help="also run an evaluator process")
     p.add_argument("--resume", action="store_true")
     p.add_argument("--every", type=float, default=5.0, help="seconds between progress lines")
+    _add_allow_code(p, "checkpoints (frozen teams', --resume's)")
 
     p = sub.add_parser("play", help="drive one agent with the arrow keys in the mpe2 window")
     _add_config(p)
     p.add_argument("--human", required=True, metavar="AGENT", help="the agent you drive")
     p.add_argument("--checkpoint", help="the others act from this checkpoint's actors")
     p.add_argument("--episodes", type=int, default=5)
+    _add_allow_code(p, "the checkpoints")
 
     p = sub.add_parser("scale", help="ask a running `marl up` for N workers")
     p.add_argument("workers", type=int)
@@ -152,7 +164,9 @@ def main(argv: list[str] | None = None) -> int:
     a = parser().parse_args(argv)
     setup_logging(a.cmd, a.log_level)
     try:
-        return _dispatch(a)
+        # The one answer to whether code named by a file may be imported (consent.py).
+        with consent.scope(getattr(a, "allow_code", False)):
+            return _dispatch(a)
     except (ConfigError, BusError) as e:
         print(f"marl {a.cmd}: error: {e}", file=sys.stderr)
         return 2
@@ -224,58 +238,59 @@ def _dispatch(a: argparse.Namespace) -> int:
 def scale_answer(data: bytes, request: str) -> dict[str, Any] | None:
     """A launcher's answer on ctl/scale_ack to `request`, its fields checked: {"workers": N,
     "was": M} or {"refused": reason, "detail": ...}; None for an answer to another request."""
-    from marl_zenoh import wire
+    from marl_zenoh import codec, control
 
-    obj = wire.decode_json(data, wire.MAX_CTL_BYTES)
+    obj = control.decode_json(data, control.MAX_CTL_BYTES)
     if obj.get("request") != request:
         return None
     if "refused" in obj:
         if not (isinstance(obj["refused"], str) and isinstance(obj.get("detail"), str)):
-            raise wire.WireError("bad_type", "refused and detail must be strings")
+            raise codec.WireError("bad_type", "refused and detail must be strings")
         return {"refused": obj["refused"][:64], "detail": obj["detail"][:200]}
     counts = [obj.get("workers"), obj.get("was")]
     if not all(isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= 1024 for n in counts):
-        raise wire.WireError("bad_type", "workers and was must be counts")
+        raise codec.WireError("bad_type", "workers and was must be counts")
     return {"workers": obj["workers"], "was": obj["was"]}
 
 
 def _scale(a: argparse.Namespace) -> int:
     """`marl scale N`: put the request on ctl/scale, then wait for the launcher's answer on
     ctl/scale_ack; 0 once it scaled, 1 (with one line saying why) when none did."""
-    from marl_zenoh import bus, wire
+    from marl_zenoh import bus, control, receive, signing
+    from marl_zenoh.receive import Receiver, Topic
     from marl_zenoh.services.runtime import incarnation, load_secret
 
     if a.timeout <= 0:
         raise ConfigError(f"--timeout must be > 0, got {a.timeout}")
-    signer = wire.Signer(load_secret())
+    signer = signing.Signer(load_secret())
     keys = bus.Keys(a.run)
     request = secrets.token_hex(8)
-    answers: queue.Queue[tuple[str, bytes, bytes | None]] = queue.Queue()
+    answers: queue.Queue[dict[str, Any]] = queue.Queue()
+    unverified: list[str] = []  # why an answer heard was not taken: its signature, malformed
+
+    def take(key: str, answer: dict[str, Any] | None) -> str:
+        if answer is None:
+            return "other_request"
+        answers.put(answer)
+        return "accepted"
+
+    acks = Receiver(
+        Topic("scale answer", control.MAX_CTL_BYTES, lambda data: scale_answer(data, request)),
+        signer,
+        take,
+        on_refused=lambda key, data, e, admitted: unverified.append(f"{e.reason}: {e.detail}"),
+    )
     got: dict[str, Any] | None = None
-    unverified = ""  # why an answer heard was not taken: its signature, or malformed
     session = bus.open_client(_link(a))
     try:
         # Subscribed before the request goes out, so no answer can come before it listens.
-        sub = bus.subscribe_signed(
-            session, keys.ctl("scale_ack"), lambda k, d, t: answers.put((k, d, t))
-        )
+        sub = receive.subscribe(session, keys.ctl("scale_ack"), acks)
         key = keys.ctl("scale")
         # Its sender and counter under the signature: the launcher takes each request once.
-        data = wire.encode_scale(wire.ScaleRequest(a.workers, request, incarnation(), 1))
+        data = control.encode_scale(control.ScaleRequest(a.workers, request, incarnation(), 1))
         bus.put(bus.request_publisher(session, key), data, signer.tag(key, data))
-        deadline = time.monotonic() + a.timeout
-        while got is None and (left := deadline - time.monotonic()) > 0:
-            try:
-                ack_key, ack, tag = answers.get(timeout=left)
-            except queue.Empty:
-                break
-            try:
-                answer = scale_answer(ack, request)
-                if answer is not None:
-                    signer.check(ack_key, ack, tag)
-                    got = answer
-            except wire.WireError as e:
-                unverified = f"{e.reason}: {e.detail}"
+        with contextlib.suppress(queue.Empty):
+            got = answers.get(timeout=a.timeout)
         del sub
     finally:
         session.close()
@@ -286,12 +301,13 @@ def _scale(a: argparse.Namespace) -> int:
         why = f"the launcher of run {a.run!r} refused it ({got['refused']}: {got['detail']})"
         if got["refused"] == "bad_signature" and not signer.enabled:
             why += (
-                f"; this command has no run secret: set {wire.SECRET_FILE_ENV}=<run-dir>/run.secret"
-                f" as `marl up` printed (or {wire.SECRET_ENV})"
+                f"; this command has no run secret: set {signing.SECRET_FILE_ENV}="
+                f"<run-dir>/run.secret as `marl up` printed (or {signing.SECRET_ENV})"
             )
     elif unverified:
         why = (
-            f"an answer came for run {a.run!r} that this command cannot accept ({unverified}), "
+            f"an answer came for run {a.run!r} that this command cannot accept "
+            f"({unverified[-1]}), "
             f"and no other within {a.timeout:g} s: is this command's run secret the run's, as "
             "`marl up` printed?"
         )
@@ -324,18 +340,20 @@ def _eval(a: argparse.Namespace) -> int:
 def _eval_checkpoint(a: argparse.Namespace) -> int:
     """`marl eval --checkpoint`: evaluate once without noise, print a table (or with --json one
     JSON object), and with --render write the episode on the first seed as a GIF."""
-    from marl_zenoh import checkpoint
-    from marl_zenoh.evaluation import evaluate
-    from marl_zenoh.learner import policy_from_checkpoint
-    from marl_zenoh.render import check_gif_path, render_env, render_episode
-    from marl_zenoh.report import table
+    from marl_zenoh.render import check_gif_path
 
     if a.episodes is not None and a.episodes < 1:
         raise ConfigError(f"--episodes must be >= 1, got {a.episodes}")
     gif = check_gif_path(a.render) if a.render else None  # before a long evaluation
-    if not a.allow_code:
-        checkpoint.refuse_code(Path(a.checkpoint), checkpoint.load(Path(a.checkpoint)),
-                               "--allow-code")  # fmt: skip
+    with consent.reading(a.checkpoint):  # what its config names is the checkpoint's code
+        return _eval_checkpoint_read(a, gif)
+
+
+def _eval_checkpoint_read(a: argparse.Namespace, gif: Path | None) -> int:
+    from marl_zenoh.evaluation import evaluate
+    from marl_zenoh.learner import policy_from_checkpoint
+    from marl_zenoh.render import render_env, render_episode
+    from marl_zenoh.report import table
 
     cfg, spec, policy = policy_from_checkpoint(Path(a.checkpoint))
     if gif is not None:

@@ -15,9 +15,10 @@ import time
 from pathlib import Path
 from typing import IO, Any
 
-from marl_zenoh import bus, wire
+from marl_zenoh import bus, codec, control, receive, signing
+from marl_zenoh.receive import Receiver, Topic
 from marl_zenoh.report import summary
-from marl_zenoh.services.runtime import PARENT_ENV, OncePerReason, StopFlag, load_secret, log
+from marl_zenoh.services.runtime import PARENT_ENV, StopFlag, load_secret, log
 
 SECRET_FILE = "run.secret"  # in the run dir, mode 0600: what a hand-started process needs
 # A scale request from a `marl scale` that started this long before the launcher is stale (its
@@ -218,10 +219,10 @@ def request_id(data: bytes) -> str:
     """The id a ctl/scale request carries (`marl scale` sends one), echoed in the answer so the
     asker knows the answer is to its request; "" when there is none."""
     try:
-        ident = wire.decode_json(data, wire.MAX_CTL_BYTES).get("request")
-    except wire.WireError:
+        ident = control.decode_json(data, control.MAX_CTL_BYTES).get("request")
+    except codec.WireError:
         return ""
-    return ident if isinstance(ident, str) and wire.valid_name(ident) else ""
+    return ident if isinstance(ident, str) and codec.valid_name(ident) else ""
 
 
 def run(
@@ -238,13 +239,13 @@ def run(
     stop = StopFlag().install()
     endpoint = listen or f"tcp/127.0.0.1:{free_port()}"
     secret, secret_path = run_secret(run_dir)
-    env = {wire.SECRET_ENV: secret.decode()}
-    signer = wire.Signer(secret)
+    env = {signing.SECRET_ENV: secret.decode()}
+    signer = signing.Signer(secret)
     launcher = Launcher(config_args, run_name, run_dir, endpoint, envs, evaluator, resume, env)
     print(
         f"run {run_name!r} in {run_dir}; router {endpoint}; logs in {launcher.log_dir}", flush=True
     )
-    with_secret = f"{wire.SECRET_FILE_ENV}={secret_path} " if secret_path else ""
+    with_secret = f"{signing.SECRET_FILE_ENV}={secret_path} " if secret_path else ""
     print(f"  watch: marl monitor --connect {endpoint} --run {run_name}", flush=True)
     print(f"  scale: {with_secret}marl scale N --connect {endpoint} --run {run_name}", flush=True)
     codes: dict[str, int] = {}
@@ -255,50 +256,49 @@ def run(
         keys = bus.Keys(run_name)
         latest: dict[str, Any] = {}
 
-        refused = OncePerReason("scale request")
-        bad_eval = OncePerReason("eval record")
         # Scale requests, in order, for the main thread (which starts and stops workers): (id,
         # workers) or (id, WireError) for a refused one; bounded, so a flood cannot grow it.
-        scale_requests: queue.Queue[tuple[str, int | wire.WireError]] = queue.Queue(64)
+        scale_requests: queue.Queue[tuple[str, int | codec.WireError]] = queue.Queue(64)
         # Each request is answered on ctl/scale_ack, signed: `marl scale` waits for it. DROP
         # like all control, so no stalled asker can block this loop.
         ack_key = keys.ctl("scale_ack")
         ack_pub = bus.control_publisher(session, ack_key)
-        # Each request is taken once: one sent again (replayed) or from a sender that started
-        # well before this launcher (stale: captured in an earlier `marl up` of the run, whose
-        # run.secret stays) is refused.
-        fresh = wire.Freshness(since_ns=time.time_ns() - int(SCALE_STALE_S * 1e9))
 
-        def on_scale(key: str, data: bytes, tag: bytes | None) -> None:
-            request: int | wire.WireError
-            try:  # an operator's, signed with the run secret like everything else in the run
-                if len(data) > wire.MAX_CTL_BYTES:  # before the signature is computed
-                    raise wire.WireError("too_large", f"{len(data)} bytes")
-                signer.check(key, data, tag)
-                asked = wire.decode_scale_request(data)
-                why = fresh.admit(asked.sender, asked.counter)
-                if why:
-                    raise wire.WireError(why, f"request {asked.request} of {asked.sender}")
-                request = asked.workers
-            except wire.WireError as e:
-                refused(e.reason, e.detail)
-                request = e
+        def queue_request(ident: str, request: int | codec.WireError) -> None:
             with contextlib.suppress(queue.Full):
-                scale_requests.put_nowait((request_id(data), request))
+                scale_requests.put_nowait((ident, request))
+
+        # An operator's request, signed with the run secret like everything else in the run,
+        # each taken once: one sent again (replayed) or from a sender that started well before
+        # this launcher (stale: captured in an earlier `marl up` of the run, whose run.secret
+        # stays) is refused, and answered so.
+        scale_in = Receiver(
+            Topic("scale request", control.MAX_CTL_BYTES, control.decode_scale_request,
+                  fresh=lambda m: (m.sender, m.counter)),
+            signer,
+            lambda key, m: queue_request(m.request, m.workers),
+            signing.Freshness(since_ns=time.time_ns() - int(SCALE_STALE_S * 1e9)),
+            on_refused=lambda key, data, e, admitted: queue_request(request_id(data), e),
+        )  # fmt: skip
 
         def answer(ident: str, body: dict[str, Any]) -> None:
-            data = wire.encode_json({"request": ident, **body})
+            data = control.encode_json({"request": ident, **body})
             bus.put(ack_pub, data, signer.tag(ack_key, data))
 
-        def on_eval(_key: str, data: bytes) -> None:
-            try:  # from any client: a record that cannot be shown is counted, not shown
-                latest["eval"] = wire.decode_json(data)
-            except wire.WireError as e:
-                bad_eval(e.reason, e.detail)
+        def take_eval(key: str, record: dict[str, Any]) -> None:
+            latest["eval"] = record  # from any client: one that cannot be shown is refused
 
+        eval_in = Receiver(
+            Topic("eval record", 1 << 20, control.decode_json, signed=False), signer, take_eval
+        )
+        status_in = Receiver(
+            Topic("status reply", 1 << 22, control.decode_status),
+            signer,
+            lambda key, st: latest.__setitem__("status", st),
+        )
         entities = [
-            bus.subscribe_signed(session, keys.ctl("scale"), on_scale),
-            bus.subscribe(session, keys.metrics("eval"), on_eval),
+            receive.subscribe(session, keys.ctl("scale"), scale_in),
+            receive.subscribe(session, keys.metrics("eval"), eval_in),
         ]
         launcher.start_learner()
         launcher.scale(workers)
@@ -309,7 +309,7 @@ def run(
                 break
             while not scale_requests.empty():
                 ident, request = scale_requests.get_nowait()
-                if isinstance(request, wire.WireError):
+                if isinstance(request, codec.WireError):
                     answer(ident, {"refused": request.reason, "detail": request.detail})
                     continue
                 was = sum(w.alive() for w in launcher.workers)
@@ -321,15 +321,11 @@ def run(
                 launcher.workers.remove(w)
             if time.monotonic() >= next_print:
                 next_print += every_s
+                latest.pop("status", None)
                 for key, data, tag in bus.query_signed(session, keys.status, timeout_s=1.0):
-                    try:
-                        signer.check(key, data, tag)
-                        line = progress_line(wire.decode_status(data), latest.get("eval"))
-                    except wire.WireError as e:
-                        refused(e.reason, f"status reply: {e.detail}")
-                        continue
-                    print(line, flush=True)
-                    break
+                    if status_in(key, data, tag):
+                        print(progress_line(latest["status"], latest.get("eval")), flush=True)
+                        break
         del entities
     finally:
         if session is not None:

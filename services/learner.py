@@ -12,33 +12,25 @@ import contextlib
 import json
 import threading
 import time
-from collections import deque
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
-import numpy as np
 import torch
 
-from marl_zenoh import bus, tblog, wire
+from marl_zenoh import bus, codec, control, receive, signing, tblog, wire
 from marl_zenoh import config as config_mod
 from marl_zenoh.compute import torch_threads
 from marl_zenoh.config import ConfigError, RunConfig
 from marl_zenoh.learner import DIVERGED_AFTER, LearnerCore, NonFinite, Schedule
+from marl_zenoh.receive import OncePerReason, Receiver, Topic
+from marl_zenoh.services import reporting
 from marl_zenoh.services.books import WorkerBooks, WorkerInfo
-from marl_zenoh.services.runtime import OncePerReason, StopFlag, incarnation, load_secret, log
+from marl_zenoh.services.claim import claim
+from marl_zenoh.services.inbox import Inbox
+from marl_zenoh.services.reporting import Progress
+from marl_zenoh.services.runtime import StopFlag, incarnation, load_secret, log
 from marl_zenoh.specs import env_spec
 
-# The inbox between the subscriber's thread and the loop, bounded in messages, in bytes, and in
-# bytes per key beyond one message: a message that does not fit is dropped and counted
-# (`inbox_full`), so no sender makes it grow (one worker slot's 60 MB junk grew it to GBs) and
-# one key cannot crowd out the others. Honest workers hold a few small batches each: credit
-# bounds what they send.
-INBOX_MESSAGES = 4096
-INBOX_BYTES = 256 << 20
-INBOX_KEY_BYTES = 32 << 20
-# A learner that finds a later claim than its own on the run waits this long for that learner
-# to give way (it gives up on seeing this one's); then this one gives up too.
-CLAIM_WAIT_S = 5.0
 CREDIT_EVERY_S = 0.02
 CREDIT_HEARTBEAT_S = 1.0
 # The latest weights again, for a worker whose copy was dropped (DROP: see common/bus.py).
@@ -46,61 +38,21 @@ WEIGHTS_HEARTBEAT_S = 2.0
 STOP_REPEATS = 5  # copies of ctl/stop at the end of a run ...
 STOP_EVERY_S = 0.25  # ... this far apart, while someone may still be listening
 STOP_POLL_S = 0.05
+# The most time one pass of the loop spends taking in messages: updates, credit, weights and
+# metrics go out on schedule under any flood.
+DRAIN_S = 0.05
+# Every signed transitions message refused this long, nothing accepted: the run says why (the
+# progress line, the credit grant each worker logs); after REFUSED_STOP_S (or max_seconds, if
+# shorter) with nothing accepted at all, it stops with that reason.
+REFUSING_S = 60.0
+REFUSED_STOP_S = 300.0
 
 
-class Inbox:
-    """What the subscriber's thread hands the learner's loop: (key, payload, tag), bounded in
-    messages, in bytes, and per key in bytes beyond one message. offer() never blocks: a
-    message that does not fit is dropped (False), and counted in `dropped`."""
+class Arrived(NamedTuple):
+    """A decoded message of the transitions topic (a batch or a hello) and its size."""
 
-    def __init__(self, max_messages: int, max_bytes: int, max_key_bytes: int):
-        self.max_messages, self.max_bytes, self.max_key_bytes = (
-            max_messages, max_bytes, max_key_bytes,
-        )  # fmt: skip
-        self.cond = threading.Condition()
-        self.items: deque[tuple[str, bytes, bytes | None]] = deque()
-        self.bytes = 0
-        self.per_key: dict[str, int] = {}
-        self.dropped = 0  # offered and not taken in: refused on arrival (size) or no room
-
-    def offer(self, key: str, data: bytes, tag: bytes | None) -> bool:
-        n = len(data)
-        with self.cond:
-            held = self.per_key.get(key, 0)
-            if (
-                len(self.items) >= self.max_messages
-                or self.bytes + n > self.max_bytes
-                or (held and held + n > self.max_key_bytes)
-            ):
-                self.dropped += 1
-                return False
-            self.items.append((key, data, tag))
-            self.bytes += n
-            self.per_key[key] = held + n
-            self.cond.notify()
-        return True
-
-    def refuse(self) -> None:
-        """One more message dropped on arrival, before it was offered."""
-        with self.cond:
-            self.dropped += 1
-
-    def get(self, timeout: float) -> tuple[str, bytes, bytes | None] | None:
-        """The oldest message; with a timeout > 0 waits that long for one; None if none."""
-        with self.cond:
-            if not self.items and timeout > 0:
-                self.cond.wait(timeout)
-            if not self.items:
-                return None
-            item = self.items.popleft()
-            n = len(item[1])
-            self.bytes -= n
-            left = self.per_key[item[0]] - n
-            if left:
-                self.per_key[item[0]] = left
-            else:
-                del self.per_key[item[0]]
-            return item
+    msg: wire.TransitionMsg | wire.HelloMsg
+    n_bytes: int
 
 
 class Learner:
@@ -124,12 +76,26 @@ class Learner:
         self.schedule = Schedule(self.core)
         self.incarnation = ident or incarnation()
         self.token = token
-        self.books = WorkerBooks(cfg.learner, self.incarnation)
-        self.inbox = Inbox(INBOX_MESSAGES, INBOX_BYTES, INBOX_KEY_BYTES)
+        self.inbox = Inbox()
+        self.books = WorkerBooks(cfg.learner, self.incarnation, self.on_booked)
         self.max_in = wire.max_transitions_bytes(self.spec)
         self.credit_counter = 0  # +1 per credit grant: receivers take only newer ones
-        self.rejected = OncePerReason("transition message")
-        self.signer = wire.Signer(load_secret())
+        self.signer = signing.Signer(load_secret())
+        # The transitions topic: batches and hellos, size, header and signature checked on
+        # the subscriber's thread (so a stranger's message takes no room), the rest here.
+        self.transitions_in = Receiver(
+            Topic("transition message", self.max_in, self.decode_data, ("transitions", "hello")),
+            self.signer,
+            self.take_data,
+            on_refused=self.on_refused,
+        )
+        self.rejected = self.transitions_in.refused
+        self.metrics_in = Receiver(
+            Topic("worker metrics", 1 << 20, control.decode_json, signed=False),
+            self.signer,
+            self.take_worker_metrics,
+        )
+        self.refused_reports = self.metrics_in.refused
         self.non_finite = 0  # non-finite numbers in metrics, reported as null
         self.write_errors = 0  # metrics, events or checkpoints the disk refused
         self.write_refused = OncePerReason("disk write")
@@ -137,26 +103,18 @@ class Learner:
         self.messages_in = 0  # transitions messages taken from the inbox, good or bad
         self.last_weights = 0.0
         self.teams = self.core.teams
-        # The last 100 training episodes' returns: per team (its agents' sum) and summed over
-        # every agent (which means something in cooperative tasks only).
-        self.returns: deque[float] = deque(maxlen=100)
-        self.team_returns = {t.name: deque[float](maxlen=100) for t in self.teams}
-        self.episodes = 0
+        self.progress = Progress({t.name: t.members for t in self.teams})
         self.started = time.monotonic()
         self.elapsed_before = 0.0  # wall time of earlier runs of a resumed learner
         self.weights_bytes = b""
-        self.loss_sums: dict[str, float] = {}
-        self.loss_counts: dict[str, int] = {}
-        self.rates = {"t": time.monotonic(), "inserted": 0, "updates": 0}  # window start
-        self.last_rates = (0.0, 0.0)  # (updates/s, transitions/s) of the last full window
         self.done_reason = ""
-        self.diverged = False
-        # Each worker's own latest metrics (metrics/worker/<id>): what TensorBoard shows of it
-        # beyond the learner's books. Only ids the learner keeps books for are written.
-        self.reports: dict[str, dict[str, Any]] = {}
-        self.refused_reports = OncePerReason("worker metrics")
+        self.failed = False  # diverged, or nothing accepted: exit 1
         self.tb: tblog.TBLog | None = None  # <run-dir>/tb/learner, opened by run()
-        self.ingest = (time.monotonic(), 0, 0)  # (time, messages in, bytes in) at the last record
+        # Signed messages refused since the last accepted batch, by reason (with one detail):
+        # what the run says when everything it is sent is refused.
+        self.accepted = 0  # batches accepted by this learner
+        self.last_accept = time.monotonic()
+        self.refusals: dict[str, tuple[int, str]] = {}
 
     # The books' tables, as the status and tests read them.
     @property
@@ -175,6 +133,16 @@ class Learner:
     def refused_ids(self) -> OncePerReason:
         return self.books.refused_ids
 
+    @property
+    def returns(self) -> Any:
+        return self.progress.returns
+
+    def status(self, window_end: bool = False) -> dict[str, Any]:
+        return reporting.status(self, window_end)
+
+    def record_metrics(self, metrics_file: Any) -> None:
+        reporting.record_metrics(self, metrics_file)
+
     # --- bus wiring -------------------------------------------------------------------------
     def connect(self) -> None:
         s, k = self.session, self.keys
@@ -190,39 +158,39 @@ class Learner:
                 s, k.all_transitions, self.on_transitions, self.max_in, self.on_oversize
             ),
             bus.watch_alive(s, k.alive_role("worker"), self.on_alive),
-            bus.subscribe(s, k.metrics("worker/*"), self.on_worker_metrics),
+            receive.subscribe(s, k.metrics("worker/*"), self.metrics_in),
             bus.watch_alive(s, k.alive_role("learner"), self.on_learner),
             bus.serve(s, k.weights, lambda: self.weights_bytes or None, sign),
-            bus.serve(s, k.status, lambda: wire.encode_json(self.status()), sign),
+            bus.serve(s, k.status, lambda: control.encode_json(self.status()), sign),
         ]
 
+    def on_booked(self, worker: str, booked: bool) -> None:
+        """A worker id was booked (its key gets room of its own in the inbox) or forgotten."""
+        (self.inbox.book if booked else self.inbox.unbook)(worker)
+
     def on_transitions(self, key: str, data: bytes, tag: bytes | None) -> None:
-        """The subscriber's thread: into the inbox or dropped, nothing else (no decoding)."""
-        if not self.inbox.offer(key, data, tag):
+        """The subscriber's thread: size, header and signature, then into the inbox or
+        dropped; decoding waits for the loop."""
+        if self.transitions_in.admit(key, data, tag) and not self.inbox.offer(key, data, tag):
             self.rejected("inbox_full", f"{len(data)} bytes from {key[:120]}")
 
     def on_oversize(self, key: str, n: int) -> None:
         self.inbox.refuse()
-        self.rejected("too_large", f"{n} bytes > {self.max_in} (from {key[:120]})")
+        self.transitions_in.oversize(key, n)
 
-    def on_worker_metrics(self, key: str, data: bytes) -> None:
+    def take_worker_metrics(self, key: str, obj: dict[str, Any]) -> None:
         worker = key.rsplit("/", 1)[-1]
-        if not wire.valid_name(worker):
-            self.refused_reports("bad_name", key[:120])
-            return
-        try:
-            obj = wire.decode_json(data)
-        except wire.WireError as e:
-            self.refused_reports(e.reason, f"{e.detail} on {key[:120]}")
-            return
+        if not codec.valid_name(worker):
+            raise codec.WireError("bad_name", key[:120])
         report = {"steps_per_s": tblog.number(obj.get("steps_per_s"))}
         most = self.cfg.learner.max_workers
+        reports = self.progress.reports
         with self.lock:
-            if worker not in self.reports and len(self.reports) >= most:  # forget ids unbooked
-                for name in [n for n in self.reports if n not in self.workers]:
-                    del self.reports[name]
-            if worker in self.reports or len(self.reports) < most:
-                self.reports[worker] = report
+            if worker not in reports and len(reports) >= most:  # forget ids unbooked
+                for name in [n for n in reports if n not in self.workers]:
+                    del reports[name]
+            if worker in reports or len(reports) < most:
+                reports[worker] = report
 
     def on_learner(self, key: str, alive: bool) -> None:
         other = key.rsplit("/", 1)[-1]
@@ -232,151 +200,71 @@ class Learner:
 
     def on_alive(self, key: str, alive: bool) -> None:
         worker = key.rsplit("/", 1)[-1]
-        if not wire.valid_name(worker):
+        if not codec.valid_name(worker):
             self.refused_ids("bad_name", f"liveliness token {key[:120]}")
             return
         self.books.token(worker, alive)
 
     # --- data in ------------------------------------------------------------------------------
-    def handle(self, key: str, data: bytes, tag: bytes | None = None) -> None:
-        try:
-            # Size and leading fields before the signature, which costs ~1 ms per MB.
-            kind = wire.peek_header(data, self.max_in, ("transitions", "hello"))
-            self.signer.check(key, data, tag)
-            if kind == "hello":
-                self.on_hello(key, wire.decode_hello(data))
-                return
-            msg = wire.decode_transitions(data, self.spec, self.cfg.env.obs_bound)
-        except wire.WireError as e:
-            self.rejected(e.reason, f"{e.detail} (from {key})")
-            if e.sent is not None and e.sent.worker == key.rsplit("/", 1)[-1]:
-                self.book_refused(e.sent)  # signed, so its sender's: it spent that credit
-            return
-        if key.rsplit("/", 1)[-1] != msg.worker:
-            self.rejected("worker_mismatch", f"worker {msg.worker!r} published on {key}")
+    def decode_data(self, data: bytes) -> Arrived:
+        kind = codec.peek_header(data, self.max_in, ("transitions", "hello"))
+        if kind == "hello":
+            return Arrived(wire.decode_hello(data), len(data))
+        return Arrived(wire.decode_transitions(data, self.spec, self.cfg.env.obs_bound), len(data))
+
+    def take_data(self, key: str, arrived: Arrived) -> None:
+        """A decoded message into the books (and replay); WireError for what they refuse."""
+        worker, msg = key.rsplit("/", 1)[-1], arrived.msg
+        if msg.worker != worker:
+            raise codec.WireError("worker_mismatch", f"worker {msg.worker!r} published on {key}")
+        if isinstance(msg, wire.HelloMsg):
+            self.books.hello(worker, msg)
             return
         now_version = self.core.version
         if (msg.transitions.version > now_version).any() or (msg.transitions.version < 0).any():
-            self.rejected("bad_version", f"weight versions outside [0, {now_version}] from {key}")
-            return
-        with self.lock:
-            info = self.workers.get(msg.worker) or self.books.book(msg.worker)
-            if info is None:
-                self.rejected("too_many_workers", f"{msg.worker}: {len(self.workers)} known")
-                return
-            if msg.incarnation != info.incarnation:
-                if info.incarnation:
-                    log.info("worker %s restarted (new incarnation)", msg.worker)
-                # The first message of an incarnation this learner sees sets the baseline: a
-                # resumed learner must not count what the worker sent its predecessor as gaps.
-                info.incarnation, info.last_seq = msg.incarnation, msg.seq - 1
-            if msg.seq <= info.last_seq:
-                self.rejected("stale_seq", f"seq {msg.seq} after {info.last_seq} from {msg.worker}")
-                return
-            if msg.seq - info.last_seq - 1 > wire.MAX_SEQ_JUMP:
-                self.rejected("seq_jump", f"seq {msg.seq} after {info.last_seq} from {msg.worker}")
-                info.last_seq = msg.seq  # a new baseline: the next message is judged from here
-                return
-            missing = msg.seq - info.last_seq - 1
-            if info.outage or not info.alive:
-                info.outage_gaps += missing  # lost while it was cut off or stopped: explained
-            else:
-                info.gaps += missing
-            info.outage = not info.alive
-            if info.silent and info.token:
-                self.books.join(msg.worker, info, "is back")
-            info.last_seq = msg.seq
-            info.heard = time.monotonic()
-            n = len(msg.transitions)
-            if not self.books.charge(info, msg.credit, n):
-                learner, epoch = msg.credit
-                self.rejected(
-                    "over_credit",
-                    f"{n} transitions from {msg.worker} beyond its credit (epoch {epoch} of "
-                    f"{learner or 'no learner'}; now epoch {info.epoch}, "
-                    f"{info.limit - info.credited} left)",
-                )
-                return
-            info.most = msg.most
-            info.transitions += n
-            info.messages += 1
-            info.bytes += len(data)
-            info.env_steps = msg.env_steps + n
-            info.lag = float(now_version - msg.transitions.version.mean())
-            info.version = int(msg.transitions.version.max())
-            for _, rets in msg.episodes:
-                self.returns.append(sum(rets))
-                for team in self.teams:
-                    self.team_returns[team.name].append(sum(rets[i] for i in team.members))
-            self.episodes += len(msg.episodes)
-            # Inside the lock, so a status snapshot sees the worker's count and the insert
-            # together (the per-worker transitions sum to the inserted ones).
+            raise codec.WireError("bad_version", f"weight versions outside [0, {now_version}]")
+
+        def insert() -> None:
+            self.progress.add_episodes(msg.episodes)
             self.core.add(msg.transitions, f"{msg.worker}/{msg.incarnation}")
 
-    def book_refused(self, sent: wire.Sent) -> None:
-        """A signed batch refused for what it holds: its rows are booked against the credit
-        they were sent under and its seq is used, as the worker counts them, so a refusal
-        neither starves the worker nor shows as a gap. Only a booked worker's."""
-        with self.lock:
-            info = self.workers.get(sent.worker)
-            if info is None:
-                return
-            if sent.incarnation != info.incarnation:  # its first message seen: the baseline
-                info.incarnation, info.last_seq = sent.incarnation, sent.seq - 1
-            if sent.seq <= info.last_seq:
-                return
-            missing = sent.seq - info.last_seq - 1
-            if missing <= wire.MAX_SEQ_JUMP:
-                info.gaps += missing
-            info.last_seq = sent.seq
-            self.books.charge(info, sent.credit, sent.n)
-            info.refused += sent.n
+        self.books.transitions(msg, arrived.n_bytes, now_version, insert)
+        self.accepted += 1
+        self.last_accept = time.monotonic()
+        self.refusals = {}
 
-    def on_hello(self, key: str, hello: wire.HelloMsg) -> None:
-        """A worker says it waits for credit: booked (and credited from the next grant) if
-        new, back if it was marked gone; a replay of an earlier hello is refused."""
-        worker = key.rsplit("/", 1)[-1]
-        if hello.worker != worker:
-            self.rejected("worker_mismatch", f"hello of {hello.worker!r} on {key}")
-            return
-        if hello.learner != self.incarnation:  # it acts with another learner's weights
-            self.rejected("other_learner", f"hello from {worker} for learner {hello.learner}")
-            return
-        with self.lock:
-            info = self.workers.get(worker)
-            if info is not None:
-                last_inc, last_counter = info.hello
-                if hello.incarnation == last_inc and hello.counter <= last_counter:
-                    self.rejected("replayed", f"hello {hello.counter} of {worker} again")
-                    return
-                then, now = (
-                    wire.incarnation_time(last_inc),
-                    wire.incarnation_time(hello.incarnation),
-                )
-                if last_inc and hello.incarnation != last_inc and (now or 0) < (then or 0):
-                    self.rejected("stale", f"hello of {worker}'s earlier incarnation")
-                    return
-            else:
-                info = self.books.book(worker)
-                if info is None:
-                    self.rejected("too_many_workers", f"{worker}: {len(self.workers)} known")
-                    return
-            info.hello = (hello.incarnation, hello.counter)
-            info.hellos += 1
-            info.most = hello.most
-            if not info.alive:  # a hello is sent now: the worker is there
-                self.books.join(worker, info, "joined" if not info.epoch else "is back")
+    def on_refused(self, key: str, data: bytes, e: codec.WireError, admitted: bool) -> None:
+        if not admitted:
+            return  # a stranger's (unsigned, malformed): says nothing about the run's workers
+        count, _ = self.refusals.get(e.reason, (0, ""))
+        self.refusals[e.reason] = (count + 1, e.detail[:200])
+        sent = e.sent
+        if sent is not None and sent.worker == key.rsplit("/", 1)[-1]:
+            self.books.refused(sent)  # signed, so its sender's: it spent that credit
 
-    def drain(self, timeout: float) -> int:
+    def refusing(self) -> str:
+        """Why every signed batch was refused for REFUSING_S with none accepted ("" if not)."""
+        if not self.refusals or time.monotonic() - self.last_accept < REFUSING_S:
+            return ""
+        reason, (_, detail) = max(self.refusals.items(), key=lambda r: r[1][0])
+        return f"{reason}: {detail}"
+
+    def handle(self, key: str, data: bytes, tag: bytes | None = None) -> None:
+        """One message through the whole pipeline at once (what the inbox splits in two)."""
+        self.messages_in += 1
+        self.transitions_in(key, data, tag)
+
+    def drain(self, timeout: float, budget_s: float = DRAIN_S) -> int:
+        """Take in what the inbox holds, for at most `budget_s` (at least one message)."""
         handled = 0
+        end = time.monotonic() + budget_s
         item = self.inbox.get(timeout)
         while item is not None:
             self.messages_in += 1
-            try:
-                self.handle(*item)
-            except Exception as e:  # nothing a client sends may stop the learner
-                self.rejected("internal", f"{type(e).__name__}: {e} (from {item[0]})")
+            self.transitions_in.take(item[0], item[1])
             handled += 1
+            if time.monotonic() >= end:
+                break
             item = self.inbox.get(0)
         return handled
 
@@ -386,7 +274,9 @@ class Learner:
         changed, limits = self.books.grant(lambda: self.core.insert_limit() - self.core.inserted)
         if changed or force:
             self.credit_counter += 1
-            grant = wire.encode_credit(self.incarnation, self.credit_counter, limits)
+            grant = control.encode_credit(
+                self.incarnation, self.credit_counter, limits, self.refusing()
+            )
             self.put(self.credit_pub, self.keys.ctl("credit"), grant)
 
     def put(self, pub: Any, key: str, data: bytes) -> None:
@@ -410,112 +300,10 @@ class Learner:
     def elapsed(self) -> float:
         return self.elapsed_before + time.monotonic() - self.started
 
-    def status(self, window_end: bool = False) -> dict[str, Any]:
-        """What the status query answers; `window_end`: the rates of the metrics window ending
-        now (a query mid-window may get the last full window's)."""
-        core = self.core
-        dt = time.monotonic() - self.rates["t"]
-        if dt < (0.1 if window_end else 1.0):  # a window just began: report the last full one
-            updates_per_s, transitions_per_s = self.last_rates
-        else:
-            updates_per_s = round((core.updates - self.rates["updates"]) / dt, 2)
-            transitions_per_s = round((core.inserted - self.rates["inserted"]) / dt, 1)
-        with self.lock:
-            workers = {name: w.public() for name, w in self.workers.items()}
-            returns = list(self.returns)
-            team_returns = {name: list(r) for name, r in self.team_returns.items()}
-            inserted, replay_size = core.inserted, len(core.replay)
-        return {
-            "run": self.keys.run,
-            "state": self.state(),
-            "version": core.version,
-            "updates": core.updates,
-            "transitions": inserted,
-            "replay_size": replay_size,
-            "replay_trains": core.source.trains,  # false: only on-policy or fixed teams
-            "samples_per_insert": round(core.achieved_ratio(), 3),
-            "target_samples_per_insert": self.cfg.learner.samples_per_insert,
-            "learning_starts": self.cfg.learner.learning_starts,
-            "updates_per_s": updates_per_s,
-            "transitions_per_s": transitions_per_s,
-            "episodes": self.episodes,
-            "return_recent": {
-                name: round(float(np.mean(r)), 3) if r else None for name, r in team_returns.items()
-            },
-            "return_recent_total": round(float(np.mean(returns)), 3) if returns else None,
-            "teams": {
-                t.name: {"kind": t.kind, "agents": [self.spec.names[i] for i in t.members]}
-                for t in self.teams
-            },
-            "workers": workers,
-            "rejected": {**self.rejected.snapshot(), **self.refused_ids.snapshot()},
-            "non_finite_metrics": self.non_finite,
-            "non_finite_weights": core.non_finite_weights,
-            "rollouts": core.rollout_stats(),
-            # Those dropped on arrival (too large, no room) included: every message counts.
-            "messages_in": self.messages_in + self.inbox.dropped,
-            "unverified_tokens": len(self.tokens),
-            "elapsed_s": round(self.elapsed(), 1),
-            "env": self.spec.env,
-            "spec": self.core.digest,
-            "learner": self.incarnation,
-        }
-
     def state(self) -> str:
         if self.done_reason:
             return "done"
         return "training" if self.core.updates else "filling"
-
-    def record_metrics(self, metrics_file: Any) -> None:
-        # Its own window's rates: with metrics_every_s under 1 s every window "just began", and
-        # the rates stayed at the first window's (0) for the whole run.
-        st = self.status(window_end=True)
-        # Each key's mean over the updates that reported it: replay updates and on-policy
-        # iterations report different keys.
-        losses = {k: v / self.loss_counts[k] for k, v in self.loss_sums.items()}
-        record = {**{k: v for k, v in st.items() if k != "workers"}, "losses": losses}
-        record["workers_alive"] = sum(w["alive"] for w in st["workers"].values())
-        record["gaps"] = sum(w["gaps"] for w in st["workers"].values())
-        record, bad = wire.sanitize(record)  # a NaN loss is reported as null and counted
-        self.non_finite += bad
-        record["non_finite_metrics"] = self.non_finite
-        record["write_errors"] = self.write_errors
-        try:  # a full disk costs the record on disk, not the run
-            metrics_file.write(json.dumps(record, allow_nan=False) + "\n")
-            metrics_file.flush()
-        except OSError as e:
-            self.write_failed("metrics.jsonl", e)
-        self.metrics_pub.put(wire.encode_json(record))
-        try:
-            self.record_tensorboard(record, st)
-        except OSError as e:
-            self.write_failed("TensorBoard events", e)
-        self.loss_sums, self.loss_counts = {}, {}
-        self.last_rates = (st["updates_per_s"], st["transitions_per_s"])
-        self.rates = {
-            "t": time.monotonic(),
-            "inserted": self.core.inserted,
-            "updates": self.core.updates,
-        }
-
-    def record_tensorboard(self, record: dict[str, Any], st: dict[str, Any]) -> None:
-        """The record's numbers, each worker's books and own metrics, and the ingest rates as
-        TensorBoard scalars at the run's env-step clock."""
-        now = time.monotonic()
-        nbytes = sum(int(w["bytes"]) for w in st["workers"].values())
-        then, messages, before = self.ingest
-        dt = max(now - then, 1e-9)
-        rates = {
-            "messages_per_s": max(0, self.messages_in - messages) / dt,
-            "bytes_per_s": max(0, nbytes - before) / dt,
-        }
-        self.ingest = (now, self.messages_in, nbytes)
-        if self.tb is None:
-            return
-        with self.lock:
-            reports = {name: dict(r) for name, r in self.reports.items()}
-        scalars = tblog.learner_scalars(record, st["workers"], reports, rates)
-        self.tb.scalars(scalars, st["transitions"])
 
     def write_failed(self, what: str, e: OSError) -> None:
         self.write_errors += 1
@@ -558,7 +346,7 @@ class Learner:
         # out up to STOP_REPEATS times over about a second: a queue full for a moment loses one
         # copy, not the message. Workers take the first and ignore the rest; once no worker or
         # evaluator token is left, nobody is listening and the repeats end.
-        stop_msg = wire.encode_json({"reason": self.done_reason or "stopped",
+        stop_msg = control.encode_json({"reason": self.done_reason or "stopped",
                                      "learner": self.incarnation})  # fmt: skip
         for i in range(STOP_REPEATS):
             self.put(self.stop_pub, self.keys.ctl("stop"), stop_msg)
@@ -580,19 +368,33 @@ class Learner:
         except Exception:  # a closing or cut session: repeat as if someone were there
             return True
 
+    def nothing_accepted(self) -> str:
+        """The reason to stop a learner that has accepted nothing since it started, while
+        every signed batch was refused, for REFUSED_STOP_S (or max_seconds, if shorter)."""
+        limit = min(REFUSED_STOP_S, self.cfg.learner.max_seconds or REFUSED_STOP_S)
+        waited = time.monotonic() - self.started
+        if self.accepted or not self.refusals or waited < limit:
+            return ""
+        return (
+            f"nothing accepted in {waited:.0f} s: every transition message was refused "
+            f"({self.refusing() or next(iter(self.refusals))}); see the learner's log"
+        )
+
     def _loop(self, stop: StopFlag, metrics_file: Any) -> None:
         lc = self.cfg.learner
         last_credit = last_heartbeat = last_metrics = last_ckpt = time.monotonic()
         while not stop:
-            reason = self.schedule.budget_reached(self.elapsed())
+            failure = self.nothing_accepted()
             if self.core.bad_streak >= DIVERGED_AFTER:
-                reason = (
+                failure = (
                     f"training diverged: the actors' weights stayed non-finite for "
                     f"{self.core.bad_streak} hand-outs (update {self.core.updates}); the last "
                     "good checkpoint stays"
                 )
-                log.error("%s", reason)
-                self.diverged = True
+            if failure:
+                log.error("%s", failure)
+                self.failed = True
+            reason = failure or self.schedule.budget_reached(self.elapsed())
             if reason:
                 self.done_reason = reason
                 break
@@ -602,9 +404,7 @@ class Learner:
             slice_end = time.monotonic() + 0.02
             while self.schedule.update_due() and time.monotonic() < slice_end:
                 metrics, publish = self.schedule.update()
-                for k, v in metrics.items():
-                    self.loss_sums[k] = self.loss_sums.get(k, 0.0) + v
-                    self.loss_counts[k] = self.loss_counts.get(k, 0) + 1
+                self.progress.add_losses(metrics)
                 did += 1
                 if publish:
                     self.publish_weights()
@@ -626,45 +426,8 @@ class Learner:
                 self.checkpoint()
                 last_ckpt = now
         self.done_reason = self.done_reason or stop.reason or "stopped"
-        self.drain(0)
+        self.drain(0, budget_s=5.0)
         self.record_metrics(metrics_file)
-
-
-def _rank(ident: str) -> tuple[int, str]:
-    """The order of two claims on a run: the earlier start first, the id breaking a tie; an id
-    without a start time (not a learner's) ranks after every learner's."""
-    started = wire.incarnation_time(ident)
-    return (1 << 63 if started is None else started, ident)
-
-
-def claim(session: Any, keys: bus.Keys, me: str) -> Any:
-    """Claim the run for the learner `me`, or raise ConfigError: one learner per run. The token
-    is declared first, then the tokens are asked for; two learners starting together each see
-    the other (whichever asks last sees the other's token), and the later claim gives up. One
-    that sees only later claims waits CLAIM_WAIT_S for them to give way, then gives up too:
-    two learners on one run would hand out two sets of versions and credit and write one
-    run dir, so when in doubt neither goes on. Returns the token, which stays declared."""
-    token = bus.declare_token(session, keys.alive("learner", me))
-    mine = _rank(me)
-    deadline = time.monotonic() + CLAIM_WAIT_S
-    while True:
-        others = [
-            key.rsplit("/", 1)[-1]
-            for key in bus.alive_now(session, keys.alive_role("learner"), timeout_s=2.0)
-        ]
-        others = sorted((o for o in others if o != me), key=_rank)
-        if not others:
-            return token
-        if _rank(others[0]) < mine or time.monotonic() > deadline:
-            token.undeclare()
-            waited = (
-                "" if _rank(others[0]) < mine else f" that did not give way in {CLAIM_WAIT_S:g} s"
-            )
-            raise ConfigError(
-                f"run {keys.run!r} already has a learner ({others[0]}){waited}: stop it first, "
-                "or use another --run"
-            )
-        time.sleep(0.1)
 
 
 def run(
@@ -696,7 +459,7 @@ def run(
             log.warning(
                 "no run secret (%s or %s): weights and control are unsigned, so any client of "
                 "the router can forge them unless its access control forbids it",
-                wire.SECRET_ENV, wire.SECRET_FILE_ENV,
+                signing.SECRET_ENV, signing.SECRET_FILE_ENV,
             )  # fmt: skip
         if resume:
             if not ckpt.exists():
@@ -739,4 +502,4 @@ def run(
         session.close()
     if stop.signal is not None:
         return 130
-    return 1 if learner.diverged else 0
+    return 1 if learner.failed else 0

@@ -22,10 +22,11 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
-from marl_zenoh import bus, wire
+from marl_zenoh import bus, codec, control, receive, signing, wire
 from marl_zenoh.config import ConfigError
+from marl_zenoh.receive import OncePerReason, Receiver, Topic
 from marl_zenoh.report import summary
-from marl_zenoh.services.runtime import OncePerReason, StopFlag
+from marl_zenoh.services.runtime import StopFlag, load_secret
 
 MAX_METRICS_SOURCES = 1024  # metrics keys remembered; more are counted, not kept
 
@@ -53,46 +54,73 @@ class Watch:
         self.weights_version: int | None = None
         self.refused = OncePerReason("monitor input")
         self.window_start = time.monotonic()
+        # With the run secret, weights and status are checked as a worker checks them; without
+        # it, shown as they come (a viewer need not hold the secret).
+        signer = signing.Signer(load_secret())
+        self.metrics_in = Receiver(
+            Topic("metrics record", 1 << 20, control.decode_json, signed=False),
+            signer, self.take_metrics, refused=self.refused,
+        )  # fmt: skip
+        self.weights_in = Receiver(
+            Topic("weights message", codec.MAX_MESSAGE_BYTES, wire.weights_version, ("weights",)),
+            signer, self.take_weights, refused=self.refused,
+        )  # fmt: skip
+        self.control_in = Receiver(
+            Topic("control message", control.MAX_CREDIT_BYTES, bytes, signed=False),
+            signer, lambda key, data: None, refused=self.refused,
+        )  # fmt: skip
+        self.status_in = Receiver(
+            Topic("status reply", 1 << 22, control.decode_status), signer, self.take_status,
+            refused=self.refused,
+        )  # fmt: skip
+        self._status: dict[str, Any] | None = None
         self.entities = [
-            bus.subscribe(session, keys.all_metrics, self.on_sample),
-            bus.subscribe(session, keys.weights, self.on_sample),
-            bus.subscribe(session, keys.ctl("**"), self.on_sample),
+            self.counted(keys.all_metrics, self.metrics_in),
+            self.counted(keys.weights, self.weights_in),
+            self.counted(keys.ctl("**"), self.control_in),
         ]
         self.last_totals = _transitions_totals(self.status())
 
-    def on_sample(self, key: str, data: bytes) -> None:
-        topic = self.keys.topic_of(key)
-        with self.lock:
-            c = self.counts[topic]
-            c[0] += 1
-            c[1] += len(data)
-        if topic == "metrics":
-            source = key.split("/metrics/", 1)[-1]
-            try:
-                obj = wire.decode_json(data)
-            except wire.WireError as e:
-                self.refused(e.reason, f"{e.detail} on {key[:120]}")
-                return
+    def counted(self, key: str, receiver: Receiver[Any]) -> Any:
+        """A subscription that counts every message and byte of its topic kind, refused ones
+        too, then takes it through `receiver`."""
+
+        def count(k: str, n: int) -> None:
             with self.lock:
-                if source in self.metrics or len(self.metrics) < MAX_METRICS_SOURCES:
-                    self.metrics[source] = obj
-                else:
-                    self.refused("too_many_sources", key[:120])
-        elif topic == "weights":
-            self.weights_version = wire.peek_version(data)
+                c = self.counts[self.keys.topic_of(k)]
+                c[0] += 1
+                c[1] += n
+
+        def take(k: str, data: bytes, tag: bytes | None) -> None:
+            count(k, len(data))
+            receiver(k, data, tag)
+
+        def oversize(k: str, n: int) -> None:
+            count(k, n)
+            receiver.oversize(k, n)
+
+        return bus.subscribe_bounded(self.session, key, take, receiver.max_bytes, oversize)
+
+    def take_metrics(self, key: str, obj: dict[str, Any]) -> None:
+        source = key.split("/metrics/", 1)[-1]
+        with self.lock:
+            if source not in self.metrics and len(self.metrics) >= MAX_METRICS_SOURCES:
+                raise codec.WireError("too_many_sources", key[:120])
+            self.metrics[source] = obj
+
+    def take_weights(self, key: str, version: int) -> None:
+        self.weights_version = version
+
+    def take_status(self, key: str, status: dict[str, Any]) -> None:
+        self._status = self._status or status
 
     def status(self) -> dict[str, Any] | None:
         """The learner's status: the first reply that is a well-formed status (a rogue reply
-        on the queryable is refused and counted, not shown)."""
-        good = None
-        for _, data in bus.query(self.session, self.keys.status, timeout_s=2.0):
-            try:
-                status = wire.decode_status(data)
-            except wire.WireError as e:  # every bad reply is counted, whatever came first
-                self.refused(e.reason, f"status reply: {e.detail}")
-                continue
-            good = good or status
-        return good
+        on the queryable is refused and counted, not shown; every bad one is counted, whatever
+        came first)."""
+        self._status = None
+        receive.query(self.session, self.keys.status, self.status_in, timeout_s=2.0)
+        return self._status
 
     def snapshot(self) -> dict[str, Any]:
         now = time.monotonic()

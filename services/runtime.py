@@ -1,4 +1,5 @@
-"""What every process shares: logging, a stop flag set by SIGINT/SIGTERM, incarnation ids."""
+"""What every process shares: logging, a stop flag set by SIGINT/SIGTERM, the run secret,
+incarnation ids."""
 
 from __future__ import annotations
 
@@ -8,7 +9,6 @@ import signal
 import threading
 import time
 import uuid
-from collections import Counter
 from types import FrameType
 
 log = logging.getLogger("marl")
@@ -65,7 +65,7 @@ def load_secret() -> bytes | None:
     the file MARL_RUN_SECRET_FILE names; None when neither is set. An unreadable or empty file
     is a one-line ConfigError."""
     from marl_zenoh.config import ConfigError
-    from marl_zenoh.wire import SECRET_ENV, SECRET_FILE_ENV
+    from marl_zenoh.signing import SECRET_ENV, SECRET_FILE_ENV
 
     value = os.environ.get(SECRET_ENV, "")
     if value:
@@ -85,29 +85,7 @@ def load_secret() -> bytes | None:
 
 def incarnation() -> str:
     """Changes each time a process starts: tells a restarted peer from the one before. Its
-    start time (ns since the epoch) comes first (wire.incarnation_time reads it back): which
+    start time (ns since the epoch) comes first (signing.incarnation_time reads it back): which
     of two learners claimed a run first, whether a hello or a scale request is from before a
     receiver started."""
     return f"{time.time_ns()}-{uuid.uuid4().hex[:8]}"
-
-
-class OncePerReason:
-    """Count events by reason and log the first of each reason only (thread-safe)."""
-
-    def __init__(self, what: str):
-        self.what = what
-        self.counts: Counter[str] = Counter()
-        self.lock = threading.Lock()
-
-    def snapshot(self) -> dict[str, int]:
-        with self.lock:
-            return dict(self.counts)
-
-    def __call__(self, reason: str, detail: str) -> None:
-        with self.lock:
-            self.counts[reason] += 1
-            first = self.counts[reason] == 1
-        if first:
-            log.warning(
-                "%s refused (%s): %s; further ones are only counted", self.what, reason, detail
-            )

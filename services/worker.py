@@ -1,236 +1,36 @@
 """`marl worker`: steps K envs in lockstep with the latest actors, publishes stamped transition
 batches within the credit the learner grants; `marl eval`: the same actors without noise.
 
-Long because a worker's inboxes (weights, credit, stop) and its loop share its trust and
-credit state, and the evaluator reuses them; they read best side by side.
+What it takes in from the learner (weights, credit, stop) is services/worker_inbox.py's.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import threading
 import time
 from collections import deque
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from marl_zenoh import bus, tblog, wire
+from marl_zenoh import bus, codec, control, plausible, signing, tblog, wire
 from marl_zenoh.algorithms import registry
 from marl_zenoh.config import ConfigError, RunConfig
 from marl_zenoh.evaluation import evaluate
+from marl_zenoh.receive import Receiver
 from marl_zenoh.replay import Transitions, concat, select
 from marl_zenoh.report import summary
 from marl_zenoh.rollout import EVALUATE, JointPolicy, Rollout, VectorEnv, env_seeds, joint_policy
-from marl_zenoh.roster import Team, digest, resolve
-from marl_zenoh.services.runtime import OncePerReason, StopFlag, incarnation, load_secret, log
+from marl_zenoh.roster import Team, resolve
+from marl_zenoh.services.runtime import StopFlag, incarnation, load_secret, log
+from marl_zenoh.services.worker_inbox import Credit, StopInbox, Trust, WeightsInbox, listen
 from marl_zenoh.specs import EnvSpec, env_spec
 
 WAIT_LOG_S = 5.0
 HELLO_EVERY_S = 1.0  # while waiting for credit: the learner credits only ids it heard from
-
-
-class Received:
-    """What came in on one topic: accepted (or otherwise harmless) by outcome, refused by
-    reason, the first refusal of each reason logged. Reported in the worker's metrics."""
-
-    def __init__(self, what: str):
-        self.refused = OncePerReason(what)
-        self.lock = threading.Lock()
-        self.outcomes: dict[str, int] = {}
-
-    def count(self, outcome: str) -> None:
-        with self.lock:
-            self.outcomes[outcome] = self.outcomes.get(outcome, 0) + 1
-
-    def snapshot(self) -> dict[str, int]:
-        with self.lock:
-            return {**self.outcomes, **self.refused.snapshot()}
-
-
-class Trust:
-    """Which learner this process follows: the one whose weights it loaded. Another learner's
-    weights are taken only once that one's liveliness token is gone (a restart), never while it
-    lives (a second learner, or a forger). With a run secret every message must be signed."""
-
-    def __init__(self, signer: wire.Signer):
-        self.signer = signer
-        self.lock = threading.Lock()
-        self.learner = ""  # incarnation of the learner whose weights we hold
-        self.live: set[str] = set()  # learner tokens seen alive
-        self.on_gone: list[Callable[[str], None]] = []  # called with a learner whose token went
-
-    def on_alive(self, key: str, alive: bool) -> None:
-        learner = key.rsplit("/", 1)[-1]
-        with self.lock:
-            (self.live.add if alive else self.live.discard)(learner)
-        if not alive:
-            for hook in self.on_gone:
-                hook(learner)
-
-    def may_switch_to(self, learner: str) -> bool:
-        with self.lock:
-            return learner == self.learner or not self.learner or self.learner not in self.live
-
-    def live_learner(self) -> str:
-        """The learner whose weights we hold, if its token is alive; else ""."""
-        with self.lock:
-            return self.learner if self.learner in self.live else ""
-
-    def follows(self, learner: str) -> bool:
-        """Whether control from `learner` counts: the learner we follow, or before any weights
-        a learner whose token is alive."""
-        with self.lock:
-            return learner == self.learner if self.learner else learner in self.live
-
-
-class WeightsInbox:
-    """Holds the newest weights message seen (subscription or query), decoded on take()."""
-
-    def __init__(self, spec: EnvSpec, policy: JointPolicy, trust: Trust):
-        self.digest = digest(spec, policy.teams)
-        self.shapes = policy.shapes()
-        self.trust = trust
-        self.lock = threading.Lock()
-        self.latest: tuple[str, bytes, bytes | None] | None = None
-        self.arrived = threading.Event()
-        self.received = Received("weights message")
-        self.refused = self.received.refused
-        self.mismatch = ""
-
-    @property
-    def learner(self) -> str:
-        return self.trust.learner
-
-    def offer(self, key: str, data: bytes, tag: bytes | None = None) -> None:
-        with self.lock:
-            if self.latest is not None:
-                self.received.count("superseded")  # latest wins; never decoded
-            self.latest = (key, data, tag)
-        self.arrived.set()
-
-    def take(self, current: int) -> wire.WeightsMsg | None:
-        """The newest weights if they are news: a higher version, or a new learner."""
-        with self.lock:
-            item, self.latest = self.latest, None
-            self.arrived.clear()
-        if item is None:
-            return None
-        key, data, tag = item
-        try:
-            # Size and leading fields before the signature, which costs ~1 ms per MB.
-            wire.peek_header(data, wire.MAX_MESSAGE_BYTES, ("weights",))
-            self.trust.signer.check(key, data, tag)
-            msg = wire.decode_weights(data, self.digest, self.shapes)
-        except wire.WireError as e:
-            if e.reason == "spec_mismatch":
-                self.mismatch = e.detail
-            self.refused(e.reason, e.detail)
-            return None
-        if msg.learner == self.learner and msg.version <= current:
-            self.received.count("duplicate")  # the periodic re-send of what we hold
-            return None
-        if not self.trust.may_switch_to(msg.learner):
-            self.refused("other_learner", f"weights of {msg.learner} while {self.learner} lives")
-            return None
-        if msg.learner != self.learner and self.learner:
-            log.info("learner %s replaces %s (gone)", msg.learner, self.learner)
-        self.received.count("accepted")
-        with self.trust.lock:
-            self.trust.learner = msg.learner
-        return msg
-
-
-class Credit:
-    """This worker's credit from the learner: how many transitions it may have sent."""
-
-    def __init__(self, worker: str, trust: Trust):
-        self.worker = worker
-        self.trust = trust
-        self.cond = threading.Condition()
-        self.epoch: tuple[str, int] = ("", 0)
-        self.limit = 0
-        self.sent = 0  # in the current epoch
-        self.received = Received("credit message")
-        self.refused = self.received.refused
-        self.fresh = wire.Freshness()  # per learner, the last grant counter taken
-        # Credit came signed while this worker has no secret: the learner refuses everything it
-        # sends (bad_signature), so waiting for credit waits forever.
-        self.no_secret_for_signed_run = False
-        trust.on_gone.append(self.void)
-
-    def _signed_run(self) -> None:
-        with self.cond:
-            first, self.no_secret_for_signed_run = not self.no_secret_for_signed_run, True
-        if first:
-            log.error(
-                "the learner signs its messages but this worker has no run secret: its "
-                "transitions are refused (bad_signature); give it the run's secret (%s=FILE as "
-                "`marl up` printed, <run-dir>/run.secret, or %s)",
-                wire.SECRET_FILE_ENV,
-                wire.SECRET_ENV,
-            )
-
-    def void(self, learner: str) -> None:
-        """The learner's token went (it died, or the link to the router did): its credit buys
-        nothing more until it grants again (it re-sends every second), so a dead learner's
-        credit is not spent at its successor."""
-        with self.cond:
-            if self.epoch[0] == learner:
-                self.limit = self.sent
-
-    def offer(self, key: str, data: bytes, tag: bytes | None = None) -> None:
-        if tag is not None and not self.trust.signer.enabled:
-            self._signed_run()
-        try:
-            too_large(data, wire.MAX_CREDIT_BYTES)  # before the signature is computed
-            self.trust.signer.check(key, data, tag)
-            learner, counter, mine = wire.decode_credit_grant(data, self.worker)
-        except wire.WireError as e:
-            self.refused(e.reason, e.detail)
-            return
-        if not self.trust.learner:
-            # Not yet acting with any learner's weights (a worker joining a running run hears
-            # credit first): nothing to spend it on, nor anyone to prefer; the learner re-sends.
-            self.received.count("before_weights")
-            return
-        if learner != self.trust.learner:  # only the learner whose weights we act with
-            self.refused("other_learner", f"credit from {learner}")
-            return
-        why = self.fresh.admit(learner, counter)
-        if why:  # a captured grant sent again: its limit is an old one
-            self.refused(why, f"credit {counter} of {learner}, not newer than the last taken")
-            return
-        if mine is None:
-            self.received.count("not_named")
-            return
-        self.received.count("accepted")
-        epoch, limit = (learner, mine[0]), mine[1]
-        with self.cond:
-            if epoch != self.epoch:  # a new learner, or it saw us (re)join: count afresh
-                self.epoch, self.sent = epoch, 0
-            self.limit = limit
-            self.cond.notify_all()
-
-    def state(self) -> tuple[tuple[str, int], int]:
-        """The current epoch, whose credit new transitions spend, and the room left in it."""
-        with self.cond:
-            return self.epoch, self.limit - self.sent
-
-    def wait(self, need: int, timeout: float) -> bool:
-        with self.cond:
-            return self.cond.wait_for(lambda: self.limit - self.sent >= need, timeout)
-
-    def spend(self, n: int, epoch: tuple[str, int]) -> None:
-        """n transitions sent under `epoch`'s credit: counted if that is still the epoch (a
-        batch collected before a new epoch began spent the old one's credit, not the new)."""
-        with self.cond:
-            if epoch == self.epoch:
-                self.sent += n
 
 
 class BadData:
@@ -245,17 +45,13 @@ class BadData:
             log.warning(
                 "the env produced bad data (%s): %d transition(s) dropped before sending; "
                 "further ones are only counted (worker metrics: bad_data)",
-                reason, n,
-            )  # fmt: skip
+                reason,
+                n,
+            )
         self.counts[reason] = self.counts.get(reason, 0) + n
 
     def snapshot(self) -> dict[str, int]:
         return dict(self.counts)
-
-
-def too_large(data: bytes, most: int) -> None:
-    if len(data) > most:
-        raise wire.WireError("too_large", f"{len(data)} bytes > {most}")
 
 
 def acting_teams(cfg: RunConfig, spec: EnvSpec) -> list[Team]:
@@ -283,56 +79,6 @@ def load_weights(policy: JointPolicy, msg: wire.WeightsMsg) -> None:
     policy.set_progress(msg.steps)
 
 
-class StopInbox:
-    """ctl/stop, checked: signed (with a secret) and from the learner this process follows."""
-
-    def __init__(self, stop: StopFlag, trust: Trust):
-        self.stop = stop
-        self.trust = trust
-        self.received = Received("stop message")
-
-    def offer(self, key: str, data: bytes, tag: bytes | None = None) -> None:
-        try:
-            too_large(data, wire.MAX_CTL_BYTES)  # before the signature is computed
-            self.trust.signer.check(key, data, tag)
-            learner, reason = wire.decode_stop(data)
-        except wire.WireError as e:
-            self.received.refused(e.reason, e.detail)
-            return
-        if not self.trust.follows(learner):
-            self.received.refused("other_learner", f"stop from {learner}")
-            return
-        self.received.count("accepted")
-        self.stop.set(f"learner stopped: {reason}")
-
-
-def listen(session: Any, keys: bus.Keys, trust: Trust, weights: WeightsInbox,
-           stop_inbox: StopInbox) -> list[Any]:  # fmt: skip
-    """What workers and the evaluator read: weights, ctl/stop and the learners' tokens. A
-    message over its topic's size limit is refused before its payload is even copied."""
-    return [
-        bus.watch_alive(session, keys.alive_role("learner"), trust.on_alive),
-        bounded(session, keys.weights, weights.offer, wire.MAX_MESSAGE_BYTES, weights.refused),
-        bounded(
-            session,
-            keys.ctl("stop"),
-            stop_inbox.offer,
-            wire.MAX_CTL_BYTES,
-            stop_inbox.received.refused,
-        ),
-    ]
-
-
-def bounded(session: Any, key: str, offer: Callable[[str, bytes, bytes | None], None],
-            most: int, refused: OncePerReason) -> Any:  # fmt: skip
-    """A signed subscription whose messages over `most` bytes are counted too_large."""
-
-    def oversize(k: str, n: int) -> None:
-        refused("too_large", f"{n} bytes > {most} on {k[:120]}")
-
-    return bus.subscribe_bounded(session, key, offer, most, oversize)
-
-
 def run(
     cfg: RunConfig,
     link: bus.Link,
@@ -340,14 +86,14 @@ def run(
     worker: str,
     envs: int,
 ) -> int:
-    if not wire.valid_name(worker):
+    if not codec.valid_name(worker):
         raise ConfigError(f"--id {worker!r}: use 1-64 of A-Z a-z 0-9 _ . -")
     torch.set_num_threads(1)
     stop = StopFlag().install()
     keys = bus.Keys(run_name)
     policy = acting_policy(cfg, worker)
     spec = policy.spec
-    trust = Trust(wire.Signer(load_secret()))
+    trust = Trust(signing.Signer(load_secret()))
     weights = WeightsInbox(spec, policy, trust)
     credit = Credit(worker, trust)
     stop_inbox = StopInbox(stop, trust)
@@ -356,13 +102,20 @@ def run(
     try:
         entities = [
             *listen(session, keys, trust, weights, stop_inbox),
-            bounded(
-                session, keys.ctl("credit"), credit.offer, wire.MAX_CREDIT_BYTES, credit.refused
+            bus.subscribe_bounded(
+                session,
+                keys.ctl("credit"),
+                credit.offer,
+                credit.received.max_bytes,
+                credit.received.oversize,
             ),
             bus.declare_token(session, keys.alive("worker", worker)),
         ]
-        received = {"weights": weights.received, "credit": credit.received,
-                    "stop": stop_inbox.received}  # fmt: skip
+        received: dict[str, Receiver[Any]] = {
+            "weights": weights.received,
+            "credit": credit.received,
+            "stop": stop_inbox.received,
+        }
         pub = bus.data_publisher(session, keys.transitions(worker))
         metrics_pub = bus.metrics_publisher(session, keys.metrics(f"worker/{worker}"))
         log.info(
@@ -424,7 +177,7 @@ def _loop(
     pub: Any,
     metrics_pub: Any,
     stop: StopFlag,
-    received: dict[str, Received],
+    received: dict[str, Receiver[Any]],
 ) -> None:
     k = rollout.most  # one step yields at most this many transitions
     signer = weights.trust.signer
@@ -462,7 +215,7 @@ def _loop(
         t = concat(pending)
         # The env's own bad data, checked once per batch: dropped here, so no credit is spent
         # on what the learner would refuse.
-        good, defects = wire.row_defects(t, cfg.env.obs_bound)
+        good, defects = plausible.row_defects(t, cfg.env.obs_bound)
         for reason, count in defects.items():
             bad_data.count(reason, count)
         if defects:
@@ -503,10 +256,13 @@ def _loop(
             "received": {name: r.snapshot() for name, r in received.items()},
             "bad_data": bad_data.snapshot(),
             # "missing": the learner signs, this worker cannot, so all it sends is refused
-            "secret": "missing" if credit.no_secret_for_signed_run else
-                      "held" if signer.enabled else "none",
-        }  # fmt: skip
-        metrics_pub.put(wire.encode_json(record))
+            "secret": "missing"
+            if credit.no_secret_for_signed_run
+            else "held"
+            if signer.enabled
+            else "none",
+        }
+        metrics_pub.put(control.encode_json(record))
         last_report, steps_at_report = now, rollout.steps
 
     while not stop:
@@ -531,10 +287,15 @@ def _loop(
                 if time.monotonic() - last_log > 2 * WAIT_LOG_S:
                     why = "(is it running?)"
                     if credit.no_secret_for_signed_run:
-                        why = ("(the learner signs its messages and this worker has no run "
-                               "secret: its transitions are refused)")  # fmt: skip
-                    log.info("no credit from the learner for %.0f s: waiting %s",
-                             time.monotonic() - since, why)  # fmt: skip
+                        why = (
+                            "(the learner signs its messages and this worker has no run "
+                            "secret: its transitions are refused)"
+                        )
+                    log.info(
+                        "no credit from the learner for %.0f s: waiting %s",
+                        time.monotonic() - since,
+                        why,
+                    )
                     last_log = time.monotonic()
             continue
         if not pending_n:
@@ -543,7 +304,9 @@ def _loop(
         pending.append(t)
         pending_n += len(t)
         for e in done:
-            if not all(math.isfinite(r) and abs(r) <= wire.MAX_ABS_RETURN for r in e.agent_returns):
+            if not all(
+                math.isfinite(r) and abs(r) <= plausible.MAX_ABS_RETURN for r in e.agent_returns
+            ):
                 bad_data.count("bad_return", 1)
                 continue
             episodes.append((e.length, e.agent_returns))
@@ -568,7 +331,7 @@ def run_evaluator(
     keys = bus.Keys(run_name)
     policy = acting_policy(cfg, EVALUATE)
     spec = policy.spec
-    trust = Trust(wire.Signer(load_secret()))
+    trust = Trust(signing.Signer(load_secret()))
     weights = WeightsInbox(spec, policy, trust)
     session = bus.open_client(link)
     started = time.monotonic()
@@ -593,7 +356,7 @@ def run_evaluator(
                 "wall_s": round(time.monotonic() - started, 1),
                 **result,
             }
-            pub.put(wire.encode_json(record))
+            pub.put(control.encode_json(record))
             if out is not None:
                 with out.open("a") as f:
                     f.write(json.dumps(record) + "\n")

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import torch
 
-from marl_zenoh import bus, wire
+from marl_zenoh import bus, control, wire
 from marl_zenoh import config as config_mod
 from marl_zenoh.specs import env_spec
 from tests.helpers import (
@@ -266,10 +266,10 @@ def test_poison_is_refused_and_counted(procs, router, client, endpoint, small_co
 
     def forge() -> None:  # control goes best-effort (DROP): send again until it is counted
         stop_pub.put(b"abc")
-        stop_pub.put(wire.encode_json({"reason": "forged", "learner": st["learner"]}))
+        stop_pub.put(control.encode_json({"reason": "forged", "learner": st["learner"]}))
         weights_pub.put(forged)
         grant = {"learner": st["learner"], "workers": {"w0": [99, 10**9]}}
-        credit_pub.put(wire.encode_json(grant))
+        credit_pub.put(control.encode_json(grant))
 
     forge()
 
@@ -336,7 +336,7 @@ def test_poison_is_refused_and_counted(procs, router, client, endpoint, small_co
 
 def test_learner_checkpoints_on_a_crash_and_reports_nan(tmp_path, small_config) -> None:
     """A learner whose update raises still writes its final checkpoint; NaN metrics are
-    reported as null and counted, never a crash (wire.encode_json has no NaN)."""
+    reported as null and counted, never a crash (control.encode_json has no NaN)."""
     from marl_zenoh.services.learner import Learner
     from marl_zenoh.services.runtime import StopFlag
 
@@ -352,7 +352,7 @@ def test_learner_checkpoints_on_a_crash_and_reports_nan(tmp_path, small_config) 
     learner.weights_pub = learner.credit_pub = learner.stop_pub = Pub()
     metrics = learner.metrics_pub = Pub()
     learner.core.add(random_transitions(64, spec=learner.spec))
-    learner.loss_sums, learner.loss_counts = (
+    learner.progress.loss_sums, learner.progress.loss_counts = (
         {"all/critic_loss": float("nan")},
         {"all/critic_loss": 1},
     )

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from marl_zenoh import bus, config, wire
+from marl_zenoh import bus, config, control, wire
 from marl_zenoh.services.learner import Learner
 from tests.helpers import ROOT, random_transitions
 
@@ -44,7 +44,7 @@ class Books:
     def grant(self, worker: str) -> tuple[tuple[str, int], int]:
         """Credit now, as the learner's loop grants it: (the label, the limit) for `worker`."""
         self.learner.grant_credit(force=True)
-        learner, mine = wire.decode_credit(self.grants[-1], worker)
+        learner, mine = control.decode_credit(self.grants[-1], worker)
         assert learner == self.learner.incarnation and mine is not None
         return (learner, mine[0]), mine[1]
 

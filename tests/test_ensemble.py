@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from marl_zenoh import config, wire
+from marl_zenoh import codec, config, wire
 from marl_zenoh.algorithms.base import to_batch
 from marl_zenoh.algorithms.fixed import FixedLearner
 from marl_zenoh.algorithms.maddpg import MADDPG
@@ -91,7 +91,7 @@ def test_drawn_index_goes_from_rollout_through_wire_and_replay_to_the_batch() ->
 def test_wire_refuses_an_index_beyond_any_ensemble() -> None:
     t = random_transitions(4, SPEC)
     t.policy_index[1][:] = config.MAX_ENSEMBLE
-    with pytest.raises(wire.WireError) as e:
+    with pytest.raises(codec.WireError) as e:
         wire.decode_transitions(
             wire.encode_transitions(wire.TransitionMsg("w", "i", 0, 0, t)), SPEC
         )

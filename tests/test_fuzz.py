@@ -7,22 +7,20 @@ from __future__ import annotations
 import contextlib
 import json
 import random
-import threading
-from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
 import msgpack
 import numpy as np
 
-from marl_zenoh import bus, wire
+from marl_zenoh import bus, codec, control, signing, wire
 from marl_zenoh import config as config_mod
-from marl_zenoh.services.runtime import OncePerReason
 from marl_zenoh.specs import env_spec
 from tests.helpers import (
     WorkerMetrics,
     fast_learner_args,
     fast_worker_args,
+    free_port,
     random_transitions,
     until,
     wait_for,
@@ -79,7 +77,7 @@ def random_value(rng: random.Random, depth: int, json_only: bool = False) -> Any
 
 
 def test_fuzz_every_topic(procs, router, client, endpoint, small_config, tmp_path: Path,
-                          secret: wire.Signer) -> None:  # fmt: skip
+                          secret: signing.Signer) -> None:  # fmt: skip
     learner = procs("learner", fast_learner_args(small_config, endpoint, tmp_path / "run"))
     w0 = procs("w0", fast_worker_args(small_config, endpoint, "w0"))
     metrics = WorkerMetrics(client)
@@ -109,9 +107,9 @@ def test_fuzz_every_topic(procs, router, client, endpoint, small_config, tmp_pat
         )
     )
     send(keys.weights, weights, bus.data_publisher(client, keys.weights))  # BLOCK: all arrive
-    credit = wire.encode_json({"learner": "not-the-learner", "workers": {"w0": [1, 10**6]}})
+    credit = control.encode_json({"learner": "not-the-learner", "workers": {"w0": [1, 10**6]}})
     send(keys.ctl("credit"), credit, bus.data_publisher(client, keys.ctl("credit")))
-    stop = wire.encode_json({"reason": "fuzz", "learner": "not-the-learner"})
+    stop = control.encode_json({"reason": "fuzz", "learner": "not-the-learner"})
     send(keys.ctl("stop"), stop, bus.data_publisher(client, keys.ctl("stop")))
     # Liveliness: odd worker names.
     tokens = [bus.declare_token(client, keys.alive("worker", name))
@@ -123,7 +121,7 @@ def test_fuzz_every_topic(procs, router, client, endpoint, small_config, tmp_pat
         replies = bus.query(client, keys.status)  # may be slow while the flood drains
         if not replies:
             return None
-        s = wire.decode_status(replies[0][1])
+        s = control.decode_status(replies[0][1])
         # Every message taken in is accepted (a worker's `messages` and `hellos`) or refused by
         # reason; `bad_name` is the one liveliness token refused below, not a message.
         accepted = sum(w["messages"] + w["hellos"] for w in s["workers"].values())
@@ -175,18 +173,19 @@ def test_fuzz_decoders_in_process() -> None:
     good_t = wire.encode_transitions(
         wire.TransitionMsg("w", "i", 0, 0, random_transitions(2, spec=spec))
     )
-    watch = Watch.__new__(Watch)  # its message handler alone, without a session
-    watch.keys, watch.lock = bus.Keys("r"), threading.Lock()
-    watch.counts, watch.metrics, watch.weights_version = defaultdict(lambda: [0, 0]), {}, None
-    watch.refused = OncePerReason("monitor input")
+    session = bus.open_router([f"tcp/127.0.0.1:{free_port()}"])  # a real one, no peers
+    watch = Watch(session, bus.Keys("r"))
     for _ in range(N):
         for fn, template in [
-            (wire.decode_status, good_status),
-            (wire.decode_scale, b'{"workers": 3}'),
+            (control.decode_status, good_status),
+            (control.decode_scale, b'{"workers": 3}'),
             (lambda d: wire.decode_transitions(d, spec), good_t),
         ]:
-            with contextlib.suppress(wire.WireError):
+            with contextlib.suppress(codec.WireError):
                 fn(mutate(rng, template))
-        watch.on_sample("marl/r/metrics/eval", mutate(rng, b'{"version": 1, "return": -3.0}'))
+        record = mutate(rng, b'{"version": 1, "return": -3.0}')
+        watch.metrics_in("marl/r/metrics/eval", record, None)
     snap = {"run": "r", "status": None, "metrics": watch.metrics, "topics": {}, "alive": {}}
     assert render(snap)
+    assert "internal" not in watch.refused.snapshot()
+    session.close()

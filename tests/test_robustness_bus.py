@@ -15,7 +15,7 @@ from typing import Any
 
 import torch
 
-from marl_zenoh import bus, wire
+from marl_zenoh import bus, codec, control, signing, wire
 from tests.helpers import (
     ROOT,
     WorkerMetrics,
@@ -170,8 +170,12 @@ def test_a_replayed_credit_grant_is_refused_and_costs_nothing(
 
 
 def scale(endpoint: str, run: str, n: int, secret: Path) -> subprocess.CompletedProcess[str]:
-    env = {k: v for k, v in os.environ.items() if k not in (wire.SECRET_ENV, wire.SECRET_FILE_ENV)}
-    env[wire.SECRET_FILE_ENV] = str(secret)
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in (signing.SECRET_ENV, signing.SECRET_FILE_ENV)
+    }
+    env[signing.SECRET_FILE_ENV] = str(secret)
     cmd = [sys.executable, "-m", "marl_zenoh.services.cli", "scale", str(n), "--run", run,
            "--connect", endpoint, "--wait", "10"]  # fmt: skip
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60, env=env)
@@ -180,8 +184,8 @@ def scale(endpoint: str, run: str, n: int, secret: Path) -> subprocess.Completed
 def test_a_replayed_scale_request_is_refused(
     procs, small_config, tmp_path, endpoint, monkeypatch
 ) -> None:
-    monkeypatch.delenv(wire.SECRET_ENV, raising=False)  # `marl up` makes the run's secret
-    monkeypatch.delenv(wire.SECRET_FILE_ENV, raising=False)
+    monkeypatch.delenv(signing.SECRET_ENV, raising=False)  # `marl up` makes the run's secret
+    monkeypatch.delenv(signing.SECRET_FILE_ENV, raising=False)
     run_dir = tmp_path / "run"
     up = procs("up", ["up", "--config", str(small_config), "--workers", "1", "--run", "sc",
                       "--run-dir", str(run_dir), "--listen", endpoint])  # fmt: skip
@@ -195,13 +199,13 @@ def test_a_replayed_scale_request_is_refused(
             bus.subscribe_signed(session, keys.ctl("scale"),
                                  lambda _k, d, t: requests.append((d, t))),
             bus.subscribe(session, keys.ctl("scale_ack"),
-                          lambda _k, d: acks.append(wire.decode_json(d))),
+                          lambda _k, d: acks.append(control.decode_json(d))),
         ]  # fmt: skip
         assert scale(endpoint, "sc", 2, run_dir / "run.secret").returncode == 0
         wait_for(lambda: "started worker w1" in up.output(), 30, "the second worker")
         assert scale(endpoint, "sc", 1, run_dir / "run.secret").returncode == 0
         data, tag = wait_for(lambda: requests and requests[0], 10, "the captured request")
-        ident = wire.decode_json(data)["request"]
+        ident = control.decode_json(data)["request"]
         bus.put(bus.request_publisher(session, keys.ctl("scale")), data, tag)
         refusal = wait_for(
             lambda: next((a for a in acks if a.get("request") == ident and "refused" in a), None),
@@ -233,7 +237,7 @@ def test_ghost_worker_tokens_get_no_credit(
                                 for w in ("w0", "w1")), "both workers sending")  # fmt: skip
     named: set[str] = set()  # every worker id any credit grant names
     sub = bus.subscribe(client, KEYS.ctl("credit"),
-                        lambda k, d: named.update(wire.decode_json(d)["workers"]))  # fmt: skip
+                        lambda k, d: named.update(control.decode_json(d)["workers"]))  # fmt: skip
     ghosts = [f"ghost{i}" for i in range(200)]
     tokens = [bus.declare_token(client, KEYS.alive("worker", g)) for g in ghosts]
     try:
@@ -258,25 +262,8 @@ def test_ghost_worker_tokens_get_no_credit(
 # the same, in process: the pieces each row rests on
 
 
-def test_the_inbox_is_bounded_in_bytes_in_all_and_per_key() -> None:
-    from marl_zenoh.services.learner import Inbox
-
-    inbox = Inbox(max_messages=8, max_bytes=100, max_key_bytes=30)
-    assert inbox.offer("a", b"x" * 40, None)  # one message per key always fits the total
-    assert not inbox.offer("a", b"x" * 10, None)  # beyond one message: the key's budget
-    assert inbox.offer("b", b"x" * 20, None) and inbox.offer("b", b"x" * 10, None)
-    assert inbox.offer("c", b"x" * 30, None)
-    assert not inbox.offer("d", b"x" * 11, None)  # 100 bytes in all
-    assert (inbox.bytes, inbox.dropped) == (100, 2)
-    assert inbox.get(0) == ("a", b"x" * 40, None)
-    assert inbox.offer("d", b"x" * 11, None) and inbox.bytes == 71
-    for _ in range(4):
-        assert inbox.get(0) is not None
-    assert inbox.get(0) is None and inbox.bytes == 0 and inbox.per_key == {}
-
-
 def test_size_and_header_are_checked_before_the_signature() -> None:
-    from marl_zenoh.services.worker import Credit, Trust, WeightsInbox
+    from marl_zenoh.services.worker_inbox import Credit, Trust, WeightsInbox
     from marl_zenoh.specs import env_spec
     from tests.helpers import SPEC, random_transitions
 
@@ -284,8 +271,8 @@ def test_size_and_header_are_checked_before_the_signature() -> None:
     limit = wire.max_transitions_bytes(SPEC)
     t = wire.encode_transitions(wire.TransitionMsg("w", "i", 0, 0, random_transitions(3, SPEC)))
     hello = wire.encode_hello(wire.HelloMsg("w", "i", "L", 1, 1))
-    assert wire.peek_header(t, limit, ("transitions", "hello")) == "transitions"
-    assert wire.peek_header(hello, limit, ("transitions", "hello")) == "hello"
+    assert codec.peek_header(t, limit, ("transitions", "hello")) == "transitions"
+    assert codec.peek_header(hello, limit, ("transitions", "hello")) == "hello"
     for junk, reason in [
         (b"", "not_msgpack"),
         (b"\x00\x01garbage", "not_msgpack"),
@@ -296,17 +283,17 @@ def test_size_and_header_are_checked_before_the_signature() -> None:
         (b"\x80" * (limit + 1), "too_large"),
     ]:  # fmt: skip
         try:
-            wire.peek_header(junk, limit, ("transitions", "hello"))
-        except wire.WireError as e:
+            codec.peek_header(junk, limit, ("transitions", "hello"))
+        except codec.WireError as e:
             assert e.reason == reason, (junk[:16], e)
         else:
             raise AssertionError(f"{junk[:16]!r} passed the header check")
 
     # The worker's handlers: an oversized credit and junk weights, wrongly signed, are refused
     # for what they are, before any signature is computed over them.
-    trust = Trust(wire.Signer(b"secret"))
+    trust = Trust(signing.Signer(b"secret"))
     credit = Credit("w", trust)
-    credit.offer(KEYS.ctl("credit"), b" " * (wire.MAX_CREDIT_BYTES + 1), b"x" * 32)
+    credit.offer(KEYS.ctl("credit"), b" " * (control.MAX_CREDIT_BYTES + 1), b"x" * 32)
     assert credit.refused.snapshot() == {"too_large": 1}
     from marl_zenoh.rollout import joint_policy
     from marl_zenoh.roster import resolve
@@ -327,21 +314,21 @@ def test_control_is_taken_once() -> None:
     """Freshness by sender and counter: a replay is `replayed`; a sender that started before
     the receiver's horizon is `stale`; a newer counter or sender is taken."""
     from marl_zenoh.services.runtime import incarnation
-    from marl_zenoh.services.worker import Credit, Trust
+    from marl_zenoh.services.worker_inbox import Credit, Trust
 
-    fresh = wire.Freshness(since_ns=time.time_ns() - 10**9, most=2)
+    fresh = signing.Freshness(since_ns=time.time_ns() - 10**9, most=2)
     me = incarnation()
     assert fresh.admit(me, 1) == "" and fresh.admit(me, 1) == "replayed"
     assert fresh.admit(me, 2) == ""
     assert fresh.admit(f"{time.time_ns() - 5 * 10**9}-00000000", 1) == "stale"
     assert fresh.admit("not-a-time", 1) == "stale"
 
-    trust = Trust(wire.Signer(None))
+    trust = Trust(signing.Signer(None))
     credit = Credit("w", trust)
     trust.learner = "L1"
-    first = wire.encode_credit("L1", 7, {"w": [1, 500]})
+    first = control.encode_credit("L1", 7, {"w": [1, 500]})
     credit.offer(KEYS.ctl("credit"), first)
-    credit.offer(KEYS.ctl("credit"), wire.encode_credit("L1", 8, {"w": [1, 900]}))
+    credit.offer(KEYS.ctl("credit"), control.encode_credit("L1", 8, {"w": [1, 900]}))
     for _ in range(3):
         credit.offer(KEYS.ctl("credit"), first)  # the old, lower limit again
     assert credit.received.snapshot() == {"accepted": 2, "replayed": 3}
@@ -366,12 +353,12 @@ def test_a_token_alone_gets_no_books_and_a_replayed_hello_is_refused(tmp_path: P
     learner.on_alive(KEYS.alive("worker", "w0"), True)  # past the cap: its token is not held
     learner.grant_credit(force=True)
     assert learner.workers == {} and len(learner.tokens) == cfg.learner.max_workers
-    assert wire.decode_json(grants[-1])["workers"] == {}
+    assert control.decode_json(grants[-1])["workers"] == {}
     hello("w0", 1)  # a valid message: booked, credited
     hello("w0", 1)  # the same again
     hello("w0", 2, learner_id="another")
     learner.grant_credit(force=True)
-    assert list(wire.decode_json(grants[-1])["workers"]) == ["w0"]
+    assert list(control.decode_json(grants[-1])["workers"]) == ["w0"]
     assert learner.rejected.snapshot() == {"replayed": 1, "other_learner": 1}
     assert learner.refused_ids.snapshot() == {"too_many_tokens": 11}
     hello("w0", 1, inc="2-b")  # a new incarnation of w0
@@ -407,7 +394,7 @@ def test_the_stop_is_repeated_while_a_worker_may_still_be_listening(
         took = send_stop()
         assert took >= (learner_mod.STOP_REPEATS - 1) * learner_mod.STOP_EVERY_S, took
         wait_for(lambda: len(copies) == learner_mod.STOP_REPEATS, 5, "every copy")
-        assert all(wire.decode_stop(c)[0] == learner.incarnation for c in copies)
+        assert all(control.decode_stop(c)[0] == learner.incarnation for c in copies)
         token.undeclare()
         sub.undeclare()
     finally:

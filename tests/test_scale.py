@@ -11,16 +11,20 @@ from pathlib import Path
 
 import pytest
 
-from marl_zenoh import wire
+from marl_zenoh import signing
 from tests.helpers import ROOT, wait_for
 
 
 def scale(
     endpoint: str, *args: str, secret: Path | None = None
 ) -> subprocess.CompletedProcess[str]:
-    env = {k: v for k, v in os.environ.items() if k not in (wire.SECRET_ENV, wire.SECRET_FILE_ENV)}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in (signing.SECRET_ENV, signing.SECRET_FILE_ENV)
+    }
     if secret is not None:
-        env[wire.SECRET_FILE_ENV] = str(secret)
+        env[signing.SECRET_FILE_ENV] = str(secret)
     cmd = [sys.executable, "-m", "marl_zenoh.services.cli", "scale", *args, "--connect", endpoint,
            "--wait", "10"]  # fmt: skip
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60, env=env)
@@ -37,8 +41,8 @@ def test_scale_of_a_run_no_launcher_serves_fails(router, endpoint) -> None:
 def test_scale_reports_the_launchers_answer(
     procs, small_config: Path, tmp_path: Path, endpoint: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.delenv(wire.SECRET_ENV, raising=False)  # `marl up` makes the run's secret
-    monkeypatch.delenv(wire.SECRET_FILE_ENV, raising=False)
+    monkeypatch.delenv(signing.SECRET_ENV, raising=False)  # `marl up` makes the run's secret
+    monkeypatch.delenv(signing.SECRET_FILE_ENV, raising=False)
     run_dir = tmp_path / "run"
     up = procs("up", ["up", "--config", str(small_config), "--workers", "1", "--run", "sc",
                       "--run-dir", str(run_dir), "--listen", endpoint])  # fmt: skip
@@ -50,7 +54,7 @@ def test_scale_reports_the_launchers_answer(
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1, out.stderr
     assert "refused" in lines[0] and "bad_signature" in lines[0], lines[0]
-    assert wire.SECRET_FILE_ENV in lines[0], lines[0]
+    assert signing.SECRET_FILE_ENV in lines[0], lines[0]
     assert "started worker w1" not in up.output()
 
     out = scale(endpoint, "2", "--run", "sc", secret=run_dir / "run.secret")

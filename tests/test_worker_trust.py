@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from marl_zenoh import wire
-from marl_zenoh.services.worker import Credit, Trust
+from marl_zenoh import control, signing
+from marl_zenoh.services.worker_inbox import Credit, Trust
 from tests.helpers import wait_for
 
 KEY = "marl/default/ctl/credit"
@@ -20,13 +20,13 @@ COUNTER = iter(range(1, 1 << 30))
 
 def grant(learner: str, epoch: int = 1, limit: int = 500) -> bytes:
     """A grant as the learner sends it, each with the next counter."""
-    return wire.encode_credit(learner, next(COUNTER), {"w": [epoch, limit]})
+    return control.encode_credit(learner, next(COUNTER), {"w": [epoch, limit]})
 
 
 def test_credit_before_weights_is_harmless(caplog: pytest.LogCaptureFixture) -> None:
     """A worker joining a running run hears credit before it has loaded any weights: nothing
     to refuse, nothing to warn about, and no credit taken from a learner it does not follow."""
-    credit = Credit("w", Trust(wire.Signer(None)))
+    credit = Credit("w", Trust(signing.Signer(None)))
     with caplog.at_level(logging.WARNING, logger="marl"):
         credit.offer(KEY, grant("L1"))
         credit.offer(KEY, grant("L1"))
@@ -37,7 +37,7 @@ def test_credit_before_weights_is_harmless(caplog: pytest.LogCaptureFixture) -> 
 
 
 def test_credit_of_another_learner_is_refused_once_one_is_followed() -> None:
-    trust = Trust(wire.Signer(None))
+    trust = Trust(signing.Signer(None))
     credit = Credit("w", trust)
     credit.offer(KEY, grant("L1"))
     trust.learner = "L1"  # its weights were loaded
@@ -51,11 +51,11 @@ def test_credit_of_another_learner_is_refused_once_one_is_followed() -> None:
 def test_worker_without_the_run_secret_says_its_transitions_are_refused(
     procs, router, endpoint: str, small_config: Path, tmp_path: Path, monkeypatch
 ) -> None:
-    monkeypatch.delenv(wire.SECRET_FILE_ENV, raising=False)
-    monkeypatch.setenv(wire.SECRET_ENV, "worker-trust-test-secret")
+    monkeypatch.delenv(signing.SECRET_FILE_ENV, raising=False)
+    monkeypatch.setenv(signing.SECRET_ENV, "worker-trust-test-secret")
     procs("learner", ["learner", "--config", str(small_config), "--connect", endpoint,
                       "--run-dir", str(tmp_path / "run")])  # fmt: skip
-    monkeypatch.delenv(wire.SECRET_ENV)
+    monkeypatch.delenv(signing.SECRET_ENV)
     w = procs("w0", ["worker", "--config", str(small_config), "--connect", endpoint, "--id", "w0"])
     wait_for(lambda: "has no run secret" in w.output(), 60, "the worker to say it has no secret")
     # Said once; the worker's wait for credit then names the cause instead of a dead learner.
@@ -67,5 +67,5 @@ def test_worker_without_the_run_secret_says_its_transitions_are_refused(
     assert "is it running?" not in waiting[0] and "no run secret" in waiting[0], waiting[0]
     lines = [line for line in w.output().splitlines() if "ERROR" in line]
     assert len(lines) == 1, lines
-    assert "bad_signature" in lines[0] and wire.SECRET_FILE_ENV in lines[0], lines[0]
-    assert f"or {wire.SECRET_ENV})" in lines[0], lines[0]
+    assert "bad_signature" in lines[0] and signing.SECRET_FILE_ENV in lines[0], lines[0]
+    assert f"or {signing.SECRET_ENV})" in lines[0], lines[0]
