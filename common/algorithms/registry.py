@@ -160,3 +160,19 @@ register(Kind("frozen", f"{_ALGO}.frozen:FrozenPolicy", _FIXED, False, SPACES, (
 register(Kind("human", f"{_ALGO}.human:HumanPolicy", _FIXED, False, ("box", "discrete"),
               summary="A person at the keyboard, through marl play.", interactive=True))
 # fmt: on
+# The table kinds (tabular.py): Discrete or MultiDiscrete observations, Discrete actions; each
+# transition learned from once, in the order it arrived (the rollout queue; their learners also
+# take replay batches, TableLearner.update, but which learns faster is not measured yet).
+_TABLES = f"{_ALGO}.tabular:TabularConfig"
+# fmt: off
+register(Kind("qlearning", f"{_ALGO}.qlearning:QTablePolicy", f"{_ALGO}.qlearning:QLearning",
+              True, ("discrete",), (), (), "QLearning", "Tabular Q-learning, independent of "
+              "the other agents.", data="rollout", config=_TABLES))
+register(Kind("minimaxq", f"{_ALGO}.minimaxq:MaximinPolicy", f"{_ALGO}.minimaxq:MinimaxQ", True,
+              ("discrete",), (), (), "MinimaxQ", "Minimax-Q (Littman, 1994): Q over both "
+              "sides' actions, the maximin policy by linear programming.", data="rollout",
+              config=_TABLES))
+register(Kind("phc", f"{_ALGO}.phc:HillClimbingPolicy", f"{_ALGO}.phc:PHC", True, ("discrete",),
+              (), (), "PHC", "Policy hill-climbing, or WoLF-PHC with wolf=True (Bowling & "
+              "Veloso, 2002).", data="rollout", config=f"{_ALGO}.phc:PHCConfig"))
+# fmt: on
