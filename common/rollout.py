@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import operator
 import zlib
 from collections import deque
@@ -17,6 +18,8 @@ from marl_zenoh.config import ConfigError, EnvConfig
 from marl_zenoh.replay import Field, Transitions, blank, build, concat, select
 from marl_zenoh.roster import Team
 from marl_zenoh.specs import AgentSpec, EnvSpec, flatten_obs, left_mid_episode, make_env
+
+log = logging.getLogger("marl")
 
 
 def team_seed(seed: int, index: int) -> int:
@@ -169,6 +172,7 @@ class VectorEnv:
         self.obs: list[np.ndarray] = []
         # Per-episode accumulators of a task measure (e.g. touches over the episode).
         self.running: list[dict[str, float]] = [{} for _ in seeds]
+        self.cut_logged = False
 
     @property
     def n(self) -> int:
@@ -180,13 +184,30 @@ class VectorEnv:
         return self.obs
 
     def _stack(self, per_env: list[dict[str, Any]]) -> list[np.ndarray]:
-        """Per agent, the envs' observations as one float32 array [K, obs_dim]."""
-        return [
-            np.array([o[a.name] for o in per_env], np.float32).reshape(len(per_env), -1)
-            if a.obs_space is None  # a flat Box (MPE): no flattening to do
-            else np.stack([flatten_obs(a, o[a.name]) for o in per_env]).astype(np.float32)
-            for a in self.spec.agents
-        ]
+        """Per agent, the envs' observations as one float32 array [K, obs_dim]; ConfigError
+        naming the env, the agent and both shapes for one that does not fit its space."""
+        out = []
+        for a in self.spec.agents:
+            try:
+                x = (
+                    np.array([o[a.name] for o in per_env], np.float32).reshape(len(per_env), -1)
+                    if a.obs_space is None  # a flat Box (MPE): no flattening to do
+                    else np.stack([flatten_obs(a, o[a.name]) for o in per_env]).astype(np.float32)
+                )
+            except (ValueError, TypeError, IndexError):
+                x = None
+            if x is None or x.shape[1] != a.obs_dim:
+                raise self._misfit(a, per_env)
+            out.append(x)
+        return out
+
+    def _misfit(self, agent: AgentSpec, per_env: list[dict[str, Any]]) -> ConfigError:
+        shapes = sorted({str(np.shape(o[agent.name])) for o in per_env})
+        return ConfigError(
+            f"env {self.spec.env}: agent {agent.name}'s observation has shape "
+            f"{' or '.join(shapes)}, where its observation space "
+            f"({self.envs[0].observation_space(agent.name)}) gives {agent.obs_dim} numbers"
+        )
 
     def step(self, actions: list[np.ndarray]) -> tuple[Transitions, list[Episode]]:
         """One step of every env with stored-form actions: the transitions and the episodes
@@ -215,9 +236,22 @@ class VectorEnv:
         rew_a = np.asarray(rew, np.float32)
         term_a = np.asarray(term, np.bool_)
         trunc_a = np.asarray(trunc, np.bool_)
-        done = term_a.all(axis=1) | trunc_a
         self.returns += rew_a
         self.lengths += 1
+        # An env that ignores max_cycles is cut there, as a truncation: an episode is never
+        # longer than the spec says (the learner refuses such batches).
+        cut = (self.lengths >= spec.max_cycles) & ~trunc_a & ~term_a.all(axis=1)
+        if cut.any():
+            trunc_a |= cut
+            if not self.cut_logged:
+                self.cut_logged = True
+                log.warning(
+                    "env %s runs episodes past env.max_cycles = %d: each is cut there as a "
+                    "truncation (set env.max_cycles to the env's own horizon to keep it)",
+                    spec.env,
+                    spec.max_cycles,
+                )
+        done = term_a.all(axis=1) | trunc_a
         stacked = self._stack(next_obs)
         stepped: dict[str, Any] = {
             "obs": tuple(self.obs),

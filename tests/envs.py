@@ -132,3 +132,29 @@ class Flaky(Matching):
 
 def flaky(max_cycles: int = 10) -> Flaky:
     return Flaky(max_cycles)
+
+
+class OwnHorizon(Matching):
+    """Matching with a horizon of its own (15 steps) whatever max_cycles says, as envs not
+    written for this package have."""
+
+    def __init__(self, max_cycles: int = 10):
+        super().__init__(15)
+
+
+def own_horizon(max_cycles: int = 10) -> OwnHorizon:
+    return OwnHorizon(max_cycles)
+
+
+class Misshapen(Matching):
+    """Matching whose matcher sees 6 numbers from the 4th step on, where its space says 5."""
+
+    def _obs(self) -> dict[str, Any]:
+        obs = super()._obs()
+        if self.t >= 3:
+            obs["matcher_0"] = np.zeros(6, np.float32)
+        return obs
+
+
+def misshapen(max_cycles: int = 10) -> Misshapen:
+    return Misshapen(max_cycles)

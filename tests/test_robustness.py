@@ -179,3 +179,20 @@ def test_a_flaky_env_neither_starves_its_worker_nor_poisons_the_learner(
     assert "the env produced bad data (obs_bound)" in worker_log
     state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
     assert all(torch.isfinite(v).all() for m in state["policies"]["all"] for v in m.values())
+
+
+@pytest.mark.process
+def test_an_env_with_its_own_horizon_trains(procs, small_config: Path, tmp_path: Path) -> None:
+    """Episodes of 15 under env.max_cycles = 10: the worker cuts them at 10 and says so, the
+    learner refuses nothing and trains."""
+    config = tmp_path / "own.toml"
+    config.write_text(small_config.read_text().replace(
+        'name = "simple_speaker_listener_v4"', 'name = "tests.envs:own_horizon"'))  # fmt: skip
+    run_dir = tmp_path / "run"
+    up = procs("up", ["up", "--config", str(config), "--run-dir", str(run_dir), "--workers", "1",
+                      "--set", "env.max_cycles=10",
+                      "--set", "learner.max_env_steps=3000"])  # fmt: skip
+    assert up.wait(180) == 0, up.output()[-3000:]
+    last = json.loads((run_dir / "metrics.jsonl").read_text().splitlines()[-1])
+    assert last["transitions"] >= 3000 and last["updates"] > 0 and last["rejected"] == {}
+    assert "past env.max_cycles = 10" in (run_dir / "logs" / "w0.log").read_text()

@@ -215,3 +215,39 @@ def test_n_step_transitions_fold_the_one_step_stream() -> None:
             assert np.array_equal(three.act[i][j], one.act[i][s])
         assert three.trunc[j] == one.trunc[ends[-1]]
     assert len(seen) == 20
+
+
+def test_an_env_that_outruns_max_cycles_is_cut_there_as_a_truncation(caplog) -> None:
+    """An env with its own horizon (15) under max_cycles = 10: every episode ends at 10,
+    truncated, and the worker says so once; the learner would refuse longer ones."""
+    cfg = config.from_dict({"env": {"name": "tests.envs:own_horizon", "max_cycles": 10}})
+    spec = env_spec(cfg.env)
+    venv = VectorEnv(cfg.env, spec, [1, 2])
+    venv.reset()
+    rng = np.random.default_rng(0)
+    ends = []
+    with caplog.at_level("WARNING", "marl"):
+        for step in range(30):
+            acts = [rng.random((2, a.act_dim)).astype(np.float32) for a in spec.agents]
+            t, done = venv.step(acts)
+            assert t.trunc.tolist() == [step % 10 == 9] * 2
+            ends += [(step, e.length) for e in done]
+    assert ends == [(s, 10) for s in (9, 9, 19, 19, 29, 29)]
+    cut = [r for r in caplog.records if "past env.max_cycles = 10" in r.getMessage()]
+    assert len(cut) == 1 and "tests.envs:own_horizon" in cut[0].getMessage()
+
+
+def test_a_wrongly_shaped_observation_is_one_line_naming_env_agent_and_shapes() -> None:
+    cfg = config.from_dict({"env": {"name": "tests.envs:misshapen", "max_cycles": 10}})
+    spec = env_spec(cfg.env)
+    venv = VectorEnv(cfg.env, spec, [1])
+    venv.reset()
+    acts = [np.full((1, a.act_dim), 0.5, np.float32) for a in spec.agents]
+    for _ in range(2):
+        venv.step(acts)
+    with pytest.raises(ConfigError) as e:
+        venv.step(acts)
+    assert str(e.value) == (
+        "env tests.envs:misshapen: agent matcher_0's observation has shape (6,), where its "
+        "observation space (Box(0.0, 1.0, (5,), float32)) gives 5 numbers"
+    )
