@@ -104,11 +104,6 @@ class Inbox:
             self.cond.notify()
         return True
 
-    def refuse(self) -> None:
-        """One more message dropped on arrival, before it was offered."""
-        with self.cond:
-            self.dropped += 1
-
     def get(self, timeout: float) -> tuple[str, bytes, bytes | None] | None:
         """The next message (booked keys first, each key in turn); with a timeout > 0 waits
         that long for one; None if none."""

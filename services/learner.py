@@ -100,7 +100,8 @@ class Learner:
         self.write_errors = 0  # metrics, events or checkpoints the disk refused
         self.write_refused = OncePerReason("disk write")
         self.non_finite_refused = OncePerReason("weights hand-out")
-        self.messages_in = 0  # transitions messages taken from the inbox, good or bad
+        self.messages_in = 0  # transitions messages that arrived, taken or refused
+        self.arrival_lock = threading.Lock()  # messages_in grows on Zenoh's thread
         self.last_weights = 0.0
         self.teams = self.core.teams
         self.progress = Progress({t.name: t.members for t in self.teams})
@@ -171,12 +172,17 @@ class Learner:
     def on_transitions(self, key: str, data: bytes, tag: bytes | None) -> None:
         """The subscriber's thread: size, header and signature, then into the inbox or
         dropped; decoding waits for the loop."""
+        self.arrived()
         if self.transitions_in.admit(key, data, tag) and not self.inbox.offer(key, data, tag):
             self.rejected("inbox_full", f"{len(data)} bytes from {key[:120]}")
 
     def on_oversize(self, key: str, n: int) -> None:
-        self.inbox.refuse()
+        self.arrived()
         self.transitions_in.oversize(key, n)
+
+    def arrived(self) -> None:
+        with self.arrival_lock:
+            self.messages_in += 1
 
     def take_worker_metrics(self, key: str, obj: dict[str, Any]) -> None:
         worker = key.rsplit("/", 1)[-1]
@@ -251,7 +257,7 @@ class Learner:
 
     def handle(self, key: str, data: bytes, tag: bytes | None = None) -> None:
         """One message through the whole pipeline at once (what the inbox splits in two)."""
-        self.messages_in += 1
+        self.arrived()
         self.transitions_in(key, data, tag)
 
     def drain(self, timeout: float, budget_s: float = DRAIN_S) -> int:
@@ -260,7 +266,6 @@ class Learner:
         end = time.monotonic() + budget_s
         item = self.inbox.get(timeout)
         while item is not None:
-            self.messages_in += 1
             self.transitions_in.take(item[0], item[1])
             handled += 1
             if time.monotonic() >= end:

@@ -96,7 +96,7 @@ def status(learner: Any, window_end: bool = False) -> dict[str, Any]:
         "non_finite_weights": core.non_finite_weights,
         "rollouts": core.rollout_stats(),
         # Those dropped on arrival (too large, no room) included: every message counts.
-        "messages_in": learner.messages_in + learner.inbox.dropped,
+        "messages_in": learner.messages_in,
         "unverified_tokens": len(learner.tokens),
         "elapsed_s": round(learner.elapsed(), 1),
         "env": learner.spec.env,

@@ -299,8 +299,8 @@ def test_poison_is_refused_and_counted(procs, router, client, endpoint, small_co
     signed(evil, nested)
     bus.data_publisher(client, evil).put(batch(4))  # unsigned
     signed(evil, batch(10**6 + 1, credit=(st["learner"], 0)))  # never granted any
-    want = {"bad_value": 3, "seq_jump": 1, "too_large": 1, "bad_type": 1, "bad_signature": 1,
-            "over_credit": 1}  # fmt: skip
+    want = {"bad_value": 2, "act_range": 1, "seq_jump": 1, "too_large": 1, "bad_type": 1,
+            "bad_signature": 1, "over_credit": 1}  # fmt: skip
     st = until(client, lambda s: s["rejected"] == want, f"refusals {want}", 30)
     assert st["workers"]["evil"]["transitions"] == 4  # the one good message
     assert rss_mb(learner.popen.pid) - rss_before < 60
