@@ -50,6 +50,8 @@ for s in range({messages}):
     data = msgs[s] if s < len(msgs) else wire.encode_transitions(
         wire.TransitionMsg("p{i}", "inc", s, s * {n}, t, []))
     pub.put(data)
+if {flush}:
+    bus.flush(session, keys.status)
 session.close()
 """
 
@@ -59,6 +61,8 @@ def main() -> int:
     ap.add_argument("--config", required=True)
     ap.add_argument("--publishers", type=int, default=8)
     ap.add_argument("--messages", type=int, default=300, help="per publisher")
+    ap.add_argument("--no-flush", action="store_true",
+                    help="close each session right after its last put, unflushed")  # fmt: skip
     a = ap.parse_args()
     cfg = config_mod.load(a.config)
     spec = env_spec(cfg.env)
@@ -76,10 +80,13 @@ def main() -> int:
         inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(4096)  # the learner's bound
         sub = bus.subscribe(session, bus.Keys("ingest").all_transitions,
                             lambda k, d: inbox.put((k, d)))  # fmt: skip
+        # The learner's status queryable, which a publisher's flush asks before closing.
+        served = bus.serve(session, bus.Keys("ingest").status, lambda: b"{}")
         replay = JointReplay(spec, 200_000)
         for i in range(a.publishers):
             code = PUBLISHER.format(root=str(ROOT), config=a.config, n=n, i=i,
-                                    endpoint=endpoint, messages=a.messages)  # fmt: skip
+                                    endpoint=endpoint, messages=a.messages,
+                                    flush=not a.no_flush)  # fmt: skip
             pubs.append(subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env,
                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                          text=True))  # fmt: skip
@@ -112,7 +119,7 @@ def main() -> int:
             inserted += len(msg.transitions)
         wall = time.perf_counter() - start
         lost += expected - received
-        del sub
+        del sub, served
     finally:
         for p in pubs:
             p.wait(60)

@@ -328,6 +328,22 @@ def query(session: zenoh.Session, key: str, timeout_s: float = 2.0) -> list[tupl
     return [(k, data) for k, data, _ in query_signed(session, key, timeout_s)]
 
 
+def flush(session: zenoh.Session, key: str, timeout_s: float = 2.0) -> bool:
+    """Waits until what this session put at priority DATA before now has left it: a get on
+    `key` (a queryable on the receiving side) at the same priority, whose answer comes back
+    only after the puts queued ahead of it went out. Closing a session drops what its queues
+    still hold, so a process calls this after its last put and before closing. False if no
+    answer came within the timeout (nothing serves `key`, or the link is gone)."""
+    replies = session.get(
+        key,
+        timeout=timeout_s,
+        priority=zenoh.Priority.DATA,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        consolidation=zenoh.ConsolidationMode.NONE,
+    )
+    return any(reply.ok is not None for reply in replies)
+
+
 def declare_token(session: zenoh.Session, key: str) -> Any:
     return session.liveliness().declare_token(key)
 

@@ -128,6 +128,8 @@ def run(
         rollout = Rollout(venv, policy, cfg.algo.n_step, cfg.algo.gamma)
         try:
             _loop(cfg, worker, me, rollout, weights, credit, pub, metrics_pub, stop, received)
+            # The last batch is still queued in the session, which closing would drop.
+            bus.flush(session, keys.status)
         finally:
             venv.close()
         del entities
