@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from marl_zenoh.algorithms import registry
-from marl_zenoh.errors import ConfigError
+from marl_zenoh.errors import CodeRefused, ConfigError
 
 # The most sub-policies per agent: the index travels in one byte and every sub-policy's
 # parameters in each weights message.
@@ -538,6 +538,8 @@ def from_dict(
             return unread_kind_keys_dropped(run)
         check_kind_keys(run)
         return run
+    except CodeRefused:
+        raise  # it names its file already
     except ConfigError as e:
         raise ConfigError(f"{source}: {e}" if source else str(e)) from None
 

@@ -10,7 +10,8 @@ depth: such names are imported only when the caller said so (`--allow-code`,
 `import_named` is where every such import happens; `scope` is how an entry point (a command,
 `MARL.load`) gives its answer, and `reading` marks the names read from one checkpoint. A name
 the caller imported itself in this process (its own config named it) stays allowed when a
-checkpoint names it again: that runs nothing the caller did not already run.
+checkpoint names it again, as does this package's own code: neither runs anything the caller
+did not already accept.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from types import ModuleType
 
-from marl_zenoh.errors import ConfigError
+from marl_zenoh.errors import CodeRefused
 
 
 @dataclass(frozen=True)
@@ -37,13 +38,10 @@ class Scope:
 
 
 _NONE = Scope()
+OWN_PACKAGE = "marl_zenoh."  # this package's own modules (its games): no new code to consent to
 _scope: contextvars.ContextVar[Scope | None] = contextvars.ContextVar("consent", default=None)
 _own: set[str] = set()  # names imported for the caller's own configs
 _own_lock = threading.Lock()
-
-
-class CodeRefused(ConfigError):
-    """A file names code and the caller did not consent to running it."""
 
 
 @contextlib.contextmanager
@@ -87,7 +85,7 @@ def check(name: str, what: str) -> None:
     """CodeRefused unless code `name` (described as `what`, e.g. "roster.b.kind = 'm:k'") may
     be imported here."""
     s = current()
-    if not s.source or s.allowed:
+    if not s.source or s.allowed or name.startswith(OWN_PACKAGE):
         return
     with _own_lock:
         if name in _own:

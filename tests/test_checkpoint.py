@@ -3,6 +3,7 @@ line, by `marl eval`, resume, frozen agents and MARL.load alike."""
 
 from __future__ import annotations
 
+import re
 import zipfile
 from pathlib import Path
 
@@ -92,3 +93,54 @@ def test_marl_load_runs_no_code_a_checkpoint_names_unless_allowed(tmp_path: Path
         MARL.load(path)
     with pytest.raises(ConfigError, match="tarfile:open"):  # allowed, it is tried (and fails)
         MARL.load(path, allow_code=True)
+
+
+def test_a_checkpoint_inside_a_checkpoint_runs_no_code_without_consent(tmp_path: Path) -> None:
+    """A's frozen team plays checkpoint C; C's roster names a module to import. `marl eval` of
+    A, MARL.load(A) and a worker whose config names C refuse it in one line naming C, and
+    import it only when the user consents."""
+    import subprocess
+    import sys
+
+    from tests.helpers import ROOT, assert_clean_error, marl
+
+    opponent = sl_checkpoint(tmp_path / "c")
+    roster = {
+        "speaker": {"agents": "speaker_0", "kind": "frozen", "checkpoint": str(opponent)},
+        "listener": {"agents": "listener_0", "kind": "maddpg"},
+    }
+    cfg = config.from_dict({"algo": {"hidden": 8}, "roster": roster})
+    outer = tmp_path / "a.pt"
+    LearnerCore(cfg, env_spec(cfg.env), device="cpu").save(outer)
+    state = torch.load(opponent, weights_only=True)
+    state["config"]["roster"] = {"all": {"agents": "*", "kind": "no_such_module_xyz:kind"}}
+    torch.save(state, opponent)  # C now names code
+
+    refusal = f"error: {opponent} names code to import (kind = 'no_such_module_xyz:kind')"
+    assert_clean_error(marl("eval", "--checkpoint", str(outer), "--episodes", "1"), refusal)
+    allowed = marl("eval", "--checkpoint", str(outer), "--episodes", "1", "--allow-code")
+    assert_clean_error(allowed, "no_such_module_xyz")  # tried, and it does not exist
+    with pytest.raises(ConfigError, match=re.escape(refusal[7:])):
+        MARL.load(outer)
+    with pytest.raises(ConfigError, match="no_such_module_xyz") as e:
+        MARL.load(outer, allow_code=True)
+    assert "pass allow_code=True" not in str(e.value)
+
+    own = tmp_path / "a.toml"
+    own.write_text(
+        '[algo]\nhidden = 8\n[roster.speaker]\nagents = "speaker_0"\nkind = "frozen"\n'
+        f'checkpoint = "{opponent}"\n[roster.listener]\nagents = "listener_0"\nkind = "maddpg"\n'
+    )
+    worker = [sys.executable, "-m", "marl_zenoh.services.cli", "worker", "--config", str(own),
+              "--connect", "tcp/127.0.0.1:9", "--id", "w0"]  # fmt: skip
+    out = subprocess.run(worker, cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert_clean_error(out, refusal)
+
+
+def test_this_packages_own_code_needs_no_consent() -> None:
+    from marl_zenoh import consent
+
+    with consent.scope(False), consent.reading("someone's.pt"):
+        consent.check("marl_zenoh.algorithms.maddpg:MADDPG", "kind = ...")
+        with pytest.raises(consent.CodeRefused, match=r"someone's\.pt names code to import"):
+            consent.check("marl_zenoh_evil.x:y", "kind = 'marl_zenoh_evil.x:y'")
