@@ -221,6 +221,46 @@ def test_a_replayed_scale_request_is_refused(
     assert up.wait(60) == 130, up.output()[-2000:]
 
 
+def test_empty_messages_from_a_client_without_credentials_end_nothing(
+    procs, small_config, tmp_path, endpoint, monkeypatch
+) -> None:
+    """Under `marl up` (a plain router, a run secret): a message and then an empty one on one
+    transitions key, and an empty message on every topic, from a client holding nothing. The
+    run goes on training, every process alive."""
+    monkeypatch.delenv(signing.SECRET_ENV, raising=False)
+    monkeypatch.delenv(signing.SECRET_FILE_ENV, raising=False)
+    run_dir = tmp_path / "run"
+    up = procs("up", ["up", "--config", str(small_config), "--workers", "1", "--run", "e",
+                      "--run-dir", str(run_dir), "--listen", endpoint])  # fmt: skip
+    keys = bus.Keys("e")
+    session = bus.open_client(bus.Link((endpoint,), wait_s=10))
+    try:
+        st = wait_for(lambda: (s := status(session, "e")) and s["updates"] > 5 and s,
+                      120, "training")  # fmt: skip
+        for _ in range(3):
+            pub = bus.data_publisher(session, keys.transitions("x"))
+            pub.put(b"\x81\xa6schema\x01")
+            pub.put(b"")
+            for key in (keys.transitions("w0"), keys.weights, keys.ctl("credit"),
+                        keys.ctl("stop"), keys.ctl("scale"), keys.metrics("worker/w0"),
+                        keys.metrics("eval"), keys.status):  # fmt: skip
+                bus.data_publisher(session, key).put(b"")
+        bus.flush(session, keys.status)
+        before = st["updates"]
+        st = wait_for(lambda: (s := status(session, "e")) and s["updates"] > before + 20 and s,
+                      60, "training after the empty messages")  # fmt: skip
+        assert st["rejected"].get("internal", 0) == 0, st["rejected"]
+        assert st["rejected"].get("not_msgpack", 0) >= 6, st["rejected"]
+        assert st["workers"]["w0"]["alive"] and st["workers"]["w0"]["gaps"] == 0
+        assert up.popen.poll() is None
+    finally:
+        session.close()
+    up.signal(signal.SIGINT)
+    assert up.wait(60) == 130, up.output()[-2000:]
+    for log in [up.output(), *((run_dir / "logs").glob("*.log"))]:
+        assert "Traceback" not in (log if isinstance(log, str) else log.read_text())
+
+
 # ---------------------------------------------------------------------------------------------
 # a flood of liveliness tokens: ghost workers
 
