@@ -127,9 +127,17 @@ def run(
         venv = VectorEnv(cfg.env, spec, env_seeds(cfg.seed, worker, envs))
         rollout = Rollout(venv, policy, cfg.algo.n_step, cfg.algo.gamma)
         try:
-            _loop(cfg, worker, me, rollout, weights, credit, pub, metrics_pub, stop, received)
+            sent = _loop(
+                cfg, worker, me, rollout, weights, credit, pub, metrics_pub, stop, received
+            )
             # The last batch is still queued in the session, which closing would drop.
-            bus.flush(session, keys.status)
+            flushed = bus.flush(session, keys.status)
+            log.info(
+                "stopped (%s): %d batches sent%s",
+                stop.reason or "stopped",
+                sent,
+                "" if flushed or not sent else ", the last ones perhaps not delivered",
+            )
         finally:
             venv.close()
         del entities
@@ -180,7 +188,8 @@ def _loop(
     metrics_pub: Any,
     stop: StopFlag,
     received: dict[str, Receiver[Any]],
-) -> None:
+) -> int:
+    """Steps, sends and reports until stopped; the number of batches sent."""
     k = rollout.most  # one step yields at most this many transitions
     signer = weights.trust.signer
     key = str(pub.key_expr)
@@ -318,6 +327,7 @@ def _loop(
             flush()
         report()
     flush()
+    return seq
 
 
 def run_evaluator(

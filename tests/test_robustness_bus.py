@@ -439,3 +439,25 @@ def test_the_stop_is_repeated_while_a_worker_may_still_be_listening(
         sub.undeclare()
     finally:
         watcher.close()
+
+
+def test_a_stopped_workers_last_batch_arrives(procs, router, client, endpoint, small_config,
+                                              tmp_path) -> None:  # fmt: skip
+    """Ctrl-C on a worker, several times: the learner books every batch it sent, the last one
+    too (closing a session drops what it still queues; the worker flushes first)."""
+    import re
+
+    procs("learner", fast_learner_args(small_config, endpoint, tmp_path / "run"))
+    for i in range(3):
+        ident = f"w{i}"
+        worker = procs(ident, fast_worker_args(small_config, endpoint, ident))
+        until(client, lambda s, w=ident: s["workers"].get(w, {}).get("transitions", 0) > 2000,
+              f"{ident} sending")  # fmt: skip
+        worker.signal(signal.SIGINT)
+        assert worker.wait(60) == 130, worker.output()[-2000:]
+        found = re.search(r"stopped \(.*\): (\d+) batches sent\n", worker.output())
+        assert found, worker.output()[-2000:]
+        sent = int(found.group(1))
+        st = until(client, lambda s, w=ident, n=sent: s["workers"][w]["last_seq"] >= n - 1,
+                   f"{ident}'s last batch", 10)  # fmt: skip
+        assert st["workers"][ident]["last_seq"] == sent - 1 and st["workers"][ident]["gaps"] == 0
