@@ -41,9 +41,10 @@ STOP_POLL_S = 0.05
 # The most time one pass of the loop spends taking in messages: updates, credit, weights and
 # metrics go out on schedule under any flood.
 DRAIN_S = 0.05
-# Every signed transitions message refused this long, nothing accepted: the run says why (the
-# progress line, the credit grant each worker logs); after REFUSED_STOP_S (or max_seconds, if
-# shorter) with nothing accepted at all, it stops with that reason.
+# Every signed transitions message refused this long (or half the stop limit), nothing
+# accepted: the run says why (the progress line, the credit grant each worker logs); after
+# REFUSED_STOP_S (or max_seconds, if shorter) with nothing accepted at all, it stops with
+# that reason.
 REFUSING_S = 60.0
 REFUSED_STOP_S = 300.0
 
@@ -249,8 +250,10 @@ class Learner:
             self.books.refused(sent)  # signed, so its sender's: it spent that credit
 
     def refusing(self) -> str:
-        """Why every signed batch was refused for REFUSING_S with none accepted ("" if not)."""
-        if not self.refusals or time.monotonic() - self.last_accept < REFUSING_S:
+        """Why every signed batch was refused for REFUSING_S (half the stop limit, if
+        shorter) with none accepted ("" if not)."""
+        quiet = min(REFUSING_S, self.refused_stop_s() / 2)
+        if not self.refusals or time.monotonic() - self.last_accept < quiet:
             return ""
         reason, (_, detail) = max(self.refusals.items(), key=lambda r: r[1][0])
         return f"{reason}: {detail}"
@@ -373,10 +376,13 @@ class Learner:
         except Exception:  # a closing or cut session: repeat as if someone were there
             return True
 
+    def refused_stop_s(self) -> float:
+        return min(REFUSED_STOP_S, self.cfg.learner.max_seconds or REFUSED_STOP_S)
+
     def nothing_accepted(self) -> str:
         """The reason to stop a learner that has accepted nothing since it started, while
         every signed batch was refused, for REFUSED_STOP_S (or max_seconds, if shorter)."""
-        limit = min(REFUSED_STOP_S, self.cfg.learner.max_seconds or REFUSED_STOP_S)
+        limit = self.refused_stop_s()
         waited = time.monotonic() - self.started
         if self.accepted or not self.refusals or waited < limit:
             return ""

@@ -196,3 +196,22 @@ def test_an_env_with_its_own_horizon_trains(procs, small_config: Path, tmp_path:
     last = json.loads((run_dir / "metrics.jsonl").read_text().splitlines()[-1])
     assert last["transitions"] >= 3000 and last["updates"] > 0 and last["rejected"] == {}
     assert "past env.max_cycles = 10" in (run_dir / "logs" / "w0.log").read_text()
+
+
+@pytest.mark.process
+def test_a_run_whose_every_batch_is_refused_says_why_and_stops(
+    procs, router, endpoint, small_config: Path, tmp_path: Path
+) -> None:
+    """A learner stricter than its worker (observations beyond 0.001 refused): the worker's
+    log says why its batches are refused, and the learner stops with exit 1 and the reason
+    instead of running on with nothing."""
+    from tests.helpers import fast_learner_args, fast_worker_args
+
+    learner = procs("learner", fast_learner_args(small_config, endpoint, tmp_path / "run",
+                    "--set", "env.obs_bound=0.001", "--set", "learner.max_seconds=16"))  # fmt: skip
+    worker = procs("w0", fast_worker_args(small_config, endpoint, "w0"))
+    assert learner.wait(90) == 1, learner.output()[-3000:]
+    assert "nothing accepted in" in learner.output() and "obs_bound" in learner.output()
+    wait_for(lambda: "learner refuses every batch it was sent lately: obs_bound" in
+             worker.output(), 30, "the worker to say why")  # fmt: skip
+    assert worker.wait(60) == 0, worker.output()[-2000:]
