@@ -6,10 +6,12 @@ min(pi(s, a), delta / (|A| - 1)) of its probability to the greedy one. With `wol
 step depends on whether the member is winning ("win or learn fast"): it keeps an average
 policy avg(s, .) (avg += (pi - avg) / C(s), C(s) the visits of s), is winning where
 sum_a pi(s, a) Q(s, a) > sum_a avg(s, a) Q(s, a), and steps `delta_win` then, `delta_lose`
-(larger) otherwise. Plain PHC always steps `delta_win`. It acts by sampling pi.
+(larger) otherwise. Plain PHC always steps `delta_win`. With `delta_decay_steps` = c both
+steps shrink as c / (c + t) over the transitions learned from. It acts by sampling pi.
 
 In self-play on matching pennies and rock-paper-scissors, plain PHC's policies circle the
-mixed equilibrium; WoLF-PHC's spiral into it (benchmarks/wolf_phc.py measures both).
+mixed equilibrium; WoLF-PHC's spiral into it, with Q's alpha kept constant (Q must follow the
+other's changing policy) and the steps shrinking (benchmarks/wolf_phc.py measures both).
 """
 
 from __future__ import annotations
@@ -45,6 +47,10 @@ class PHCConfig(TabularConfig):
     """The policy's step toward the greedy action (plain PHC's only step) ..."""
     delta_lose: float = bounded(0.02, gt=0, le=1)
     """... and, with wolf, the larger step where it is losing."""
+    delta_decay_steps: int = bounded(0, ge=0)
+    """Both steps shrink as c / (c + t) with this c, t the transitions learned from (Bowling &
+    Veloso's schedule, 1 / (c + t) up to scale); 0: they stay constant. With constant steps
+    the policies only circle within a step-sized band of the equilibrium."""
 
 
 def check_supported(spec: EnvSpec, team: Team) -> None:
@@ -94,6 +100,8 @@ class PHC(TableLearner):
     def climb(self, m: int, s: int) -> None:
         """One step of pi(s) toward Q(s)'s greedy action (a tie broken at random)."""
         pi, q = self.pi[m][s], self.q[m][s]
+        c = self.phc.delta_decay_steps
+        scale = c / (c + self.seen) if c else 1.0
         delta = self.phc.delta_win
         if self.phc.wolf:
             self.visits[m][s] += 1.0
@@ -102,6 +110,7 @@ class PHC(TableLearner):
             winning = float(pi @ q) > float(avg @ q)
             self.won += winning
             delta = self.phc.delta_win if winning else self.phc.delta_lose
+        delta *= scale
         self.climbs += 1
         best = np.flatnonzero(q == q.max())
         greedy = int(best[self.rng.integers(len(best))]) if len(best) > 1 else int(best[0])
