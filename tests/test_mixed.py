@@ -63,9 +63,12 @@ def small_rollouts(path: Path) -> list[str]:
     teams = dict(cfg.roster) or {"": config.TeamConfig(("*",), cfg.algo.name)}
     out = []
     for name, team in teams.items():
-        if registry.get(team.kind).data == "rollout":
+        kind = registry.get(team.kind)
+        if kind.data == "rollout":
             where = f"roster.{name}" if name else "algo"
-            out += ["--set", f"{where}.rollout_rows=500", "--set", f"{where}.epochs=2"]
+            out += ["--set", f"{where}.rollout_rows=500"]
+            if "epochs" in config.field_bounds(kind.config_class()):  # ppo's; tables have none
+                out += ["--set", f"{where}.epochs=2"]
     return out
 
 

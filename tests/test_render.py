@@ -118,7 +118,8 @@ def test_every_shipped_scenario_renders(path: Path, tmp_path: Path) -> None:
     policy = JointPolicy(spec, resolve(cfg, spec), 0)  # untrained actors of every kind
     gif = tmp_path / "episode.gif"
     frames = render_episode(cfg, spec, policy, gif, seed=3, fps=20)
-    assert frames == spec.max_cycles + 1
+    # mpe2 episodes run to max_cycles; a game of marl_zenoh.envs (soccer) may end before.
+    assert frames == spec.max_cycles + 1 if ":" not in cfg.env.name else frames > 1
     with Image.open(gif) as image:
         assert image.n_frames == frames and image.info["duration"] == 50
 
