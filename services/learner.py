@@ -65,13 +65,18 @@ class Learner:
         session: Any,
         ident: str | None = None,
         token: Any = None,
+        data_session: Any = None,
     ):
         """`ident`, `token`: the incarnation and liveliness token with which run() claimed the
-        run (claim()); without them the learner makes its own and declares it in connect()."""
+        run (claim()); without them the learner makes its own and declares it in connect().
+        `data_session`: the session transitions arrive on (default `session`): on a link of
+        their own, a flood on the transitions keys queues behind itself only, never in front
+        of status queries, liveliness or workers' metrics."""
         self.cfg = cfg
         self.keys = keys
         self.run_dir = run_dir
         self.session = session
+        self.data_session = data_session if data_session is not None else session
         self.spec = env_spec(cfg.env)
         self.core = LearnerCore(cfg, self.spec)
         self.schedule = Schedule(self.core)
@@ -157,7 +162,11 @@ class Learner:
             self.token = bus.declare_token(s, k.alive("learner", self.incarnation))
         self.entities = [
             bus.subscribe_bounded(
-                s, k.all_transitions, self.on_transitions, self.max_in, self.on_oversize
+                self.data_session,
+                k.all_transitions,
+                self.on_transitions,
+                self.max_in,
+                self.on_oversize,
             ),
             bus.watch_alive(s, k.alive_role("worker"), self.on_alive),
             receive.subscribe(s, k.metrics("worker/*"), self.metrics_in),
@@ -457,7 +466,9 @@ def run(
             "choose another --run-dir"
         )
     session = bus.open_client(link)
+    data_session = None
     try:
+        data_session = bus.open_client(link)
         keys = bus.Keys(run_name)
         # The claim before anything is written: a learner that loses it leaves the run dir
         # (config, metrics, checkpoint) to the one that holds the run.
@@ -465,7 +476,7 @@ def run(
         token = claim(session, keys, me)
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.json").write_text(json.dumps(config_mod.to_dict(cfg), indent=2))
-        learner = Learner(cfg, keys, run_dir, session, ident=me, token=token)
+        learner = Learner(cfg, keys, run_dir, session, me, token, data_session)
         if not learner.signer.enabled:
             log.warning(
                 "no run secret (%s or %s): weights and control are unsigned, so any client of "
@@ -510,6 +521,8 @@ def run(
             ckpt,
         )
     finally:
+        if data_session is not None:
+            data_session.close()
         session.close()
     if stop.signal is not None:
         return 130
