@@ -189,3 +189,84 @@ def test_fuzz_decoders_in_process() -> None:
     assert render(snap)
     assert "internal" not in watch.refused.snapshot()
     session.close()
+
+
+def _counted(receiver: Any) -> int:
+    return sum(receiver.snapshot().values())
+
+
+def test_every_receive_path_counts_each_message_once_and_never_raises(tmp_path: Path) -> None:
+    """Random bytes, an empty message, a valid header under a bogus signature, a message one
+    byte over its topic's limit, a valid message on an odd key: every receiver of the learner,
+    a worker and the monitor takes each through its pipeline, counts it under exactly one
+    outcome or reason, never `internal`, and never raises."""
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    from marl_zenoh.rollout import joint_policy
+    from marl_zenoh.roster import resolve
+    from marl_zenoh.services.learner import Learner
+    from marl_zenoh.services.monitor import Watch
+    from marl_zenoh.services.runtime import StopFlag
+    from marl_zenoh.services.worker_inbox import Credit, StopInbox, Trust, WeightsInbox
+
+    signer = signing.Signer(b"fuzz secret")
+    cfg = config_mod.from_dict({"algo": {"hidden": 8}})
+    keys = bus.Keys("r")
+    learner = Learner(cfg, keys, tmp_path, session=None)
+    learner.signer = signer
+    learner.transitions_in.signer = signer
+    spec = learner.spec
+    trust = Trust(signer)
+    weights = WeightsInbox(spec, joint_policy(0, spec, resolve(cfg, spec), "w0"), trust)
+    session = bus.open_router([f"tcp/127.0.0.1:{free_port()}"])
+    watch = Watch(session, keys)
+    receivers = {
+        "transitions": learner.transitions_in,
+        "learner metrics": learner.metrics_in,
+        "credit": Credit("w0", trust).received,
+        "stop": StopInbox(StopFlag(), trust).received,
+        "weights": weights.received,
+        "monitor metrics": watch.metrics_in,
+        "monitor weights": watch.weights_in,
+        "monitor control": watch.control_in,
+        "monitor status": watch.status_in,
+    }
+    valid = {
+        "transitions": wire.encode_transitions(
+            wire.TransitionMsg("w0", "i", 0, 0, random_transitions(2, spec=spec))
+        ),
+        "weights": wire.encode_weights(
+            wire.WeightsMsg(1, 0, "d", "l", {"all": [{"w": np.zeros(3, np.float32)}]})
+        ),
+    }
+    header = msgpack.packb({"schema": codec.SCHEMA, "kind": "transitions", "pad": "x"})
+    odd_keys = [keys.transitions("w0"), keys.transitions("a" * 300), "marl/r/transitions/é",
+                "marl/r/metrics/worker/" + "x" * 200, keys.weights, keys.ctl("stop")]  # fmt: skip
+
+    @settings(max_examples=60, deadline=None, suppress_health_check=list(HealthCheck))
+    @given(
+        name=st.sampled_from(sorted(receivers)),
+        key=st.sampled_from(odd_keys),
+        form=st.sampled_from(["random", "empty", "header", "oversized", "valid", "mutated"]),
+        raw=st.binary(max_size=300),
+        tag=st.one_of(st.none(), st.binary(min_size=32, max_size=32)),
+    )
+    def one(name: str, key: str, form: str, raw: bytes, tag: bytes | None) -> None:
+        receiver = receivers[name]
+        template = valid.get(name.split()[-1], b'{"a": 1}')
+        data = {"random": raw, "empty": b"", "header": header,
+                "oversized": b"\x80" * (receiver.max_bytes + 1), "valid": template,
+                "mutated": mutate(random.Random(len(raw)), template)}[form]  # fmt: skip
+        before = _counted(receiver)
+        if form == "oversized":
+            receiver.oversize(key, len(data))
+        else:
+            receiver(key, data, tag)
+        assert _counted(receiver) == before + 1, (name, form)
+        assert "internal" not in receiver.snapshot(), (name, receiver.snapshot())
+
+    try:
+        one()
+    finally:
+        session.close()
