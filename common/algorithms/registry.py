@@ -99,6 +99,13 @@ def get(name: str) -> Kind:
             raise
         except Exception as e:  # importing runs the module's code: any failure is its own
             why = f"{type(e).__name__}: {e}"
+            if (
+                isinstance(e, ModuleNotFoundError)
+                and e.name
+                and (module + ".").startswith(e.name + ".")
+            ):
+                # The module itself is not on this process's path (not a missing dependency).
+                why += "; put the folder that holds it on PYTHONPATH"
             raise UnknownKind(f"{name!r}: cannot import {module} ({why})") from None
         if short not in _KINDS:
             raise UnknownKind(f"{name!r}: {module} registers no kind {short!r}")
