@@ -65,7 +65,7 @@ def test_errors_name_the_key(data: dict, message: str) -> None:
         # a key of one kind (dqn's) is among the candidates of [algo]
         ({"algo": {"epsilon_decay_step": 9}}, [],
          "unknown key 'algo.epsilon_decay_step'; did you mean algo.epsilon_decay_steps or "
-         "algo.epsilon_decay or algo.noise_decay_steps?"),
+         "algo.epsilon_decay or algo.delta_decay_steps?"),
         ({"learner": {"sample_per_insert": 3}}, [],
          "unknown key 'learner.sample_per_insert'; did you mean learner.samples_per_insert?"),
         ({"roster": {"t": {"agents": "*", "kind": "matd3", "hiden": 64}}}, [],
