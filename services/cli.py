@@ -135,6 +135,13 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--eval", action="store_true", help="also run an evaluator process")
     p.add_argument("--resume", action="store_true")
     p.add_argument("--every", type=float, default=5.0, help="seconds between progress lines")
+    p.add_argument(
+        "--restarts",
+        type=int,
+        default=5,
+        help="restarts of a worker that died within 5 minutes before it is given up on "
+        "(default 5; 0: never restart)",
+    )
     _add_allow_code(p, "checkpoints (frozen teams', --resume's)")
 
     p = sub.add_parser("play", help="drive one agent with the arrow keys in the mpe2 window")
@@ -207,6 +214,10 @@ def _dispatch(a: argparse.Namespace) -> int:
 
         if a.workers < 0:
             raise ConfigError(f"--workers must be >= 0, got {a.workers}")
+        if a.envs is not None and a.envs < 1:  # else every worker would fail, and restart
+            raise ConfigError(f"--envs must be >= 1, got {a.envs}")
+        if a.restarts < 0:
+            raise ConfigError(f"--restarts must be >= 0, got {a.restarts}")
         from marl_zenoh.rollout import EVALUATE
         from marl_zenoh.services.worker import acting_policy
 
@@ -224,7 +235,16 @@ def _dispatch(a: argparse.Namespace) -> int:
                 "choose another --run / --run-dir"
             )
         return launcher.run(
-            _config_args(a), a.workers, a.envs, a.run, run_dir, a.listen, a.eval, a.resume, a.every
+            _config_args(a),
+            a.workers,
+            a.envs,
+            a.run,
+            run_dir,
+            a.listen,
+            a.eval,
+            a.resume,
+            a.every,
+            a.restarts,
         )
     if a.cmd == "play":
         from marl_zenoh.services import play

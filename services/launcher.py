@@ -1,5 +1,6 @@
 """`marl up`: router, learner and N workers (and optionally an evaluator) as separate OS
-processes on this machine, with progress, runtime scaling and a clean shutdown."""
+processes on this machine, with progress, runtime scaling, workers kept at their count (one
+that dies is restarted, with backoff and a bound) and a clean shutdown."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
@@ -24,6 +26,16 @@ SECRET_FILE = "run.secret"  # in the run dir, mode 0600: what a hand-started pro
 # A scale request from a `marl scale` that started this long before the launcher is stale (its
 # clock may run a little behind the launcher's).
 SCALE_STALE_S = 60.0
+# A worker that dies is restarted after RESTART_FIRST_S, doubling with each restart in the last
+# RESTART_WINDOW_S up to RESTART_MOST_S; after `restarts` of them in the window it is given up
+# on, so a worker that cannot run (a broken env) neither spins nor ends the run.
+RESTART_FIRST_S = 1.0
+RESTART_MOST_S = 30.0
+RESTART_WINDOW_S = 300.0
+RESTARTS = 5
+# Exit codes of a worker that was asked to stop (the learner's stop, SIGINT or SIGTERM): not
+# restarted.
+STOPPED = (0, 130, -signal.SIGTERM, -signal.SIGINT)
 
 
 def free_port() -> int:
@@ -99,8 +111,10 @@ class Launcher:
         evaluator: bool,
         resume: bool,
         env: dict[str, str] | None = None,
+        restarts: int = RESTARTS,
     ):
         self.env = env or {}
+        self.most_restarts = restarts
         self.config_args = config_args
         self.run_name = run_name
         self.run_dir = run_dir
@@ -113,6 +127,11 @@ class Launcher:
         self.workers: list[Child] = []
         self.next_worker = 0
         self.others: dict[str, Child] = {}
+        self.target = 0  # the workers asked for (--workers, marl scale)
+        self.due: dict[str, float] = {}  # worker name -> when it restarts (monotonic)
+        self.restarted: dict[str, list[float]] = {}  # worker name -> its restarts' times
+        self.given_up: list[str] = []
+        self.restarts = 0
 
     def common(self) -> list[str]:
         return ["--connect", self.endpoint, "--run", self.run_name]
@@ -136,16 +155,22 @@ class Launcher:
                 self.env,
             )
 
+    def start_worker(self, name: str) -> None:
+        args = ["worker", *self.config_args, *self.common(), "--id", name]
+        if self.envs:
+            args += ["--envs", str(self.envs)]
+        self.workers.append(Child(name, args, self.log_dir, self.env))
+        log.info("started worker %s (pid %d)", name, self.workers[-1].proc.pid)
+
     def scale(self, n: int) -> None:
-        self.workers = [w for w in self.workers if w.alive()]
-        while len(self.workers) < n:
-            name = f"w{self.next_worker}"
+        """n workers: new ones started, the newest stopped (a pending restart first). Workers
+        given up on are forgotten: the operator's request starts afresh."""
+        self.target, self.given_up = n, []
+        while len(self.workers) + len(self.due) < n:
+            self.start_worker(f"w{self.next_worker}")
             self.next_worker += 1
-            args = ["worker", *self.config_args, *self.common(), "--id", name]
-            if self.envs:
-                args += ["--envs", str(self.envs)]
-            self.workers.append(Child(name, args, self.log_dir, self.env))
-            log.info("started worker %s (pid %d)", name, self.workers[-1].proc.pid)
+        while len(self.workers) + len(self.due) > n and self.due:
+            del self.due[max(self.due, key=lambda name: int(name[1:]))]
         stopping = []
         while len(self.workers) > n:  # all told at once, so scaling down takes one stop's time
             stopping.append(self.workers.pop())
@@ -153,6 +178,37 @@ class Launcher:
         for w in stopping:
             w.wait(20)
             log.info("stopped worker %s", w.name)
+
+    def supervise(self, say: Callable[[str], None]) -> None:
+        """Keep the worker count: a worker that died is restarted after its backoff, one that
+        was asked to stop gives its place up, one restarted `restarts` times in the window is
+        given up on. `say` tells the operator, one line each."""
+        now = time.monotonic()
+        for w in [w for w in self.workers if not w.alive()]:
+            self.workers.remove(w)
+            code = w.wait(0)
+            if code in STOPPED:  # the learner's stop, or someone's signal: not a crash
+                self.target -= 1
+                say(f"worker {w.name} exited with {code}: {w.tail(1)}")
+                continue
+            recent = [t for t in self.restarted.get(w.name, []) if now - t < RESTART_WINDOW_S]
+            self.restarted[w.name] = recent
+            if len(recent) >= self.most_restarts:
+                self.given_up.append(w.name)
+                say(f"worker {w.name} exited with {code} after {len(recent)} restarts in "
+                    f"{RESTART_WINDOW_S:.0f} s: given up on (see {w.log_path}; marl scale "
+                    f"starts workers again): {w.tail(1)}")  # fmt: skip
+                continue
+            delay = min(RESTART_MOST_S, RESTART_FIRST_S * 2 ** len(recent))
+            self.due[w.name] = now + delay
+            say(f"worker {w.name} exited with {code}, restarting it in {delay:.0f} s: "
+                f"{w.tail(1)}")  # fmt: skip
+        for name, when in sorted(self.due.items()):
+            if when <= now:
+                del self.due[name]
+                self.restarted[name].append(now)
+                self.restarts += 1
+                self.start_worker(name)
 
     def shutdown(self) -> dict[str, int]:
         """Learner first (it checkpoints and tells workers to stop), then the rest, router last."""
@@ -189,7 +245,11 @@ def returns_text(st: dict[str, Any]) -> str:
     return f"return(100) {each}  sum {fmt(st.get('return_recent_total')).strip()}"
 
 
-def progress_line(st: dict[str, Any], ev: dict[str, Any] | None) -> str:
+def progress_line(
+    st: dict[str, Any], ev: dict[str, Any] | None, launcher: Launcher | None = None
+) -> str:
+    """One line of the run's progress from the learner's status `st`; with the launcher, the
+    workers as the learner sees them alive out of those asked for, and the restarts."""
     alive = sum(w["alive"] for w in st["workers"].values())
     gaps = sum(w["gaps"] for w in st["workers"].values())
     # The replay ratio only where some team trains from replay.
@@ -199,8 +259,15 @@ def progress_line(st: dict[str, Any], ev: dict[str, Any] | None) -> str:
         f"({st['transitions_per_s']:>7.0f}/s)  "
         f"updates {st['updates']:>7} ({st['updates_per_s']:>5.1f}/s)"
         f"  v{st['version']}  {spi}"
-        f"{returns_text(st)}  workers {alive}  gaps {gaps}"
+        f"{returns_text(st)}  workers {alive}"
     )
+    if launcher is not None:
+        line += f"/{launcher.target}"
+        if launcher.restarts:
+            line += f"  restarts {launcher.restarts}"
+        if launcher.given_up:
+            line += f"  given up {len(launcher.given_up)}"
+    line += f"  gaps {gaps}"
     if st["rejected"]:
         line += f"  rejected {sum(st['rejected'].values())}"
     queues = st.get("rollouts") or {}
@@ -235,13 +302,16 @@ def run(
     evaluator: bool,
     resume: bool,
     every_s: float = 5.0,
+    restarts: int = RESTARTS,
 ) -> int:
     stop = StopFlag().install()
     endpoint = listen or f"tcp/127.0.0.1:{free_port()}"
     secret, secret_path = run_secret(run_dir)
     env = {signing.SECRET_ENV: secret.decode()}
     signer = signing.Signer(secret)
-    launcher = Launcher(config_args, run_name, run_dir, endpoint, envs, evaluator, resume, env)
+    launcher = Launcher(
+        config_args, run_name, run_dir, endpoint, envs, evaluator, resume, env, restarts
+    )
     print(
         f"run {run_name!r} in {run_dir}; router {endpoint}; logs in {launcher.log_dir}", flush=True
     )
@@ -316,15 +386,14 @@ def run(
                 print(f"scaling to {request} workers", flush=True)
                 launcher.scale(request)
                 answer(ident, {"workers": len(launcher.workers), "was": was})
-            for w in [w for w in launcher.workers if not w.alive()]:
-                print(f"worker {w.name} exited with {w.proc.returncode}: {w.tail(2)}", flush=True)
-                launcher.workers.remove(w)
+            launcher.supervise(lambda line: print(line, flush=True))
             if time.monotonic() >= next_print:
                 next_print += every_s
                 latest.pop("status", None)
                 for key, data, tag in bus.query_signed(session, keys.status, timeout_s=1.0):
                     if status_in(key, data, tag):
-                        print(progress_line(latest["status"], latest.get("eval")), flush=True)
+                        line = progress_line(latest["status"], latest.get("eval"), launcher)
+                        print(line, flush=True)
                         break
         del entities
     finally:
