@@ -122,7 +122,13 @@ class Watch:
         receive.query(self.session, self.keys.status, self.status_in, timeout_s=2.0)
         return self._status
 
+    def worker_reports(self) -> None:
+        """Each worker's latest metrics record, asked for: they come every
+        worker.metrics_every_s (10 s), more rarely than most windows."""
+        receive.query(self.session, self.keys.metrics("worker/*"), self.metrics_in, 1.0)
+
     def snapshot(self) -> dict[str, Any]:
+        self.worker_reports()
         now = time.monotonic()
         with self.lock:
             dt = max(now - self.window_start, 1e-9)

@@ -23,7 +23,7 @@ from marl_zenoh.evaluation import evaluate
 from marl_zenoh.receive import Receiver
 from marl_zenoh.replay import Transitions, concat, select
 from marl_zenoh.report import summary
-from marl_zenoh.rollout import EVALUATE, JointPolicy, Rollout, VectorEnv, env_seeds, joint_policy
+from marl_zenoh.rollout import EVALUATE, JointPolicy, Rollout, env_seeds, joint_policy, open_envs
 from marl_zenoh.roster import Team, resolve
 from marl_zenoh.services.runtime import StopFlag, incarnation, load_secret, log
 from marl_zenoh.services.worker_inbox import Credit, StopInbox, Trust, WeightsInbox, listen
@@ -52,6 +52,21 @@ class BadData:
 
     def snapshot(self) -> dict[str, int]:
         return dict(self.counts)
+
+
+class Reports:
+    """A worker's metrics records: published on its metrics key, and the latest one answered
+    to a get on that key, so a viewer that looks for less than worker.metrics_every_s
+    (`marl monitor --once`) still sees it."""
+
+    def __init__(self, session: Any, key: str):
+        self.pub = bus.metrics_publisher(session, key)
+        self.latest: bytes | None = None
+        self.queryable = bus.serve(session, key, lambda: self.latest)
+
+    def put(self, data: bytes) -> None:
+        self.latest = data
+        self.pub.put(data)
 
 
 def acting_teams(cfg: RunConfig, spec: EnvSpec) -> list[Team]:
@@ -117,14 +132,14 @@ def run(
             "stop": stop_inbox.received,
         }
         pub = bus.data_publisher(session, keys.transitions(worker))
-        metrics_pub = bus.metrics_publisher(session, keys.metrics(f"worker/{worker}"))
+        metrics_pub = Reports(session, keys.metrics(f"worker/{worker}"))
         log.info(
             "worker %s: %d x %s, waiting for weights on %s", worker, envs, spec.env, link.connect
         )
         if _await_weights(session, keys, weights, policy, stop) is None:
             return 130 if stop.signal is not None else 1
         log.info("got weights version %d", policy.version)
-        venv = VectorEnv(cfg.env, spec, env_seeds(cfg.seed, worker, envs))
+        venv = open_envs(cfg.env, spec, env_seeds(cfg.seed, worker, envs))
         rollout = Rollout(venv, policy, cfg.algo.n_step, cfg.algo.gamma)
         try:
             sent = _loop(

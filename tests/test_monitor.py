@@ -107,6 +107,22 @@ def test_dashboard_of_a_real_run(procs, router, client, endpoint, small_config, 
     assert b"Traceback" not in shown
 
 
+def test_once_shows_workers_steps_per_s_between_their_reports(
+    procs, router, endpoint, small_config, tmp_path
+) -> None:
+    # Workers report every worker.metrics_every_s (10 s), far more rarely than the default
+    # --window (2 s): the monitor asks each for its latest report.
+    procs("learner", learner_args(small_config, endpoint, tmp_path / "run"))
+    w0 = procs("w0", worker_args(small_config, endpoint, "w0"))
+    wait_for(lambda: " steps (" in w0.output(), 60, "w0's first report")
+    out = subprocess.run(monitor_cmd(endpoint, "--once"), cwd=ROOT, capture_output=True,
+                         text=True, timeout=60)  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert w0.output().count(" steps (") == 1, "w0 reported again while the monitor looked"
+    cells = row(out.stdout, "w0")
+    assert cells[1] == "alive" and float(cells[2]) > 0, out.stdout
+
+
 def test_odd_snapshots_render() -> None:
     """Metrics any client may publish, and no learner: shown as dashes, never an exception."""
     snap = {"run": "r", "time": time.time(), "status": None, "topics": {}, "alive": {},
