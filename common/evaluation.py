@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from marl_zenoh.config import EnvConfig
-from marl_zenoh.rollout import Episode, JointPolicy, VectorEnv
+from marl_zenoh.rollout import Episode, JointPolicy, VectorEnv, open_envs
 from marl_zenoh.specs import EnvSpec
 
 
@@ -150,10 +150,11 @@ def evaluate(
 
     All episodes run in lockstep, one env each, so the result depends only on the policies.
     """
-    venv = VectorEnv(cfg, spec, [seed + i for i in range(episodes)])
-    # By the scenario's own name, so an mpe2 env made by a 'module:factory' is measured too.
-    own = str(getattr(venv.envs[0], "metadata", {}).get("name", ""))
-    venv.measure = task_measure(cfg.name) or task_measure(own)
+    venv = open_envs(cfg, spec, [seed + i for i in range(episodes)])
+    if isinstance(venv, VectorEnv):
+        # By the scenario's own name, so an mpe2 env made by a 'module:factory' is measured too.
+        own = str(getattr(venv.envs[0], "metadata", {}).get("name", ""))
+        venv.measure = task_measure(cfg.name) or task_measure(own)
     try:
         venv.reset()
         first: dict[int, Episode] = {}  # the first episode of each env: the one on its seed

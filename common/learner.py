@@ -32,9 +32,9 @@ from marl_zenoh.rollout import (
     Episode,
     JointPolicy,
     Rollout,
-    VectorEnv,
     env_seeds,
     joint_policy,
+    open_envs,
     team_seed,
 )
 from marl_zenoh.roster import Team, digest, resolve
@@ -393,7 +393,7 @@ class LocalRun:
         self.policy.load(arrays, version)
         self.policy.set_progress(self.core.inserted)
         k = envs or cfg.worker.envs
-        self.venv = VectorEnv(cfg.env, self.spec, env_seeds(cfg.seed, "local", k))
+        self.venv = open_envs(cfg.env, self.spec, env_seeds(cfg.seed, "local", k))
         self.rollout = Rollout(self.venv, self.policy, cfg.algo.n_step, cfg.algo.gamma)
         self.wall_s = 0.0
         self.bad_data: dict[str, int] = {}  # transitions of the env's dropped, by reason

@@ -6,8 +6,7 @@ import logging
 import operator
 import zlib
 from collections import deque
-from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Union
 
 import numpy as np
 
@@ -15,9 +14,11 @@ from marl_zenoh import wire
 from marl_zenoh.algorithms.base import Params, SubPolicies, TeamPolicy
 from marl_zenoh.algorithms.kinds import policy_for
 from marl_zenoh.config import ConfigError, EnvConfig
-from marl_zenoh.replay import Field, Transitions, blank, build, concat, select
+from marl_zenoh.replay import Transitions, concat, select
 from marl_zenoh.roster import Team
-from marl_zenoh.specs import AgentSpec, EnvSpec, flatten_obs, left_mid_episode, make_env
+from marl_zenoh.specs import AgentSpec, EnvSpec, flatten_obs, is_vmas, left_mid_episode, make_env
+from marl_zenoh.steps import Episode, transitions_of_step
+from marl_zenoh.vmas_env import VmasEnvs
 
 log = logging.getLogger("marl")
 
@@ -141,13 +142,16 @@ def env_seeds(seed: int, worker: str, n: int) -> list[int]:
     return [int(s.generate_state(1)[0]) for s in ss.spawn(n)]
 
 
-@dataclass
-class Episode:
-    env: int  # index of the env in its VectorEnv
-    ret: float  # summed over agents
-    length: int
-    measures: dict[str, float] = field(default_factory=dict)  # task measures at the end
-    agent_returns: tuple[float, ...] = ()  # per agent, spec order
+Envs = Union["VectorEnv", VmasEnvs]  # K envs in lockstep: what Rollout and evaluation step
+
+
+def open_envs(
+    cfg: EnvConfig, spec: EnvSpec, seeds: list[int], measure: Any = None
+) -> Envs:
+    """K envs in lockstep, one per seed: PettingZoo envs (VectorEnv) or one VMAS batch."""
+    if is_vmas(cfg.name):
+        return VmasEnvs(cfg, spec, seeds, measure)
+    return VectorEnv(cfg, spec, seeds, measure)
 
 
 class VectorEnv:
@@ -160,7 +164,6 @@ class VectorEnv:
         self.spec = spec
         self.names = [a.name for a in spec.agents]
         self.name_set = set(self.names)
-        self.index = {name: i for i, name in enumerate(self.names)}
         # A dict's values in spec order, as a tuple (itemgetter of one key gives the value)
         get = operator.itemgetter(*self.names)
         self.per_agent = get if len(self.names) > 1 else lambda d: (get(d),)
@@ -253,23 +256,7 @@ class VectorEnv:
                 )
         done = term_a.all(axis=1) | trunc_a
         stacked = self._stack(next_obs)
-        stepped: dict[str, Any] = {
-            "obs": tuple(self.obs),
-            "act": tuple(actions),
-            "rew": tuple(rew_a[:, i] for i in range(spec.n_agents)),
-            "next_obs": tuple(stacked),
-            "term": tuple(term_a[:, i] for i in range(spec.n_agents)),
-            "trunc": trunc_a,
-            "env": np.arange(self.n, dtype=np.uint16),
-        }
-
-        def column(f: Field, agent: AgentSpec | None) -> Any:
-            if f.name not in stepped:  # the acting version, span, kinds' extras: Rollout's
-                return blank(f, self.n, agent)
-            value = stepped[f.name]
-            return value[self.index[agent.name]] if agent is not None else value
-
-        t = build(spec, column)
+        t = transitions_of_step(spec, self.obs, actions, rew_a, stacked, term_a, trunc_a)
         ended = [int(x) for x in np.flatnonzero(done)]
         if ended:  # the next step starts from the reset envs' first observations
             stacked = [x.copy() for x in stacked]
@@ -341,7 +328,7 @@ class NStep:
 class Rollout:
     """A joint policy acting in a VectorEnv with exploration; yields stamped transitions."""
 
-    def __init__(self, venv: VectorEnv, policy: JointPolicy, n_step: int = 1, gamma: float = 1.0):
+    def __init__(self, venv: Envs, policy: JointPolicy, n_step: int = 1, gamma: float = 1.0):
         self.venv = venv
         self.policy = policy
         self.fold = NStep(n_step, gamma)

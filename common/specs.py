@@ -148,6 +148,11 @@ class EnvSpec:
 def make_env(cfg: EnvConfig) -> Any:
     """A PettingZoo ParallelEnv (mpe2 scenarios with Box actions unless options say otherwise)."""
     name = cfg.name
+    if is_vmas(name):
+        raise ConfigError(
+            f"env {name!r} is a VMAS batch: workers, marl eval and the library API step it, "
+            "one env at a time (rendering, marl play) is not supported"
+        )
     kwargs = dict(cfg.options)
     if ":" in name:
         module_name, factory_name = name.split(":", 1)
@@ -245,7 +250,7 @@ def flatten_obs(agent: AgentSpec, obs: Any) -> np.ndarray:
     return out
 
 
-def _agent_spec(name: str, obs_space: Any, act_space: Any) -> AgentSpec:
+def agent_spec(name: str, obs_space: Any, act_space: Any) -> AgentSpec:
     obs_dim, layout = _obs_layout(name, obs_space)
     if isinstance(act_space, spaces.Discrete):
         if act_space.start != 0:
@@ -270,7 +275,7 @@ def _agent_spec(name: str, obs_space: Any, act_space: Any) -> AgentSpec:
 
 def spec_from_env(env: Any, cfg: EnvConfig) -> EnvSpec:
     agents = [
-        _agent_spec(name, env.observation_space(name), env.action_space(name))
+        agent_spec(name, env.observation_space(name), env.action_space(name))
         for name in env.possible_agents
     ]
     return EnvSpec(cfg.name, cfg.max_cycles, tuple(agents))
@@ -299,6 +304,8 @@ def _probe_episode(env: Any, spec: EnvSpec) -> None:
 
 def env_spec(cfg: EnvConfig) -> EnvSpec:
     """The spec of the env `cfg` makes, after one probe episode that checks it fits."""
+    if is_vmas(cfg.name):
+        return vmas_spec(cfg)
     env = make_env(cfg)
     try:
         spec = spec_from_env(env, cfg)
@@ -306,3 +313,69 @@ def env_spec(cfg: EnvConfig) -> EnvSpec:
         return spec
     finally:
         env.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# VMAS scenarios (vmas_env.VmasEnvs steps them)
+
+VMAS = "vmas:"
+
+
+def is_vmas(name: str) -> bool:
+    return name.startswith(VMAS)
+
+
+def _vmas() -> Any:
+    try:
+        import vmas
+    except ImportError:
+        raise ConfigError(
+            "a vmas env needs the vmas extra: pip install -e '.[vmas]' (or pip install vmas)"
+        ) from None
+    return vmas
+
+
+def make_vmas(cfg: EnvConfig, num_envs: int, seed: int) -> Any:
+    """The VMAS environment of `num_envs` envs a config names; one-line errors."""
+    vmas = _vmas()
+    scenario = cfg.name[len(VMAS) :]
+    options = dict(cfg.options)
+    device = options.pop("device", "cpu")
+    try:
+        return vmas.make_env(
+            scenario,
+            num_envs=num_envs,
+            device=device,
+            max_steps=cfg.max_cycles,
+            seed=seed,
+            terminated_truncated=True,
+            **options,
+        )
+    except Exception as e:  # an unknown scenario or option, a device torch lacks: the user's
+        raise ConfigError(
+            f"env {cfg.name!r}: vmas could not make it ({type(e).__name__}: {e})"
+        ) from None
+
+
+def _gymnasium(space: Any) -> Any:
+    """A gymnasium space for VMAS's gym one (the EnvSpec reads gymnasium's)."""
+    kind = type(space).__name__
+    if kind == "Box":
+        return spaces.Box(
+            np.asarray(space.low, np.float32), np.asarray(space.high, np.float32), space.shape
+        )
+    if kind == "Discrete":
+        return spaces.Discrete(int(space.n))
+    if kind == "MultiDiscrete":
+        return spaces.MultiDiscrete(np.asarray(space.nvec))
+    raise ConfigError(f"vmas space {space} is not one this package acts in")
+
+
+def vmas_spec(cfg: EnvConfig) -> EnvSpec:
+    """What each agent of a VMAS scenario observes and does, read once from a batch of one."""
+    env = make_vmas(cfg, 1, 0)
+    agents = [
+        agent_spec(a.name, _gymnasium(o), _gymnasium(act))
+        for a, o, act in zip(env.agents, env.observation_space, env.action_space, strict=True)
+    ]
+    return EnvSpec(cfg.name, cfg.max_cycles, tuple(agents))
