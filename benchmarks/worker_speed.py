@@ -1,8 +1,10 @@
-"""A worker's acting loop against raw mpe2 stepping, same K envs, same machine, one run.
+"""A worker's acting loop against raw env stepping, same K envs, same machine, one run.
 
     python benchmarks/worker_speed.py --config configs/simple_speaker_listener.toml --envs 8
+    python benchmarks/worker_speed.py --config configs/vmas_simple_spread_mappo.toml --envs 1024
 
-raw: K envs stepped with uniformly random actions (only env.step, reset at episode ends);
+raw: K envs stepped with uniformly random actions (only env.step, reset at episode ends; for
+a VMAS config, one batch of K envs stepped by VMAS itself);
 worker: the worker's loop without the bus: batched inference of every team's policy with
 exploration, stored actions mapped to the env's, transitions stamped and folded, and every
 `worker.batch_transitions` encoded as the wire message. The two take turns every --lockstep
@@ -27,9 +29,9 @@ sys.path.insert(0, str(ROOT))
 from marl_zenoh import config as config_mod  # noqa: E402
 from marl_zenoh import wire  # noqa: E402
 from marl_zenoh.replay import concat  # noqa: E402
-from marl_zenoh.rollout import EVALUATE, Rollout, VectorEnv, env_seeds, joint_policy  # noqa: E402
+from marl_zenoh.rollout import EVALUATE, Rollout, env_seeds, joint_policy, open_envs  # noqa: E402
 from marl_zenoh.roster import resolve  # noqa: E402
-from marl_zenoh.specs import env_spec, make_env  # noqa: E402
+from marl_zenoh.specs import env_spec, is_vmas, make_env, make_vmas  # noqa: E402
 
 
 class Raw:
@@ -60,6 +62,27 @@ class Raw:
             env.close()
 
 
+class RawVmas:
+    """Only VMAS's step of one batch of K envs: random actions drawn up front."""
+
+    def __init__(self, cfg: config_mod.RunConfig, k: int):
+        self.env = make_vmas(cfg.env, k, 0)
+        self.env.reset()
+        self.pool = [[self.env.get_random_action(a) for a in self.env.agents] for _ in range(16)]
+        self.steps = 0
+
+    def run(self, lockstep: int) -> int:
+        for _ in range(lockstep):
+            _, _, term, trunc, _ = self.env.step(self.pool[self.steps % len(self.pool)])
+            if bool((term | trunc).all()):
+                self.env.reset()
+            self.steps += 1
+        return lockstep * int(self.env.num_envs)
+
+    def close(self) -> None:
+        pass
+
+
 class Worker:
     """The worker's loop without the bus."""
 
@@ -67,7 +90,7 @@ class Worker:
         spec = env_spec(cfg.env)
         policy = joint_policy(0, spec, resolve(cfg, spec), EVALUATE)
         policy.version = 1
-        venv = VectorEnv(cfg.env, spec, env_seeds(0, "w", k))
+        venv = open_envs(cfg.env, spec, env_seeds(0, "w", k))
         self.rollout = Rollout(venv, policy, cfg.algo.n_step, cfg.algo.gamma)
         self.batch = cfg.worker.batch_transitions
         self.pending: list = []
@@ -88,7 +111,9 @@ class Worker:
         self.rollout.venv.close()
 
 
-def measure(sides: dict[str, Raw | Worker], seconds: float, lockstep: int) -> dict[str, float]:
+def measure(
+    sides: dict[str, Raw | RawVmas | Worker], seconds: float, lockstep: int
+) -> dict[str, float]:
     """Env steps per second of each side, taking turns in slices of `lockstep` steps, so a
     change in the machine's speed (a shared host) hits both alike."""
     steps = dict.fromkeys(sides, 0)
@@ -112,7 +137,8 @@ def main() -> int:
     torch.set_num_threads(1)  # as a worker runs
     cfg = config_mod.load(a.config)
     k = a.envs or cfg.worker.envs
-    sides: dict[str, Raw | Worker] = {"raw": Raw(cfg, k), "worker": Worker(cfg, k)}
+    raw = RawVmas(cfg, k) if is_vmas(cfg.env.name) else Raw(cfg, k)
+    sides: dict[str, Raw | RawVmas | Worker] = {"raw": raw, "worker": Worker(cfg, k)}
     measure(sides, 0.5, a.lockstep)  # warm-up
     rounds = [measure(sides, a.seconds, a.lockstep) for _ in range(a.rounds)]
     for side in sides.values():
