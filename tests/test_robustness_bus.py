@@ -461,3 +461,43 @@ def test_a_stopped_workers_last_batch_arrives(procs, router, client, endpoint, s
         st = until(client, lambda s, w=ident, n=sent: s["workers"][w]["last_seq"] >= n - 1,
                    f"{ident}'s last batch", 10)  # fmt: skip
         assert st["workers"][ident]["last_seq"] == sent - 1 and st["workers"][ident]["gaps"] == 0
+
+
+def test_a_publishers_last_message_arrives_when_it_flushes_before_closing(
+    router, client, endpoint
+) -> None:
+    """20 rounds of 4 sessions at once, each putting 200 messages of 20 KB (reliable, BLOCK),
+    flushing and closing at once: every session's last message arrives, every round. Closing
+    without the flush drops what the session still queues (benchmarks/bus_ingest.py
+    --no-flush lost the last messages in 5 of 8 runs)."""
+    keys = bus.Keys("flush")
+    got: dict[str, int] = {}
+    lock = threading.Lock()
+
+    def on(key: str, data: bytes) -> None:
+        with lock:
+            got[key] = max(got.get(key, -1), int.from_bytes(data[:4], "big"))
+
+    sub = bus.subscribe(client, keys.all_transitions, on)
+    bus.serve(client, keys.status, lambda: b"{}")
+    body = os.urandom(20_000)
+
+    def publish(name: str) -> None:
+        session = bus.open_client(bus.Link((endpoint,)))
+        pub = bus.data_publisher(session, keys.transitions(name))
+        for i in range(200):
+            pub.put(i.to_bytes(4, "big") + body)
+        assert bus.flush(session, keys.status)
+        session.close()
+
+    for r in range(20):
+        names = [f"r{r}p{i}" for i in range(4)]
+        threads = [threading.Thread(target=publish, args=(n,)) for n in names]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(60)
+        with lock:
+            last = {n: got.get(keys.transitions(n), -1) for n in names}
+        assert last == dict.fromkeys(names, 199), f"round {r}: {last}"
+    del sub
