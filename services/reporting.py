@@ -6,6 +6,7 @@ Any: the learner imports this module)."""
 from __future__ import annotations
 
 import json
+import threading
 import time
 from collections import deque
 from typing import Any
@@ -13,6 +14,13 @@ from typing import Any
 import numpy as np
 
 from marl_zenoh import control, tblog
+
+# What a status query's rates span: more than the launcher's progress interval (5 s), so a
+# run whose counters move in bursts (on-policy: a rollout's transitions, then an iteration)
+# never reads 0/s on a line whose counters rose since the last. Metrics records keep their own
+# window's rates.
+RATE_SPAN_S = 10.0
+RATE_SAMPLE_S = 0.5  # the counters are sampled at most this often
 
 
 class Progress:
@@ -29,6 +37,11 @@ class Progress:
         self.loss_counts: dict[str, int] = {}
         self.rates = {"t": time.monotonic(), "inserted": 0, "updates": 0}  # window start
         self.last_rates = (0.0, 0.0)  # (updates/s, transitions/s) of the last full window
+        # (time, updates, inserted) samples: the oldest at least RATE_SPAN_S old where there is
+        # one, then the newer ones; taken by the status queries (Zenoh's thread) and the
+        # records (the learner's loop). From the start, as the window's.
+        self.samples = deque([(self.rates["t"], 0, 0)])
+        self.samples_lock = threading.Lock()
         self.reports: dict[str, dict[str, Any]] = {}
         self.ingest = (time.monotonic(), 0, 0)  # (time, messages in, bytes in) at the last record
 
@@ -45,15 +58,30 @@ class Progress:
             self.loss_counts[k] = self.loss_counts.get(k, 0) + 1
 
     def window_rates(self, updates: int, inserted: int, window_end: bool) -> tuple[float, float]:
-        """(updates/s, transitions/s) of the window so far; when it just began (a query right
-        after a record), the last full window's, so a rate never reads 0 while counts rise."""
-        dt = time.monotonic() - self.rates["t"]
-        if dt < (0.1 if window_end else 1.0):
+        """(updates/s, transitions/s): with `window_end` (a record), of the metrics window
+        ending now; otherwise (a status query) over the last RATE_SPAN_S."""
+        now = time.monotonic()
+        since, updates_then, inserted_then = self.sample(now, updates, inserted)
+        if window_end:
+            since = self.rates["t"]
+            updates_then, inserted_then = int(self.rates["updates"]), int(self.rates["inserted"])
+        dt = now - since
+        if dt < 0.1:  # a window just begun (a record right after the last)
             return self.last_rates
         return (
-            round((updates - self.rates["updates"]) / dt, 2),
-            round((inserted - self.rates["inserted"]) / dt, 1),
+            round((updates - updates_then) / dt, 2),
+            round((inserted - inserted_then) / dt, 1),
         )
+
+    def sample(self, now: float, updates: int, inserted: int) -> tuple[float, int, int]:
+        """Takes the counters now (at most every RATE_SAMPLE_S); the sample to measure the
+        last RATE_SPAN_S from (the start, until the run is that old)."""
+        with self.samples_lock:
+            if now - self.samples[-1][0] >= RATE_SAMPLE_S:
+                self.samples.append((now, updates, inserted))
+            while len(self.samples) > 1 and now - self.samples[1][0] >= RATE_SPAN_S:
+                self.samples.popleft()
+            return self.samples[0]
 
 
 def status(learner: Any, window_end: bool = False) -> dict[str, Any]:

@@ -1,6 +1,6 @@
 """`marl up` keeps its worker count: a worker that dies is restarted with backoff, a bounded
 number of times per window, and said so on the progress line; one that stops because it was
-asked to is not."""
+asked to is not. The progress line's rates follow its counters."""
 
 from __future__ import annotations
 
@@ -169,3 +169,34 @@ def test_envs_or_restarts_out_of_range_are_refused_before_anything_starts(
     for flag, value in (("--envs", "0"), ("--restarts", "-1")):
         out = marl("up", "--config", str(small_config), flag, value)
         assert_clean_error(out, f"{flag} must be >= {int(flag == '--envs')}, got {value}")
+
+
+def test_status_rates_never_read_0_while_bursty_counters_rise(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # An on-policy run: a rollout's 3200 transitions arrive within a second, then an iteration
+    # trains for 4 s with none; records every 2 s, a progress line (a status query) every 5 s.
+    from marl_zenoh.services import reporting
+
+    clock = [0.0]
+    monkeypatch.setattr(reporting.time, "monotonic", lambda: clock[0])
+    progress = reporting.Progress({"all": (0, 1)})
+    updates = inserted = 0
+    lines = []
+    for tenth in range(1, 601):
+        clock[0] = tenth / 10
+        if tenth % 50 == 0:  # the rollout arrives, then trains
+            inserted += 3200
+        if tenth % 50 == 45:
+            updates += 1
+        if tenth % 20 == 0:  # a record
+            rates = progress.window_rates(updates, inserted, window_end=True)
+            progress.last_rates = rates
+            progress.rates = {"t": clock[0], "inserted": inserted, "updates": updates}
+        if tenth % 50 == 12:
+            lines.append((inserted, *progress.window_rates(updates, inserted, False)))
+    rose = [(ups, steps) for (n, ups, steps), (was, *_) in zip(lines[1:], lines, strict=False)
+            if n > was]  # fmt: skip
+    assert rose and all(steps > 0 and ups > 0 for ups, steps in rose), lines
+    # Over the last 10 s: two rollouts and two iterations.
+    assert lines[-1][1:] == pytest.approx((0.2, 640.0), rel=0.1)
