@@ -224,10 +224,15 @@ def _dispatch(a: argparse.Namespace) -> int:
         cfg = config_mod.load(a.config, a.set)
         policy = acting_policy(cfg, EVALUATE)  # fail here, not in every child
         run_dir = Path(a.run_dir or f"runs/{a.run}")
-        if a.resume and (run_dir / "checkpoint.pt").exists():  # before anything starts
+        if a.resume:  # before anything starts, as the learner would refuse it later
             from marl_zenoh import checkpoint
 
             path = run_dir / "checkpoint.pt"
+            if not path.exists():
+                raise ConfigError(
+                    f"--resume: no checkpoint at {path} (--run / --run-dir name the run to "
+                    "continue)"
+                )
             checkpoint.check_fits(path, checkpoint.load(path), policy.spec, policy.teams)
         if not a.resume and (run_dir / "checkpoint.pt").exists():
             raise ConfigError(

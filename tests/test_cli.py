@@ -79,6 +79,15 @@ def test_existing_run_dir_needs_resume(tmp_path: Path, small_config: Path) -> No
     assert_clean_error(out, "already holds a run: pass --resume")
 
 
+def test_resume_without_a_checkpoint_fails_before_anything_starts(
+    tmp_path: Path, small_config: Path
+) -> None:
+    run_dir = tmp_path / "run"
+    out = marl("up", "--config", str(small_config), "--run-dir", str(run_dir), "--resume")
+    assert_clean_error(out, f"--resume: no checkpoint at {run_dir / 'checkpoint.pt'}")
+    assert "router" not in out.stdout and not (run_dir / "logs").exists()
+
+
 def test_worker_for_another_env_refuses_the_weights(procs, router, client, endpoint,
                                                     small_config, tmp_path) -> None:  # fmt: skip
     procs("learner", ["learner", "--config", str(small_config), "--connect", endpoint,
