@@ -67,6 +67,15 @@ def learner_device(lc: LearnerConfig) -> torch.device:
     return torch.device(lc.device)
 
 
+def describe(device: torch.device, bf16: bool) -> str:
+    """Where the updates run, for the learner's log and status: "cpu, fp32", "cuda (NVIDIA
+    H100 80GB HBM3), bf16 autocast"."""
+    where = str(device)
+    if device.type == "cuda":
+        where += f" ({torch.cuda.get_device_name(device)})"
+    return f"{where}, {'bf16 autocast' if bf16 else 'fp32'}"
+
+
 def bf16_hardware(device: torch.device) -> bool:
     """Whether `device` has bf16 matrix units that make autocast pay."""
     if device.type == "cuda":

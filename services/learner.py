@@ -19,7 +19,7 @@ import torch
 
 from marl_zenoh import bus, codec, control, receive, signing, tblog, wire
 from marl_zenoh import config as config_mod
-from marl_zenoh.compute import torch_threads
+from marl_zenoh.compute import describe, torch_threads
 from marl_zenoh.config import ConfigError, RunConfig
 from marl_zenoh.learner import DIVERGED_AFTER, LearnerCore, NonFinite, Schedule
 from marl_zenoh.receive import OncePerReason, Receiver, Topic
@@ -500,12 +500,13 @@ def run(
             )
         learner.connect()
         log.info(
-            "learner for run %r on %s: env %s, %d agents, spec %s",
+            "learner for run %r on %s: env %s, %d agents, spec %s; updates on %s",
             run_name,
             link.connect,
             learner.spec.env,
             learner.spec.n_agents,
             learner.core.digest,
+            describe(learner.core.device, learner.core.bf16),
         )
         for team in learner.teams:
             log.info("team %s: %s, agents %s", team.name, team.kind,

@@ -199,8 +199,10 @@ def _learner(st: dict[str, Any]) -> list[RenderableType]:
     state_style = {"training": "green", "filling": "yellow", "done": "cyan"}.get(st["state"], "")
     lines.append("learner ", style="bold")
     lines.append(str(st["state"]), style=state_style)
+    device = st.get("device")
     lines.append(f"  elapsed {_num(st['elapsed_s'], '.0f')} s  env {st['env']}"
-                 f"  weights v{st['version']}\n")  # fmt: skip
+                 f"  weights v{st['version']}"
+                 f"{f'  on {device}' if isinstance(device, str) else ''}\n")  # fmt: skip
     replay = (  # only where some team trains from replay
         f"  replay {st['replay_size']}  spi {_num(st['samples_per_insert'], '.2f')}"
         f" (target {_num(st['target_samples_per_insert'], 'g')})"

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from marl_zenoh import control, tblog
+from marl_zenoh import compute, control, tblog
 
 # What a status query's rates span: more than the launcher's progress interval (5 s), so a
 # run whose counters move in bursts (on-policy: a rollout's transitions, then an iteration)
@@ -128,6 +128,7 @@ def status(learner: Any, window_end: bool = False) -> dict[str, Any]:
         "unverified_tokens": len(learner.tokens),
         "elapsed_s": round(learner.elapsed(), 1),
         "env": learner.spec.env,
+        "device": compute.describe(core.device, core.bf16),
         "spec": core.digest,
         "learner": learner.incarnation,
     }

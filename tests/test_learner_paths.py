@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from marl_zenoh import config
-from marl_zenoh.compute import ThreadTuner, learner_device
+from marl_zenoh.compute import ThreadTuner, describe, learner_device
 from marl_zenoh.config import ConfigError
 from marl_zenoh.learner import LearnerCore
 from marl_zenoh.networks import Critic
@@ -99,8 +99,14 @@ def test_device_choice() -> None:
             learner_device(lc(device="cuda"))
 
 
+def test_the_device_is_said_as_the_log_and_status_say_it() -> None:
+    assert describe(torch.device("cpu"), False) == "cpu, fp32"
+    assert describe(torch.device("cpu"), True) == "cpu, bf16 autocast"
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device on this machine")
 def test_updates_run_on_the_gpu() -> None:
     c = core(device="cuda", prefetch=False)
     assert all(np.isfinite(v) for v in c.update().values())
     assert next(c.learners[0].critics.parameters()).device.type == "cuda"
+    assert describe(c.device, c.bf16).startswith(f"{c.device} ({torch.cuda.get_device_name()})")

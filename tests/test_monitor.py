@@ -64,6 +64,9 @@ def test_dashboard_of_a_real_run(procs, router, client, endpoint, small_config, 
     text = render(snap)
     assert text.startswith("marl monitor  run default")
     assert "learner training" in text and "env simple_speaker_listener_v4" in text
+    assert f"  on {snap['status']['device']}" in text and snap["status"]["device"][:4] in (
+        "cpu,", "cuda"
+    )  # fmt: skip
     team = row(text, "all")
     assert team[1:4] == ["maddpg", "speaker_0,", "listener_0"]
     assert float(team[4]) == round(snap["status"]["return_recent"]["all"], 2)
