@@ -31,7 +31,8 @@ from marl_zenoh import wire  # noqa: E402
 from marl_zenoh.replay import concat  # noqa: E402
 from marl_zenoh.rollout import EVALUATE, Rollout, env_seeds, joint_policy, open_envs  # noqa: E402
 from marl_zenoh.roster import resolve  # noqa: E402
-from marl_zenoh.specs import env_spec, is_vmas, make_env, make_vmas  # noqa: E402
+from marl_zenoh.specs import env_spec, make_env  # noqa: E402
+from marl_zenoh.vmas_env import is_vmas, make_vmas  # noqa: E402
 
 
 class Raw:

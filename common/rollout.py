@@ -6,6 +6,7 @@ import logging
 import operator
 import zlib
 from collections import deque
+from dataclasses import dataclass, field
 from typing import Any, Union
 
 import numpy as np
@@ -14,11 +15,10 @@ from marl_zenoh import wire
 from marl_zenoh.algorithms.base import Params, SubPolicies, TeamPolicy
 from marl_zenoh.algorithms.kinds import policy_for
 from marl_zenoh.config import ConfigError, EnvConfig
-from marl_zenoh.replay import Transitions, concat, select
+from marl_zenoh.replay import Field, Transitions, blank, build, concat, select
 from marl_zenoh.roster import Team
-from marl_zenoh.specs import AgentSpec, EnvSpec, flatten_obs, is_vmas, left_mid_episode, make_env
-from marl_zenoh.steps import Episode, transitions_of_step
-from marl_zenoh.vmas_env import VmasEnvs
+from marl_zenoh.specs import AgentSpec, EnvSpec, flatten_obs, left_mid_episode, make_env
+from marl_zenoh.vmas_env import is_vmas, make_vmas
 
 log = logging.getLogger("marl")
 
@@ -142,12 +142,51 @@ def env_seeds(seed: int, worker: str, n: int) -> list[int]:
     return [int(s.generate_state(1)[0]) for s in ss.spawn(n)]
 
 
-Envs = Union["VectorEnv", VmasEnvs]  # K envs in lockstep: what Rollout and evaluation step
+@dataclass
+class Episode:
+    env: int  # index of the env in its VectorEnv
+    ret: float  # summed over agents
+    length: int
+    measures: dict[str, float] = field(default_factory=dict)  # task measures at the end
+    agent_returns: tuple[float, ...] = ()  # per agent, spec order
 
 
-def open_envs(
-    cfg: EnvConfig, spec: EnvSpec, seeds: list[int], measure: Any = None
-) -> Envs:
+def transitions_of_step(
+    spec: EnvSpec,
+    obs: list[np.ndarray],
+    actions: list[np.ndarray],
+    rew: np.ndarray,
+    next_obs: list[np.ndarray],
+    term: np.ndarray,
+    trunc: np.ndarray,
+) -> Transitions:
+    """One step of K envs as transitions: per agent [K, ...] observations and stored actions,
+    rewards and terminations [K, n_agents], truncations [K]; the acting version, span and the
+    kinds' extras left blank for Rollout to fill."""
+    index = {a.name: i for i, a in enumerate(spec.agents)}
+    stepped: dict[str, Any] = {
+        "obs": tuple(obs),
+        "act": tuple(actions),
+        "rew": tuple(rew[:, i] for i in range(spec.n_agents)),
+        "next_obs": tuple(next_obs),
+        "term": tuple(term[:, i] for i in range(spec.n_agents)),
+        "trunc": trunc,
+        "env": np.arange(len(trunc), dtype=np.uint16),
+    }
+
+    def column(f: Field, agent: AgentSpec | None) -> Any:
+        if f.name not in stepped:
+            return blank(f, len(trunc), agent)
+        value = stepped[f.name]
+        return value[index[agent.name]] if agent is not None else value
+
+    return build(spec, column)
+
+
+Envs = Union["VectorEnv", "VmasEnvs"]  # K envs in lockstep: what Rollout and evaluation step
+
+
+def open_envs(cfg: EnvConfig, spec: EnvSpec, seeds: list[int], measure: Any = None) -> Envs:
     """K envs in lockstep, one per seed: PettingZoo envs (VectorEnv) or one VMAS batch."""
     if is_vmas(cfg.name):
         return VmasEnvs(cfg, spec, seeds, measure)
@@ -323,6 +362,85 @@ class NStep:
         if len(parts) == 1:
             return parts[0]
         return concat(parts) if parts else select(t, slice(0, 0))
+
+
+class VmasEnvs:
+    """K envs of one VMAS environment in lockstep: VectorEnv's interface (reset, step, close,
+    n, obs), each step one batched torch call."""
+
+    def __init__(self, cfg: EnvConfig, spec: EnvSpec, seeds: list[int], measure: Any = None):
+        import torch
+
+        self.torch = torch
+        self.spec = spec
+        self.measure = None  # the task measures are mpe2's; VMAS reports its own in infos
+        self.env = make_vmas(cfg, len(seeds), seeds[0])
+        self.device = self.env.device
+        self.returns = np.zeros((len(seeds), spec.n_agents))
+        self.lengths = np.zeros(len(seeds), np.int64)
+        self.obs: list[np.ndarray] = []
+
+    @property
+    def n(self) -> int:
+        return int(self.env.num_envs)
+
+    def _numpy(self, per_agent: list[Any]) -> list[np.ndarray]:
+        return [x.detach().cpu().numpy().astype(np.float32, copy=False) for x in per_agent]
+
+    def _actions(self, agent: AgentSpec, stored: np.ndarray) -> Any:
+        if agent.discrete:
+            return self.torch.as_tensor(np.argmax(stored, axis=-1), device=self.device)
+        if agent.low:
+            low, high = np.asarray(agent.low, np.float32), np.asarray(agent.high, np.float32)
+            stored = low + stored * (high - low)
+        return self.torch.as_tensor(stored, device=self.device)
+
+    def reset(self) -> list[np.ndarray]:
+        self.obs = self._numpy(self.env.reset())
+        self.returns[:] = 0.0
+        self.lengths[:] = 0
+        return self.obs
+
+    def step(self, actions: list[np.ndarray]) -> tuple[Transitions, list[Episode]]:
+        spec = self.spec
+        acts = [self._actions(a, x) for a, x in zip(spec.agents, actions, strict=True)]
+        obs, rew, term, trunc, _ = self.env.step(acts)
+        next_obs = self._numpy(obs)
+        rew_a = np.stack(self._numpy(rew), axis=1)
+        term_a = term.detach().cpu().numpy().astype(np.bool_)
+        trunc_a = trunc.detach().cpu().numpy().astype(np.bool_) & ~term_a
+        self.returns += rew_a
+        self.lengths += 1
+        t = transitions_of_step(
+            spec,
+            self.obs,
+            actions,
+            rew_a,
+            next_obs,
+            np.repeat(term_a[:, None], spec.n_agents, axis=1),
+            trunc_a,
+        )
+        finished: list[Episode] = []
+        ended = np.flatnonzero(term_a | trunc_a)
+        for j in ended:
+            per_agent = tuple(float(x) for x in self.returns[j])
+            finished.append(Episode(int(j), float(sum(per_agent)), int(self.lengths[j]), {},
+                                    per_agent))  # fmt: skip
+        if len(ended) == self.n:  # lockstep episodes all end at max_cycles: one batched reset
+            next_obs = self._numpy(self.env.reset())
+        elif len(ended):
+            next_obs = [x.copy() for x in next_obs]
+            for j in ended:
+                first = self._numpy(self.env.reset_at(int(j)))  # every env's, j's new
+                for x, row in zip(next_obs, first, strict=True):
+                    x[j] = row[j]
+        self.returns[ended] = 0.0
+        self.lengths[ended] = 0
+        self.obs = next_obs
+        return t, finished
+
+    def close(self) -> None:
+        pass
 
 
 class Rollout:

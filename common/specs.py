@@ -22,6 +22,7 @@ from gymnasium import spaces
 
 from marl_zenoh import consent
 from marl_zenoh.config import ConfigError, EnvConfig
+from marl_zenoh.vmas_env import VmasParallel, is_vmas
 
 _MPE_NAME = re.compile(r"^simple(_[a-z]+)*_v\d+$")
 
@@ -148,12 +149,9 @@ class EnvSpec:
 def make_env(cfg: EnvConfig) -> Any:
     """A PettingZoo ParallelEnv (mpe2 scenarios with Box actions unless options say otherwise)."""
     name = cfg.name
-    if is_vmas(name):
-        raise ConfigError(
-            f"env {name!r} is a VMAS batch: workers, marl eval and the library API step it, "
-            "one env at a time (rendering, marl play) is not supported"
-        )
     kwargs = dict(cfg.options)
+    if is_vmas(name):  # one env of a VMAS batch, for the spec, rendering and marl play
+        return VmasParallel(cfg, kwargs.pop("render_mode", None))
     if ":" in name:
         module_name, factory_name = name.split(":", 1)
         try:
@@ -304,8 +302,6 @@ def _probe_episode(env: Any, spec: EnvSpec) -> None:
 
 def env_spec(cfg: EnvConfig) -> EnvSpec:
     """The spec of the env `cfg` makes, after one probe episode that checks it fits."""
-    if is_vmas(cfg.name):
-        return vmas_spec(cfg)
     env = make_env(cfg)
     try:
         spec = spec_from_env(env, cfg)
@@ -313,69 +309,3 @@ def env_spec(cfg: EnvConfig) -> EnvSpec:
         return spec
     finally:
         env.close()
-
-
-# ---------------------------------------------------------------------------------------------
-# VMAS scenarios (vmas_env.VmasEnvs steps them)
-
-VMAS = "vmas:"
-
-
-def is_vmas(name: str) -> bool:
-    return name.startswith(VMAS)
-
-
-def _vmas() -> Any:
-    try:
-        import vmas
-    except ImportError:
-        raise ConfigError(
-            "a vmas env needs the vmas extra: pip install -e '.[vmas]' (or pip install vmas)"
-        ) from None
-    return vmas
-
-
-def make_vmas(cfg: EnvConfig, num_envs: int, seed: int) -> Any:
-    """The VMAS environment of `num_envs` envs a config names; one-line errors."""
-    vmas = _vmas()
-    scenario = cfg.name[len(VMAS) :]
-    options = dict(cfg.options)
-    device = options.pop("device", "cpu")
-    try:
-        return vmas.make_env(
-            scenario,
-            num_envs=num_envs,
-            device=device,
-            max_steps=cfg.max_cycles,
-            seed=seed,
-            terminated_truncated=True,
-            **options,
-        )
-    except Exception as e:  # an unknown scenario or option, a device torch lacks: the user's
-        raise ConfigError(
-            f"env {cfg.name!r}: vmas could not make it ({type(e).__name__}: {e})"
-        ) from None
-
-
-def _gymnasium(space: Any) -> Any:
-    """A gymnasium space for VMAS's gym one (the EnvSpec reads gymnasium's)."""
-    kind = type(space).__name__
-    if kind == "Box":
-        return spaces.Box(
-            np.asarray(space.low, np.float32), np.asarray(space.high, np.float32), space.shape
-        )
-    if kind == "Discrete":
-        return spaces.Discrete(int(space.n))
-    if kind == "MultiDiscrete":
-        return spaces.MultiDiscrete(np.asarray(space.nvec))
-    raise ConfigError(f"vmas space {space} is not one this package acts in")
-
-
-def vmas_spec(cfg: EnvConfig) -> EnvSpec:
-    """What each agent of a VMAS scenario observes and does, read once from a batch of one."""
-    env = make_vmas(cfg, 1, 0)
-    agents = [
-        agent_spec(a.name, _gymnasium(o), _gymnasium(act))
-        for a, o, act in zip(env.agents, env.observation_space, env.action_space, strict=True)
-    ]
-    return EnvSpec(cfg.name, cfg.max_cycles, tuple(agents))

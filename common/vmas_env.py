@@ -1,14 +1,14 @@
-"""VMAS scenarios (the MPE tasks and more, simulated in torch) as one batch of envs.
+"""VMAS scenarios (the MPE tasks and more, simulated in torch, many envs per call).
 
 A config names one as `env.name = "vmas:simple_spread"` (the optional extra: `pip install -e
 '.[vmas]'`); `env.options` go to `vmas.make_env` (e.g. `n_agents = 3`, `continuous_actions =
-false`, `device = "cuda"`; `device` defaults to "cpu"). A worker's `worker.envs` envs are one
-VMAS environment of that many envs, stepped as one batch: `VmasEnvs` has VectorEnv's interface
-(rollout.py), so acting, the stored action form, transitions and episodes are the same for
-every kind. Episodes end by truncation at `env.max_cycles` (VMAS's `max_steps`) or by a
-scenario's own termination; a finished env is reset on its own, its real final observation
-kept. VMAS's physics, observations and reward scales are its own, not mpe2's: its figures are
-not comparable with mpe2's (simple_spread observes 14 numbers per agent in VMAS, 18 in mpe2).
+false`, `device = "cuda"`; `device` defaults to "cpu"). Workers, evaluation and the library
+API step `worker.envs` envs as one batch (rollout.VmasEnvs); `VmasParallel` is one env of a
+batch as a PettingZoo ParallelEnv, which the EnvSpec, its probe episode, rendering and `marl
+play` read. Episodes end by truncation at `env.max_cycles` (VMAS's `max_steps`) or by a
+scenario's own termination. VMAS's physics, observations and reward scales are its own, not
+mpe2's: its figures are not comparable with mpe2's (simple_spread observes 14 numbers per agent
+in VMAS, 18 in mpe2).
 """
 
 from __future__ import annotations
@@ -16,87 +16,110 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from gymnasium import spaces
 
-from marl_zenoh.config import EnvConfig
-from marl_zenoh.replay import Transitions
-from marl_zenoh.specs import AgentSpec, EnvSpec, make_vmas
-from marl_zenoh.steps import Episode, transitions_of_step
+from marl_zenoh.config import ConfigError, EnvConfig
+
+VMAS = "vmas:"
 
 
-class VmasEnvs:
-    """K envs of one VMAS environment in lockstep: VectorEnv's interface (reset, step, close,
-    n, obs), each step one batched torch call."""
+def is_vmas(name: str) -> bool:
+    return name.startswith(VMAS)
 
-    def __init__(self, cfg: EnvConfig, spec: EnvSpec, seeds: list[int], measure: Any = None):
+
+def make_vmas(cfg: EnvConfig, num_envs: int, seed: int) -> Any:
+    """The VMAS environment of `num_envs` envs a config names; one-line errors."""
+    try:
+        import vmas
+    except ImportError:
+        raise ConfigError(
+            "a vmas env needs the vmas extra: pip install -e '.[vmas]' (or pip install vmas)"
+        ) from None
+    options = dict(cfg.options)
+    device = options.pop("device", "cpu")
+    try:
+        return vmas.make_env(
+            cfg.name[len(VMAS) :],
+            num_envs=num_envs,
+            device=device,
+            max_steps=cfg.max_cycles,
+            seed=seed,
+            terminated_truncated=True,
+            **options,
+        )
+    except Exception as e:  # an unknown scenario or option, a device torch lacks: the user's
+        raise ConfigError(
+            f"env {cfg.name!r}: vmas could not make it ({type(e).__name__}: {e})"
+        ) from None
+
+
+def gymnasium_space(space: Any) -> Any:
+    """A gymnasium space for VMAS's gym one (the EnvSpec reads gymnasium's)."""
+    kind = type(space).__name__
+    if kind == "Box":
+        low, high = np.asarray(space.low, np.float32), np.asarray(space.high, np.float32)
+        return spaces.Box(low, high, space.shape)
+    if kind == "Discrete":
+        return spaces.Discrete(int(space.n))
+    if kind == "MultiDiscrete":
+        return spaces.MultiDiscrete(np.asarray(space.nvec))
+    raise ConfigError(f"vmas space {space} is not one this package acts in")
+
+
+class VmasParallel:
+    """One VMAS env (a batch of one) as a PettingZoo ParallelEnv."""
+
+    def __init__(self, cfg: EnvConfig, render_mode: str | None = None):
+        if render_mode not in (None, "rgb_array"):
+            raise ConfigError(
+                f"env {cfg.name!r} draws rgb_array frames only (marl eval --render), not "
+                f"{render_mode!r}: playing by hand (marl play) needs an mpe2 env"
+            )
         import torch
 
         self.torch = torch
-        self.spec = spec
-        self.measure = None  # the task measures are mpe2's; VMAS reports its own in infos
-        self.env = make_vmas(cfg, len(seeds), seeds[0])
-        self.device = self.env.device
-        self.returns = np.zeros((len(seeds), spec.n_agents))
-        self.lengths = np.zeros(len(seeds), np.int64)
-        self.obs: list[np.ndarray] = []
+        self.env = make_vmas(cfg, 1, 0)
+        self.possible_agents = [a.name for a in self.env.agents]
+        self.agents = list(self.possible_agents)
+        self.spaces = {
+            a.name: (gymnasium_space(o), gymnasium_space(act))
+            for a, o, act in zip(
+                self.env.agents, self.env.observation_space, self.env.action_space, strict=True
+            )
+        }
+        self.render_mode = render_mode
+        self.metadata = {"name": cfg.name, "render_modes": ["rgb_array"], "render_fps": 10}
 
-    @property
-    def n(self) -> int:
-        return int(self.env.num_envs)
+    def observation_space(self, agent: str) -> Any:
+        return self.spaces[agent][0]
 
-    def _numpy(self, per_agent: list[Any]) -> list[np.ndarray]:
-        return [x.detach().cpu().numpy().astype(np.float32, copy=False) for x in per_agent]
+    def action_space(self, agent: str) -> Any:
+        return self.spaces[agent][1]
 
-    def _actions(self, agent: AgentSpec, stored: np.ndarray) -> Any:
-        if agent.discrete:
-            return self.torch.as_tensor(np.argmax(stored, axis=-1), device=self.device)
-        if agent.low:
-            low, high = np.asarray(agent.low, np.float32), np.asarray(agent.high, np.float32)
-            stored = low + stored * (high - low)
-        return self.torch.as_tensor(stored, device=self.device)
+    def _obs(self, per_agent: list[Any]) -> dict[str, np.ndarray]:
+        return {n: x[0].cpu().numpy() for n, x in zip(self.possible_agents, per_agent, strict=True)}
 
-    def reset(self) -> list[np.ndarray]:
-        self.obs = self._numpy(self.env.reset())
-        self.returns[:] = 0.0
-        self.lengths[:] = 0
-        return self.obs
+    def reset(self, seed: int | None = None, options: Any = None) -> tuple[dict, dict]:
+        obs = self.env.reset(seed=seed)
+        return self._obs(obs), {n: {} for n in self.possible_agents}
 
-    def step(self, actions: list[np.ndarray]) -> tuple[Transitions, list[Episode]]:
-        spec = self.spec
-        acts = [self._actions(a, x) for a, x in zip(spec.agents, actions, strict=True)]
+    def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        device = self.env.device
+        acts = [self.torch.as_tensor(np.asarray(actions[n])[None], device=device)
+                for n in self.possible_agents]  # fmt: skip
         obs, rew, term, trunc, _ = self.env.step(acts)
-        next_obs = self._numpy(obs)
-        rew_a = np.stack(self._numpy(rew), axis=1)
-        term_a = term.detach().cpu().numpy().astype(np.bool_)
-        trunc_a = trunc.detach().cpu().numpy().astype(np.bool_) & ~term_a
-        self.returns += rew_a
-        self.lengths += 1
-        t = transitions_of_step(
-            spec,
-            self.obs,
-            actions,
-            rew_a,
-            next_obs,
-            np.repeat(term_a[:, None], spec.n_agents, axis=1),
-            trunc_a,
+        names = self.possible_agents
+        done = bool(term[0]), bool(trunc[0])
+        return (
+            self._obs(obs),
+            {n: float(r[0]) for n, r in zip(names, rew, strict=True)},
+            dict.fromkeys(names, done[0]),
+            dict.fromkeys(names, done[1] and not done[0]),
+            {n: {} for n in names},
         )
-        finished: list[Episode] = []
-        ended = np.flatnonzero(term_a | trunc_a)
-        for j in ended:
-            per_agent = tuple(float(x) for x in self.returns[j])
-            finished.append(Episode(int(j), float(sum(per_agent)), int(self.lengths[j]), {},
-                                    per_agent))  # fmt: skip
-        if len(ended) == self.n:  # lockstep episodes all end at max_cycles: one batched reset
-            next_obs = self._numpy(self.env.reset())
-        elif len(ended):
-            next_obs = [x.copy() for x in next_obs]
-            for j in ended:
-                first = self._numpy(self.env.reset_at(int(j)))  # every env's, j's new
-                for x, row in zip(next_obs, first, strict=True):
-                    x[j] = row[j]
-        self.returns[ended] = 0.0
-        self.lengths[ended] = 0
-        self.obs = next_obs
-        return t, finished
+
+    def render(self) -> Any:
+        return self.env.render(mode="rgb_array", env_index=0)
 
     def close(self) -> None:
         pass

@@ -14,9 +14,8 @@ from marl_zenoh import config
 from marl_zenoh.config import ConfigError
 from marl_zenoh.evaluation import evaluate
 from marl_zenoh.learner import learn
-from marl_zenoh.rollout import open_envs
+from marl_zenoh.rollout import VmasEnvs, open_envs
 from marl_zenoh.specs import env_spec, make_env
-from marl_zenoh.vmas_env import VmasEnvs
 from tests.helpers import ROOT
 
 SPREAD = {"name": "vmas:simple_spread", "max_cycles": 10}
@@ -76,8 +75,9 @@ def test_without_the_extra_or_with_a_wrong_name_it_is_one_line(monkeypatch) -> N
     cfg = config.from_dict({"env": {**SPREAD, "name": "vmas:no_such_scenario"}}).env
     with pytest.raises(ConfigError, match=r"env 'vmas:no_such_scenario': vmas could not make it"):
         env_spec(cfg)
-    with pytest.raises(ConfigError, match=r"one env at a time .* is not supported"):
-        make_env(config.from_dict({"env": SPREAD}).env)
+    human = {**SPREAD, "options": {"render_mode": "human"}}
+    with pytest.raises(ConfigError, match=r"draws rgb_array frames only \(marl eval --render\)"):
+        make_env(config.from_dict({"env": human}).env)
     monkeypatch.setitem(sys.modules, "vmas", None)  # as if it were not installed
     with pytest.raises(ConfigError, match=r"needs the vmas extra: pip install -e '\.\[vmas\]'"):
         env_spec(config.from_dict({"env": SPREAD}).env)
