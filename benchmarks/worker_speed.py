@@ -5,9 +5,10 @@
 
 raw: K envs stepped with uniformly random actions (only env.step, reset at episode ends; for
 a VMAS config, one batch of K envs stepped by VMAS itself);
-worker: the worker's loop without the bus: batched inference of every team's policy with
-exploration, stored actions mapped to the env's, transitions stamped and folded, and every
-`worker.batch_transitions` encoded as the wire message. The two take turns every --lockstep
+worker: the worker's loop without the bus, on the weights a learner first hands out: batched
+inference of every team's policy with exploration, stored actions mapped to the env's,
+transitions stamped and folded, and every `worker.batch_transitions` encoded as the wire
+message. The two take turns every --lockstep
 steps (so a shared host's changing speed hits both alike); the medians of the rounds print
     RESULT env_steps_per_s=<worker> raw_env_steps_per_s=<raw> ratio=<worker/raw>
 (an env step is one step of one env: K per lockstep step).
@@ -28,6 +29,7 @@ sys.path.insert(0, str(ROOT))
 
 from marl_zenoh import config as config_mod  # noqa: E402
 from marl_zenoh import wire  # noqa: E402
+from marl_zenoh.algorithms.kinds import learner_for  # noqa: E402
 from marl_zenoh.replay import concat  # noqa: E402
 from marl_zenoh.rollout import EVALUATE, Rollout, env_seeds, joint_policy, open_envs  # noqa: E402
 from marl_zenoh.roster import resolve  # noqa: E402
@@ -89,8 +91,11 @@ class Worker:
 
     def __init__(self, cfg: config_mod.RunConfig, k: int):
         spec = env_spec(cfg.env)
-        policy = joint_policy(0, spec, resolve(cfg, spec), EVALUATE)
-        policy.version = 1
+        teams = resolve(cfg, spec)
+        policy = joint_policy(0, spec, teams, EVALUATE)
+        cpu = torch.device("cpu")
+        learners = [learner_for(spec, t, 0, cpu) for t in teams if t.trainable]
+        policy.load({x.team.name: x.policy_arrays() for x in learners}, 1)  # a first hand-out
         venv = open_envs(cfg.env, spec, env_seeds(0, "w", k))
         self.rollout = Rollout(venv, policy, cfg.algo.n_step, cfg.algo.gamma)
         self.batch = cfg.worker.batch_transitions

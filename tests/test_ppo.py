@@ -236,3 +236,28 @@ def test_ppo_learns_the_matching_env(kind: str) -> None:
     matcher = np.mean([e.agent_returns[0] for e in last]) / 10
     pointer = np.mean([e.agent_returns[1] for e in last]) / 10
     assert matcher > 1.8 and pointer > -0.35, (matcher, pointer)
+
+
+@pytest.mark.parametrize("discrete", [True, False])
+def test_members_with_shared_weights_act_as_one_batch_with_the_same_draws(discrete: bool) -> None:
+    """A shared-parameter team's members act through one forward pass; the actions and
+    log-probabilities are those of acting member by member on the same noise."""
+    from marl_zenoh.algorithms.ppo import SampledActors
+    from tests.helpers import teams
+
+    spec = EnvSpec("t", 25, tuple(AgentSpec(f"a{i}", 4, 5, discrete) for i in range(3)))
+    (team,) = teams(spec, name="mappo", share_params=True)
+    batched, alone = SampledActors(spec, team, 7), SampledActors(spec, team, 7)
+    shared = [{k: v.numpy() for k, v in batched.actors[0].state_dict().items()}] * 3
+    batched.load(shared)
+    alone.load(shared)
+    alone.one_batch = False
+    assert batched.one_batch
+    obs = [np.random.default_rng(i).standard_normal((6, 4)).astype(np.float32) for i in range(3)]
+    a, b = batched.act(obs, explore=True), alone.act(obs, explore=True)
+    for x, y, lx, ly in zip(a, b, batched.logp, alone.logp, strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(lx, ly, rtol=1e-4, atol=1e-4)
+    unequal = [{k: v + i for k, v in shared[0].items()} for i in range(3)]
+    batched.load(unequal)
+    assert not batched.one_batch  # members of different weights act one by one

@@ -210,11 +210,37 @@ class SampledActors(TeamPolicy):
         ).requires_grad_(False)
         self.networks = self.actors
         self.logp: list[np.ndarray] = []
+        # Members alike in spaces, with equal weights (shared parameters), act as one batch:
+        # one forward pass for all instead of one per member (the noise is drawn in member
+        # order either way).
+        self.one_batch = False
+
+    def load(self, params: Params) -> None:
+        super().load(params)
+        alike = {(a.obs_dim, a.space_name) for a in self.agents}
+        self.one_batch = (
+            len(self.agents) > 1
+            and len(alike) == 1
+            and all(
+                p.keys() == params[0].keys() and all(np.array_equal(p[k], params[0][k]) for k in p)
+                for p in params[1:]
+            )
+        )
 
     def act(self, obs: Sequence[np.ndarray], explore: bool) -> list[np.ndarray]:
+        if self.one_batch:
+            rows = [len(o) for o in obs]
+            both = self._act([self.actors[0]], [np.concatenate(obs)], explore)
+            self.logp = np.split(self.logp[0], np.cumsum(rows)[:-1]) if self.logp else []
+            return np.split(both[0], np.cumsum(rows)[:-1])
+        return self._act(list(self.actors), obs, explore)
+
+    def _act(
+        self, actors: list[nn.Module], obs: Sequence[np.ndarray], explore: bool
+    ) -> list[np.ndarray]:
         out, self.logp = [], []
         with torch.no_grad():
-            for actor, o in zip(self.actors, obs, strict=True):
+            for actor, o in zip(actors, obs, strict=True):
                 assert isinstance(actor, StochasticActor)
                 raw = actor(torch.from_numpy(np.asarray(o, np.float32)))
                 if not explore:
