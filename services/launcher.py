@@ -279,6 +279,9 @@ def progress_line(
     if ev:
         with contextlib.suppress(KeyError, TypeError, ValueError, AttributeError):
             line += f"  | eval {summary(ev)}"
+    refusing = st.get("refusing")
+    if isinstance(refusing, str) and refusing:  # every batch refused lately: why, on the line
+        line += f"  | refusing every batch: {refusing[:160]}"
     return line
 
 

@@ -491,6 +491,7 @@ def run(
             except (ValueError, OSError, KeyError) as e:  # e.g. a replay file of another run
                 raise ConfigError(f"--resume from {ckpt}: {e}") from None
             learner.elapsed_before = float(extra.get("elapsed_s", 0.0))
+            learner.progress.counted_from(learner.core.updates, learner.core.inserted)
             log.info(
                 "resumed from %s: %d transitions, %d updates, version %d",
                 ckpt,

@@ -45,6 +45,13 @@ class Progress:
         self.reports: dict[str, dict[str, Any]] = {}
         self.ingest = (time.monotonic(), 0, 0)  # (time, messages in, bytes in) at the last record
 
+    def counted_from(self, updates: int, inserted: int) -> None:
+        """Rates from these counts on (a resumed learner's, restored from its checkpoint)."""
+        now = time.monotonic()
+        self.rates = {"t": now, "inserted": inserted, "updates": updates}
+        with self.samples_lock:
+            self.samples = deque([(now, updates, inserted)])
+
     def add_episodes(self, episodes: list[tuple[int, tuple[float, ...]]]) -> None:
         for _, rets in episodes:
             self.returns.append(sum(rets))

@@ -161,6 +161,11 @@ def test_the_progress_line_shows_workers_out_of_asked_and_restarts(
     lc.restarts, lc.given_up = 2, ["w2"]
     assert "workers 1/3  restarts 2  given up 1  gaps 0" in launcher.progress_line(st, None, lc)
     assert "workers 1  gaps 0" in launcher.progress_line(st, None)
+    st["refusing"] = "obs_bound: observations beyond 0.001 in row 0 (50 of 50 rows are bad)"
+    assert launcher.progress_line(st, None).endswith(
+        "| refusing every batch: obs_bound: observations beyond 0.001 in row 0 (50 of 50 rows "
+        "are bad)"
+    )
 
 
 def test_envs_or_restarts_out_of_range_are_refused_before_anything_starts(
@@ -200,3 +205,17 @@ def test_status_rates_never_read_0_while_bursty_counters_rise(
     assert rose and all(steps > 0 and ups > 0 for ups, steps in rose), lines
     # Over the last 10 s: two rollouts and two iterations.
     assert lines[-1][1:] == pytest.approx((0.2, 640.0), rel=0.1)
+
+
+def test_a_resumed_learners_rates_count_from_its_restored_totals(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from marl_zenoh.services import reporting
+
+    clock = [100.0]
+    monkeypatch.setattr(reporting.time, "monotonic", lambda: clock[0])
+    progress = reporting.Progress({"all": (0, 1)})
+    progress.counted_from(5_000, 400_000)  # the checkpoint's totals
+    clock[0] += 10.0
+    updates, per_s = progress.window_rates(5_100, 402_000, window_end=True)
+    assert (updates, per_s) == (10.0, 200.0)
