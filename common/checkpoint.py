@@ -25,6 +25,7 @@ from marl_zenoh import consent
 from marl_zenoh.config import ConfigError, RunConfig
 from marl_zenoh.roster import DEFAULT_TEAM, Team, resolve
 from marl_zenoh.specs import AgentSpec, EnvSpec
+from marl_zenoh.vmas_env import is_vmas
 
 FORMAT = 2
 
@@ -128,7 +129,17 @@ def saved_run(path: Path, state: dict[str, Any]) -> tuple[RunConfig, EnvSpec, li
     code is the checkpoint's, imported only with the caller's consent (consent.py)."""
     with consent.reading(str(path)):
         cfg = config_mod.from_dict(state["config"], source=str(path), saved=True)
-        spec = spec_from_dict(state["spec"])
+        # Refused before anything else is read: the env factory and scripted functions the
+        # config names would be called, not only imported.
+        if ":" in cfg.env.name and not is_vmas(cfg.env.name):
+            consent.check(cfg.env.name, f"env.name = {cfg.env.name!r}")
+        for team, entry in cfg.roster.items():
+            if entry.function:
+                consent.check(entry.function, f"roster.{team}.function = {entry.function!r}")
+        try:
+            spec = spec_from_dict(state["spec"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise ConfigError(f"{path}: a damaged checkpoint (its env spec: {e!r})") from None
         return cfg, spec, resolve(cfg, spec)
 
 

@@ -111,7 +111,8 @@ def test_checkpoint_code_needs_allow_code(tmp_path: Path) -> None:
     out = marl("eval", "--checkpoint", str(ckpt))
     assert_clean_error(out, "names code to import (env.name = 'torch.hub:load'): pass --allow-code")
     scripted = tmp_path / "scripted.pt"
-    torch.save({"format": 2, "config": {"roster": {"a": {"function": "os:system"}}}}, scripted)
+    roster = {"a": {"agents": "*", "kind": "scripted", "function": "os:system"}}
+    torch.save({"format": 2, "config": {"roster": roster}}, scripted)
     assert_clean_error(marl("eval", "--checkpoint", str(scripted)), "roster.a.function")
     # A truncated checkpoint is one line too.
     torch.save({"format": 2, "config": {}, "x": torch.zeros(10_000)}, ckpt)

@@ -93,6 +93,8 @@ def get(name: str) -> Kind:
     (one line, naming the known kinds) otherwise."""
     if ":" in name:
         module, _, short = name.partition(":")
+        if short in _KINDS and _KINDS[short].policy.startswith(module + ":"):
+            return _KINDS[short]  # registered by this process's own import: nothing new runs
         try:
             consent.import_named(module, name, f"kind = {name!r}")
         except consent.CodeRefused:
