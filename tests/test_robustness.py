@@ -208,7 +208,7 @@ def test_a_run_whose_every_batch_is_refused_says_why_and_stops(
     from tests.helpers import fast_learner_args, fast_worker_args
 
     learner = procs("learner", fast_learner_args(small_config, endpoint, tmp_path / "run",
-                    "--set", "env.obs_bound=0.001", "--set", "learner.max_seconds=16"))  # fmt: skip
+                    "--set", "env.obs_bound=0.001", "--set", "learner.max_seconds=8"))  # fmt: skip
     worker = procs("w0", fast_worker_args(small_config, endpoint, "w0"))
     assert learner.wait(90) == 1, learner.output()[-3000:]
     assert "nothing accepted in" in learner.output() and "obs_bound" in learner.output()

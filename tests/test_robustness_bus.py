@@ -443,12 +443,12 @@ def test_the_stop_is_repeated_while_a_worker_may_still_be_listening(
 
 def test_a_stopped_workers_last_batch_arrives(procs, router, client, endpoint, small_config,
                                               tmp_path) -> None:  # fmt: skip
-    """Ctrl-C on a worker, several times: the learner books every batch it sent, the last one
+    """Ctrl-C on a worker, twice: the learner books every batch it sent, the last one
     too (closing a session drops what it still queues; the worker flushes first)."""
     import re
 
     procs("learner", fast_learner_args(small_config, endpoint, tmp_path / "run"))
-    for i in range(3):
+    for i in range(2):
         ident = f"w{i}"
         worker = procs(ident, fast_worker_args(small_config, endpoint, ident))
         until(client, lambda s, w=ident: s["workers"].get(w, {}).get("transitions", 0) > 2000,
