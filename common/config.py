@@ -23,6 +23,7 @@ from typing import Any
 
 from marl_zenoh.algorithms import registry
 from marl_zenoh.errors import CodeRefused, ConfigError
+from marl_zenoh.overrides import merge_override, parse_override
 
 # The most sub-policies per agent: the index travels in one byte and every sub-policy's
 # parameters in each weights message.
@@ -498,30 +499,6 @@ def _build(cls: type, data: Mapping[str, Any], section: str) -> Any:
     return cls(**kwargs)
 
 
-def _parse_override(text: str) -> tuple[list[str], Any]:
-    if "=" not in text:
-        raise ConfigError(f"override {text!r} must look like section.key=value")
-    path, raw = text.split("=", 1)
-    keys = [k.strip() for k in path.split(".") if k.strip()]
-    if not keys:
-        raise ConfigError(f"override {text!r} has no key")
-    try:
-        value = tomllib.loads(f"v = {raw.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw.strip()  # a bare word is taken as a string
-    return keys, value
-
-
-def _merge(data: dict[str, Any], keys: list[str], value: Any) -> None:
-    node = data
-    for k in keys[:-1]:
-        child = node.setdefault(k, {})
-        if not isinstance(child, dict):
-            raise ConfigError(f"override {'.'.join(keys)}: {k!r} is not a table")
-        node = child
-    node[keys[-1]] = value
-
-
 def from_dict(
     data: Mapping[str, Any], overrides: Iterable[str] = (), source: str = "", saved: bool = False
 ) -> RunConfig:
@@ -530,8 +507,8 @@ def from_dict(
     refused."""
     merged = _to_plain(data)
     for text in overrides:
-        keys, value = _parse_override(text)
-        _merge(merged, keys, value)
+        keys, value = parse_override(text)
+        merge_override(merged, keys, value)
     try:
         run = typing.cast(RunConfig, _build(RunConfig, merged, ""))
         if saved:
