@@ -29,6 +29,7 @@ from marl_zenoh.algorithms.tabular import (
     TabularConfig,
     arrays_from,
     check_table,
+    q_step,
     state_count,
     tensors,
 )
@@ -90,10 +91,7 @@ class PHC(TableLearner):
     def learn_row(
         self, m: int, s: int, a: int, o: int, r: float, s2: int, cont: float, alpha: float
     ) -> float:
-        q = self.q[m]
-        target = r + (cont * float(q[s2].max()) if cont else 0.0)
-        td = target - float(q[s, a])
-        q[s, a] += alpha * td
+        td = q_step(self.q[m], s, a, r, s2, cont, alpha)
         self.climb(m, s)
         return td
 

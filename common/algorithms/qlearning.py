@@ -20,6 +20,7 @@ from marl_zenoh.algorithms.tabular import (
     arrays_from,
     check_table,
     greedy_policy,
+    q_step,
     state_count,
     tensors,
 )
@@ -49,11 +50,7 @@ class QLearning(TableLearner):
     def learn_row(
         self, m: int, s: int, a: int, o: int, r: float, s2: int, cont: float, alpha: float
     ) -> float:
-        q = self.q[m]
-        target = r + (cont * float(q[s2].max()) if cont else 0.0)
-        td = target - float(q[s, a])
-        q[s, a] += alpha * td
-        return td
+        return q_step(self.q[m], s, a, r, s2, cont, alpha)
 
     def policy_table(self, m: int) -> np.ndarray:
         return greedy_policy(self.q[m])

@@ -149,6 +149,15 @@ def joint_index(actions: Sequence[np.ndarray]) -> np.ndarray:
     return index
 
 
+def q_step(q: np.ndarray, s: int, a: int, r: float, s2: int, cont: float, alpha: float) -> float:
+    """Q-learning's update of Q(s, a), alpha of the way to r + cont * max Q(s2) (cont: the
+    discount, 0 where the episode ended); returns the TD error."""
+    target = r + (cont * float(q[s2].max()) if cont else 0.0)
+    td = target - float(q[s, a])
+    q[s, a] += alpha * td
+    return td
+
+
 def greedy_policy(q: np.ndarray) -> np.ndarray:
     """Each row's greedy distribution over the last axis: uniform over its largest values."""
     best = q == q.max(axis=-1, keepdims=True)
