@@ -50,7 +50,7 @@ from marl_zenoh.algorithms.base import (
     arrays_of,
     settings,
 )
-from marl_zenoh.algorithms.training import lr_scale, optimizer_step, soft_update
+from marl_zenoh.algorithms.training import lr_scale, optimizer_step, scaled_lrs, soft_update
 from marl_zenoh.api import Agent
 from marl_zenoh.config import AlgoConfig, ConfigError, bounded
 from marl_zenoh.exploration import noisy, sigma
@@ -145,9 +145,7 @@ class AWRLearner(TeamLearner):
         self, batch: Batch, next_actions: Sequence[torch.Tensor], current: CurrentActions
     ) -> dict[str, float]:
         cfg, scale = self.cfg, lr_scale(self.cfg, self.updates)
-        for opt, lr in ((self.actor_opt, cfg.actor_lr), (self.value_opt, cfg.critic_lr)):
-            for group in opt.param_groups:
-                group["lr"] = lr * scale
+        scaled_lrs(((self.actor_opt, cfg.actor_lr), (self.value_opt, cfg.critic_lr)), scale)
         discount = cfg.gamma**batch.steps
         value_loss = actor_loss = torch.zeros((), device=self.device)
         weights = []

@@ -41,7 +41,13 @@ from marl_zenoh.algorithms.base import (
     settings,
     uniform_actions,
 )
-from marl_zenoh.algorithms.training import lr_scale, optimizer_step, soft_update, stacked
+from marl_zenoh.algorithms.training import (
+    lr_scale,
+    optimizer_step,
+    scaled_lrs,
+    soft_update,
+    stacked,
+)
 from marl_zenoh.config import AlgoConfig, ConfigError, bounded
 from marl_zenoh.networks import agent_groups, mlp
 from marl_zenoh.replay import Transitions
@@ -215,9 +221,7 @@ class DQN(TeamLearner):
 
     def prepare(self, sample: Transitions) -> None:
         self.scale = lr_scale(self.cfg, self.updates)
-        for opt in self.opts:
-            for param_group in opt.param_groups:
-                param_group["lr"] = self.cfg.critic_lr * self.scale
+        scaled_lrs(((opt, self.cfg.critic_lr) for opt in self.opts), self.scale)
 
     def _greedy(self, nets: nn.ModuleList, obs: tuple[torch.Tensor, ...]) -> list[torch.Tensor]:
         with torch.no_grad():

@@ -49,7 +49,7 @@ from marl_zenoh.algorithms.base import (
     arrays_of,
     settings,
 )
-from marl_zenoh.algorithms.training import lr_scale, optimizer_step
+from marl_zenoh.algorithms.training import lr_scale, optimizer_step, scaled_lrs
 from marl_zenoh.config import ConfigError, RolloutConfig, bounded
 from marl_zenoh.networks import RunningMoments, agent_groups, mlp
 from marl_zenoh.replay import Transitions
@@ -323,9 +323,7 @@ class PPO(TeamLearner):
         episode (-1 where none has arrived or the episode ended)."""
         cfg, dev = self.cfg, self.device
         scale = lr_scale(cfg, self.updates)
-        for opt, lr in ((self.actor_opt, cfg.actor_lr), (self.critic_opt, cfg.critic_lr)):
-            for group in opt.param_groups:
-                group["lr"] = lr * scale
+        scaled_lrs(((self.actor_opt, cfg.actor_lr), (self.critic_opt, cfg.critic_lr)), scale)
         obs = [torch.as_tensor(o, device=dev) for o in t.obs]
         next_obs = [torch.as_tensor(o, device=dev) for o in t.next_obs]
         metrics: dict[str, float] = {}

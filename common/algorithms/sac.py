@@ -45,6 +45,7 @@ from marl_zenoh.algorithms.training import (
     critic_view,
     lr_scale,
     optimizer_step,
+    scaled_lrs,
     soft_update,
     stacked,
 )
@@ -391,9 +392,7 @@ class SAC(TeamLearner):
 
     def prepare(self, sample: Any) -> None:
         self.scale = lr_scale(self.cfg, self.updates)
-        for opt, lr in self._optimisers():
-            for param_group in opt.param_groups:
-                param_group["lr"] = lr * self.scale
+        scaled_lrs(self._optimisers(), self.scale)
 
     def _actions(self, obs: tuple[torch.Tensor, ...]) -> list[torch.Tensor]:
         samples = group_samples(self.actor_of, self.groups, obs, self.generator)

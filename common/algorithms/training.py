@@ -8,7 +8,7 @@ Owned by no kind: a kind's module imports these, and this module imports no kind
 from __future__ import annotations
 
 import typing
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
 import torch
@@ -63,6 +63,13 @@ def lr_scale(cfg: AlgoConfig, updates: int) -> float:
         return 1.0
     progress = min(updates / cfg.lr_decay_updates, 1.0)
     return 1.0 + (cfg.lr_final_fraction - 1.0) * progress
+
+
+def scaled_lrs(pairs: Iterable[tuple[torch.optim.Optimizer, float]], scale: float) -> None:
+    """Each optimiser's learning rate set to its base rate times `scale` (lr_scale's schedule)."""
+    for opt, lr in pairs:
+        for group in opt.param_groups:
+            group["lr"] = lr * scale
 
 
 def critic_groups(critics: nn.ModuleList) -> list[nn.ModuleList]:

@@ -33,7 +33,7 @@ from marl_zenoh.algorithms.maddpg.inference import (
 )
 from marl_zenoh.algorithms.maddpg.losses import group_actions
 from marl_zenoh.algorithms.maddpg.settings import MADDPGConfig
-from marl_zenoh.algorithms.training import critic_groups, lr_scale, soft_update
+from marl_zenoh.algorithms.training import critic_groups, lr_scale, scaled_lrs, soft_update
 from marl_zenoh.networks import (
     Actor,
     Critic,
@@ -193,11 +193,8 @@ class MADDPG(TeamLearner):
         actor_opts = [o for opts in self.sub_opts for o in opts]
         if self.infer_opt is not None:
             actor_opts.append(self.infer_opt)
-        for opt, lr in [(o, cfg.actor_lr) for o in actor_opts] + [
-            (o, cfg.critic_lr) for group in self.critic_opts for o in group
-        ]:
-            for param_group in opt.param_groups:
-                param_group["lr"] = lr * self.scale
+        critic_opts = [(o, cfg.critic_lr) for group in self.critic_opts for o in group]
+        scaled_lrs([(o, cfg.actor_lr) for o in actor_opts] + critic_opts, self.scale)
         if cfg.obs_norm:
             self._normalise(sample.obs)
 
