@@ -139,6 +139,7 @@ def main() -> int:
     def point(e: dict[str, Any], wall_s: float, version: int, updates: int) -> dict[str, Any]:
         teams = {f"team_{k}": v for k, v in e.get("teams", {}).items()} if multi else {}
         return {"wall_s": round(wall_s, 1), "version": version, "updates": updates,
+                "steps": e.get("steps"),
                 "return": e["return"], "reach": e.get("reach"), "distance": e.get("distance"),
                 **teams, **{k: e[k] for k in measures if k in e}}  # fmt: skip
 
@@ -149,6 +150,7 @@ def main() -> int:
     _, spec, policy = policy_from_checkpoint(run_dir / "checkpoint.pt")
     final = evaluate(policy, cfg.env, spec, cfg.eval.episodes, cfg.eval.seed)
     curve.append(point(final, last["elapsed_s"], policy.version, last["updates"]))
+    curve[-1]["steps"] = last["transitions"]
 
     with (out / "curve.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(curve[0]))

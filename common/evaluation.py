@@ -17,6 +17,7 @@ import numpy as np
 from marl_zenoh.config import EnvConfig
 from marl_zenoh.rollout import Episode, JointPolicy, VectorEnv, open_envs
 from marl_zenoh.specs import EnvSpec
+from marl_zenoh.vmas_env import VMAS, is_vmas
 
 
 def _dist(a: Any, b: Any) -> float:
@@ -139,6 +140,14 @@ TASKS: dict[str, TaskMeasure] = {
 
 
 def task_measure(env_name: str) -> TaskMeasure | None:
+    """The measures of the scenario an env name names, mpe2's or VMAS's (read through
+    vmas_env.world_views). VMAS's crypto keeps its messages otherwise: it has none."""
+    if is_vmas(env_name):
+        env_name = env_name[len(VMAS) :]
+        if env_name.startswith("simple_crypto"):
+            return None
+        if env_name == "simple":  # mpe2 calls it simple_v3
+            return TASKS["simple_v"]
     return next((m for prefix, m in TASKS.items() if env_name.startswith(prefix)), None)
 
 
@@ -151,10 +160,11 @@ def evaluate(
     All episodes run in lockstep, one env each, so the result depends only on the policies.
     """
     venv = open_envs(cfg, spec, [seed + i for i in range(episodes)])
-    if isinstance(venv, VectorEnv):
+    venv.measure = task_measure(cfg.name)
+    if isinstance(venv, VectorEnv) and venv.measure is None:
         # By the scenario's own name, so an mpe2 env made by a 'module:factory' is measured too.
         own = str(getattr(venv.envs[0], "metadata", {}).get("name", ""))
-        venv.measure = task_measure(cfg.name) or task_measure(own)
+        venv.measure = task_measure(own)
     try:
         venv.reset()
         first: dict[int, Episode] = {}  # the first episode of each env: the one on its seed

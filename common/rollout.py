@@ -18,7 +18,7 @@ from marl_zenoh.config import ConfigError, EnvConfig
 from marl_zenoh.replay import Field, Transitions, blank, build, concat, select
 from marl_zenoh.roster import Team
 from marl_zenoh.specs import AgentSpec, EnvSpec, flatten_obs, left_mid_episode, make_env
-from marl_zenoh.vmas_env import is_vmas, make_vmas
+from marl_zenoh.vmas_env import is_vmas, make_vmas, world_views
 
 log = logging.getLogger("marl")
 
@@ -373,7 +373,8 @@ class VmasEnvs:
 
         self.torch = torch
         self.spec = spec
-        self.measure = None  # the task measures are mpe2's; VMAS reports its own in infos
+        self.measure = measure  # evaluation.TaskMeasure, read through vmas_env.world_views
+        self.running: list[dict[str, float]] = [{} for _ in seeds]
         self.env = make_vmas(cfg, len(seeds), seeds[0])
         self.device = self.env.device
         self.returns = np.zeros((len(seeds), spec.n_agents))
@@ -411,6 +412,8 @@ class VmasEnvs:
         trunc_a = trunc.detach().cpu().numpy().astype(np.bool_) & ~term_a
         self.returns += rew_a
         self.lengths += 1
+        ended = np.flatnonzero(term_a | trunc_a)
+        measures = self._measures(ended) if self.measure is not None else {}
         t = transitions_of_step(
             spec,
             self.obs,
@@ -421,11 +424,10 @@ class VmasEnvs:
             trunc_a,
         )
         finished: list[Episode] = []
-        ended = np.flatnonzero(term_a | trunc_a)
         for j in ended:
             per_agent = tuple(float(x) for x in self.returns[j])
-            finished.append(Episode(int(j), float(sum(per_agent)), int(self.lengths[j]), {},
-                                    per_agent))  # fmt: skip
+            finished.append(Episode(int(j), float(sum(per_agent)), int(self.lengths[j]),
+                                    measures.get(int(j), {}), per_agent))  # fmt: skip
         if len(ended) == self.n:  # lockstep episodes all end at max_cycles: one batched reset
             next_obs = self._numpy(self.env.reset())
         elif len(ended):
@@ -438,6 +440,24 @@ class VmasEnvs:
         self.lengths[ended] = 0
         self.obs = next_obs
         return t, finished
+
+    def _measures(self, ended: np.ndarray) -> dict[int, dict[str, float]]:
+        """The task measures after this step: per-step and ever parts folded into each env's
+        running ones, and the episodes that ended here with their final measures."""
+        m = self.measure
+        each = m.per_step is not None or m.ever is not None
+        views = world_views(self.env.world, range(self.n) if each else ended)
+        for j, view in views.items():
+            running = self.running[j]
+            for key, v in (m.per_step(view) if m.per_step else {}).items():
+                running[key] = running.get(key, 0.0) + v
+            for key, v in (m.ever(view) if m.ever else {}).items():
+                running[key] = max(running.get(key, 0.0), v)
+        out = {}
+        for j in ended:
+            out[int(j)] = {**m(views[int(j)]), **self.running[j]}
+            self.running[j] = {}
+        return out
 
     def close(self) -> None:
         pass

@@ -13,6 +13,7 @@ in VMAS, 18 in mpe2).
 
 from __future__ import annotations
 
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -64,6 +65,37 @@ def gymnasium_space(space: Any) -> Any:
     if kind == "MultiDiscrete":
         return spaces.MultiDiscrete(np.asarray(space.nvec))
     raise ConfigError(f"vmas space {space} is not one this package acts in")
+
+
+def world_views(world: Any, envs: Any) -> dict[int, Any]:
+    """Env j of a VMAS batch in mpe2's names, for each j in `envs`: an object whose
+    `world.agents` and `world.landmarks` carry `state.p_pos`, `size`, `adversary`, `goal_a` and
+    `goal_b` (where the scenario has them), so evaluation's task measures read a VMAS env as they read an mpe2 one."""
+    entities = [*world.agents, *world.landmarks]
+    pos = [e.state.pos.detach().cpu().numpy() for e in entities]
+    index = {id(e): i for i, e in enumerate(entities)}
+    views = {}
+    for j in envs:
+        made = [
+            SimpleNamespace(
+                state=SimpleNamespace(p_pos=pos[i][j]),
+                size=float(getattr(e.shape, "radius", 0.0)),
+                adversary=bool(getattr(e, "adversary", False)),
+            )
+            for i, e in enumerate(entities)
+        ]
+        for e, view in zip(entities, made, strict=True):
+            # VMAS names a one-goal scenario's target `goal` (adversary, push): mpe2's goal_a.
+            targets = (
+                getattr(e, "goal_a", None) or getattr(e, "goal", None),
+                getattr(e, "goal_b", None),
+            )
+            view.goal_a, view.goal_b = (None if t is None else made[index[id(t)]] for t in targets)
+        agents = made[: len(world.agents)]
+        views[int(j)] = SimpleNamespace(
+            world=SimpleNamespace(agents=agents, landmarks=made[len(world.agents) :])
+        )
+    return views
 
 
 class VmasParallel:

@@ -379,6 +379,7 @@ def run_evaluator(
             record = {
                 "version": msg.version,
                 "updates": msg.updates,
+                "steps": msg.steps,
                 "time": time.time(),
                 "wall_s": round(time.monotonic() - started, 1),
                 **result,

@@ -12,7 +12,7 @@ import pytest
 
 from marl_zenoh import config
 from marl_zenoh.config import ConfigError
-from marl_zenoh.evaluation import evaluate
+from marl_zenoh.evaluation import evaluate, task_measure
 from marl_zenoh.learner import learn
 from marl_zenoh.rollout import VmasEnvs, open_envs
 from marl_zenoh.specs import env_spec, make_env
@@ -56,6 +56,32 @@ def test_a_batch_steps_as_one_truncates_at_max_cycles_and_keeps_the_final_obs() 
             assert not np.array_equal(venv.obs[0], t.next_obs[0])
             assert all(abs(e.ret - sum(e.agent_returns)) < 1e-6 for e in done)
     assert ended == [(s, 10) for s in (9, 19) for _ in range(8)]
+
+
+def test_task_measures_are_read_from_each_env_of_the_batch() -> None:
+    """Spread's measures from the world state agree with the ones its final observations give
+    (landmark offsets at columns 4-9 of each agent's), env by env; other scenarios measure."""
+    cfg = config.from_dict({"env": SPREAD}).env
+    spec = env_spec(cfg)
+    venv = open_envs(cfg, spec, [5] * 6, task_measure(cfg.name))
+    venv.reset()
+    rng = np.random.default_rng(1)
+    for _ in range(10):
+        t, done = venv.step([rng.random((6, 2)).astype(np.float32) for _ in spec.agents])
+    assert len(done) == 6
+    # [agent, env, landmark]: each agent's distance to each landmark at the episode's end
+    far = np.stack([np.linalg.norm(x[:, 4:10].reshape(6, 3, 2), axis=-1) for x in t.next_obs])
+    nearest = far.min(axis=0)
+    for e in done:
+        assert e.measures["distance"] == pytest.approx(nearest[e.env].sum(), abs=1e-5)
+        assert e.measures["reach"] == pytest.approx(np.mean(nearest[e.env] < 0.1))
+    tag = config.from_dict({"env": {**SPREAD, "name": "vmas:simple_tag"}}).env
+    venv = open_envs(tag, env_spec(tag), [0] * 4, task_measure(tag.name))
+    venv.reset()
+    for _ in range(10):
+        _, done = venv.step([np.zeros((4, a.act_dim), np.float32) for a in env_spec(tag).agents])
+    assert [sorted(e.measures) for e in done] == [["touches"]] * 4
+    assert task_measure("vmas:simple_crypto") is None
 
 
 def test_every_kind_path_trains_and_evaluates_on_it() -> None:
