@@ -201,6 +201,19 @@ def kind_keys() -> dict[str, tuple[Any, Mapping[str, Any], tuple[str, ...]]]:
 class ReplayConfig:
     capacity: int = bounded(1_000_000, gt=0)
     """Joint transitions kept; the oldest are overwritten."""
+    prioritized: bool = False
+    """Prioritized replay (Schaul et al., 2016) for the teams that train from replay: a row is
+    drawn with probability p_i^alpha / sum_k p_k^alpha, p_i its last |TD error| (the mean
+    over every critic of every team trained on it) plus `epsilon`, new rows at the largest
+    priority so far; each row's critic loss weighs (N P(i))^-beta, over the batch's largest."""
+    alpha: float = bounded(0.6, ge=0)
+    """How strongly priorities skew sampling: 0 is uniform."""
+    beta: float = bounded(0.4, ge=0, le=1)
+    """The importance weights' exponent at the start, rising linearly to 1 ..."""
+    beta_steps: int = bounded(1_000_000, ge=0)
+    """... over this many env steps of the whole run (0: 1 from the start)."""
+    epsilon: float = bounded(1e-6, gt=0)
+    """Added to every |TD error|, so no row's chance of being drawn falls to 0."""
 
 
 @dataclass(frozen=True)
@@ -333,6 +346,19 @@ def check_kind_keys(run: RunConfig) -> None:
                 f"algo.{key} is a key of {', '.join(owners[key][2])}, and no team of this run "
                 f"is of that kind (kinds: {', '.join(trained)})"
             )
+
+
+def check_prioritized(run: RunConfig) -> None:
+    """replay.prioritized only where some team trains from replay: a one-line ConfigError
+    otherwise (the on-policy and table kinds learn from rollouts, and nothing would change)."""
+    if run.replay.prioritized and not any(
+        registry.get(k).data == "replay" for k in _trained_kinds(run)
+    ):
+        able = ", ".join(k.name for k in registry.kinds() if k.trainable and k.data == "replay")
+        raise ConfigError(
+            f"replay.prioritized: no team of this run trains from replay (kinds: "
+            f"{', '.join(_trained_kinds(run)) or 'none that train'}); it is for {able}"
+        )
 
 
 def unread_kind_keys_dropped(run: RunConfig) -> RunConfig:
@@ -514,6 +540,7 @@ def from_dict(
         if saved:
             return unread_kind_keys_dropped(run)
         check_kind_keys(run)
+        check_prioritized(run)
         return run
     except CodeRefused:
         raise  # it names its file already

@@ -64,7 +64,11 @@ class LearnerCore:
     so far: the smallest limit of the sources, what workers are granted as credit. A replay
     update draws one joint batch and hands it to every off-policy team (the same indices for
     every agent, as in the paper); an on-policy iteration trains one team on its queue's
-    batch, and its new policy is handed out at once."""
+    batch, and its new policy is handed out at once.
+
+    With replay.prioritized the replay batch carries importance weights, and after the update
+    each row's priority is the mean of the training teams' |TD errors| (each the mean over its
+    critics, TeamLearner.td_error): teams count alike however many critics they hold."""
 
     def __init__(self, cfg: RunConfig, spec: EnvSpec, device: str | None = None):
         self.cfg = cfg
@@ -92,6 +96,8 @@ class LearnerCore:
         self.infers = any(getattr(learner, "pairs", ()) for learner in self.learners)
         data = [registry.get(t.kind).data if t.trainable else "" for t in self.teams]
         replay_trains = "replay" in data
+        if cfg.replay.prioritized:
+            check_prioritized(self.learners, data)
         self.source = ReplaySource(cfg, spec, replay_trains, self.infers)
         self.rollouts: dict[int, RolloutSource] = {}
         for j, learner in enumerate(self.learners):
@@ -151,9 +157,15 @@ class LearnerCore:
         if not self.source.ready(self.replay_updates):
             return {}
         started = time.perf_counter()
-        sample, recent = self.source.draw()
+        sample, recent, rows = self.source.draw()
         replay = [lr for j, lr in enumerate(self.learners) if j not in self.rollouts]
-        metrics = joint_update(self.learners, sample, self.device, self.bf16, recent, replay)
+        weights = None if rows is None else rows.weights
+        metrics = joint_update(
+            self.learners, sample, self.device, self.bf16, recent, replay, weights
+        )
+        if rows is not None:
+            errors = [lr.td_error for lr in replay if lr.trainable and lr.td_error is not None]
+            self.source.prioritize(rows, torch.stack(errors).mean(dim=0).cpu().numpy())
         self.updates += 1
         self.replay_updates += 1
         if self.tuner is not None:
@@ -300,18 +312,22 @@ def joint_update(
     bf16: bool = False,
     recent: Transitions | None = None,
     train: list[TeamLearner] | None = None,
+    weights: np.ndarray | None = None,
 ) -> dict[str, float]:
     """One update of the trainable teams of `train` (default: all) on one sampled joint batch.
     Each critic's a' comes from the next actions of every team, asked before any team changes;
     the others' current actions (for "current" and "joint" actor losses) likewise, once, when
     first wanted. `recent`: the latest transitions, for the approximations of inferred
-    policies."""
+    policies. `weights`: each row's importance weight (prioritized replay), after which each
+    trained team's td_error holds its TD errors."""
     device = torch.device(device)
     for learner in learners:
         learner.prepare(sample)
     batch = to_batch(sample, device)
     if recent is not None:
         batch = batch._replace(recent=to_batch(recent, device))
+    if weights is not None:
+        batch = batch._replace(weights=torch.as_tensor(weights, device=device))
     with autocast(device, bf16):
         return _joint_update(learners, batch, learners if train is None else train)
 
@@ -340,6 +356,20 @@ def _joint_update(
                 # agent-labelled keys (speaker_0/critic_loss) are unique; the rest get the team
                 metrics[k if "/" in k else f"{learner.team.name}/{k}"] = v
     return metrics
+
+
+def check_prioritized(learners: list[TeamLearner], data: list[str]) -> None:
+    """replay.prioritized needs a team that trains from replay, and every such team's kind to
+    report TD errors (TeamLearner.reports_td_error): a one-line ConfigError otherwise."""
+    replay = [lr for lr, source in zip(learners, data, strict=True) if source == "replay"]
+    if not replay:
+        raise ConfigError("replay.prioritized: no team of this run trains from replay")
+    for learner in replay:
+        if not learner.reports_td_error:
+            raise ConfigError(
+                f"replay.prioritized: team {learner.team.name}'s kind {learner.team.kind} "
+                "reports no TD errors to prioritise by (TeamLearner.reports_td_error)"
+            )
 
 
 def policy_from_checkpoint(path: Path) -> tuple[RunConfig, EnvSpec, JointPolicy]:

@@ -18,6 +18,7 @@ import numpy as np
 
 from marl_zenoh.config import MAX_ENSEMBLE
 from marl_zenoh.specs import AgentSpec, EnvSpec
+from marl_zenoh.sumtree import SumTree
 
 
 class Transitions(NamedTuple):
@@ -132,14 +133,32 @@ def select(t: Transitions, idx: np.ndarray | slice) -> Transitions:
     return _map([t], lambda arrays: arrays[0][idx])
 
 
+class Prioritized(NamedTuple):
+    """The rows of a prioritized sample: slots, each slot's write serial when drawn (to tell
+    a row overwritten since from the one drawn), and each row's importance weight."""
+
+    idx: np.ndarray  # [n] int64
+    serial: np.ndarray  # [n] int64
+    weights: np.ndarray  # [n] float32: (N P(i))^-beta over the sample's largest, in (0, 1]
+
+
 class JointReplay:
-    def __init__(self, spec: EnvSpec, capacity: int):
+    """Joint transitions in preallocated arrays, the oldest overwritten. `prioritized`: a sum
+    tree (sumtree.py) also holds each row's priority, for sample_prioritized; a new row gets
+    the largest priority any row has had (the paper's p_max), so it is drawn soon."""
+
+    def __init__(self, spec: EnvSpec, capacity: int, prioritized: bool = False):
         self.spec = spec
         self.capacity = capacity
         self.store = empty(spec, capacity)  # preallocated; rows [0, size) are valid
         self.pos = 0  # next slot to write
         self.size = 0
         self.added = 0  # transitions ever added
+        self.tree = SumTree(capacity) if prioritized else None
+        self.max_priority = 1.0
+        # Which transition (its number among all ever added) each slot holds; -1: unknown
+        # (a replay file saved without priorities). Only kept with a tree.
+        self.serial = np.full(capacity if prioritized else 0, -1, np.int64)
 
     def __len__(self) -> int:
         return self.size
@@ -168,6 +187,9 @@ class JointReplay:
         idx = (self.pos + np.arange(n)) % self.capacity
         for (_, dst), (_, src) in zip(self._arrays(self.store), self._arrays(t), strict=True):
             dst[idx] = src
+        if self.tree is not None:
+            self.tree.update(idx, self.max_priority)
+            self.serial[idx] = self.added + np.arange(n)
         self.pos = int((self.pos + n) % self.capacity)
         self.size = min(self.size + n, self.capacity)
         self.added += n
@@ -177,6 +199,32 @@ class JointReplay:
         if self.size == 0:
             raise ValueError("cannot sample from an empty replay")
         return rng.integers(0, self.size, size=n)
+
+    def sample_prioritized(self, n: int, rng: np.random.Generator, beta: float) -> Prioritized:
+        """n rows drawn in proportion to their priorities, stratified: the total split into n
+        equal segments and one row drawn uniformly within each (Schaul et al., 2016, appendix
+        B.2.1), with importance weights (N P(i))^-beta normalised by the sample's largest, so
+        they only ever scale an update down."""
+        if self.tree is None:
+            raise ValueError("sample_prioritized needs a replay made with prioritized=True")
+        if self.size == 0:
+            raise ValueError("cannot sample from an empty replay")
+        total = self.tree.total
+        idx = self.tree.find((np.arange(n) + rng.random(n)) * (total / n))
+        weights = (self.size * self.tree.get(idx) / total) ** -beta
+        weights = (weights / weights.max()).astype(np.float32)
+        return Prioritized(idx, self.serial[idx].copy(), weights)
+
+    def set_priorities(self, rows: Prioritized, priorities: np.ndarray) -> int:
+        """New priorities for the rows of a sample; a slot written since it was drawn keeps its
+        new row's priority. Returns how many were set."""
+        assert self.tree is not None, "set_priorities needs a prioritized replay"
+        keep = self.serial[rows.idx] == rows.serial
+        values = np.asarray(priorities, np.float64)[keep]
+        self.tree.update(rows.idx[keep], values)
+        if values.size:
+            self.max_priority = max(self.max_priority, float(values.max()))
+        return int(keep.sum())
 
     def sample_recent(self, n: int, window: int, rng: np.random.Generator) -> Transitions:
         """n rows drawn uniformly from the last `window` written (0 or more than replay holds:
@@ -196,6 +244,10 @@ class JointReplay:
     def save(self, path: Path) -> None:
         arrays = {key: a[: self.size] for key, a in self._arrays(self.store)}
         arrays["meta"] = np.array([self.pos, self.size, self.added, self.capacity], np.int64)
+        if self.tree is not None:
+            arrays["priority"] = self.tree.get(np.arange(self.size))
+            arrays["serial"] = self.serial[: self.size]
+            arrays["max_priority"] = np.array([self.max_priority])
         tmp = path.with_name(path.name + ".tmp.npz")
         np.savez(tmp, **arrays)  # type: ignore[arg-type]
         tmp.replace(path)  # like the checkpoint: never a half-written file under the real name
@@ -214,4 +266,19 @@ class JointReplay:
                     dst[:size] = f.default
                 else:
                     raise ValueError(f"{path}: no {key!r} array: not a replay of this run")
+            if self.tree is not None:
+                self._load_priorities(data, size)
         self.pos, self.size, self.added = pos, size, added
+
+    def _load_priorities(self, data: Any, size: int) -> None:
+        """The saved priorities; a file saved without them (uniform replay) gives every row
+        the starting p_max, as new rows get."""
+        self.tree = SumTree(self.capacity)
+        self.serial[:] = -1
+        if "priority" in data:
+            self.max_priority = float(data["max_priority"][0])
+            self.tree.update(np.arange(size), data["priority"])
+            self.serial[:size] = data["serial"]
+        else:
+            self.max_priority = 1.0
+            self.tree.update(np.arange(size), self.max_priority)

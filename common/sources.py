@@ -4,7 +4,8 @@ Every transition goes to every source. Each source says whether an update may dr
 hands out the update's rows, and bounds how far the workers may run ahead: they are granted
 credit up to the smallest such limit of the run's sources (LearnerCore.insert_limit), so no
 source is flooded beyond what it can use. `ReplaySource` serves the off-policy teams: uniform
-replay held at a samples-per-insert rate, the way Reverb's rate limiter does. `RolloutSource`
+(or prioritized) replay held at a samples-per-insert rate, the way Reverb's rate limiter does.
+`RolloutSource`
 serves one on-policy team: a queue of fresh transitions with a staleness bound, each batch
 used for the team's epochs and then dropped.
 """
@@ -16,16 +17,23 @@ import threading
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from marl_zenoh.config import RunConfig
-from marl_zenoh.replay import JointReplay, Transitions, concat, select
+from marl_zenoh.replay import JointReplay, Prioritized, Transitions, concat, select
 from marl_zenoh.specs import EnvSpec
 
-Draw = tuple[Transitions, Transitions | None]
-"""One update's rows: the batch, and the latest transitions where a team infers policies."""
+
+class Draw(NamedTuple):
+    """One update's rows."""
+
+    batch: Transitions
+    recent: Transitions | None
+    """The latest transitions, where a team infers policies."""
+    rows: Prioritized | None
+    """With replay.prioritized: the batch's slots and importance weights."""
 
 
 class Prefetcher:
@@ -58,12 +66,18 @@ class ReplaySource:
     team to train from it (only on-policy or fixed kinds), data is only counted, not stored,
     and workers run free of its ratio.
 
+    replay.prioritized: batches are drawn in proportion to the rows' priorities, with
+    importance weights at beta (beta_at), and `prioritize` writes the update's TD errors back.
+    With prefetching the next batch is drawn while an update runs, so an update's priorities
+    reach the tree after the next batch was drawn and steer the one after it: a lag of one
+    update (without prefetching, none). The sum tree is locked with the replay.
+
     `infers`: also draw batch_size rows of the last algo.infer_window transitions, for the
     teams that infer the others' policies."""
 
     def __init__(self, cfg: RunConfig, spec: EnvSpec, trains: bool, infers: bool):
         self.cfg, self.trains, self.infers = cfg, trains, infers
-        self.replay = JointReplay(spec, cfg.replay.capacity)
+        self.replay = JointReplay(spec, cfg.replay.capacity, trains and cfg.replay.prioritized)
         self.rng = np.random.default_rng(cfg.seed + 2)
         self.inserted = 0
         # Where the replay now held began filling: the ratio counts from here. Zero, unless a
@@ -81,9 +95,30 @@ class ReplaySource:
 
     def sample(self) -> Draw:
         n, rng = self.cfg.algo.batch_size, self.rng
-        batch = self.replay.sample(n, rng)
+        rows = None
+        if self.replay.tree is not None:
+            rows = self.replay.sample_prioritized(n, rng, self.beta_at(self.inserted))
+            batch = self.replay.gather(rows.idx)
+        else:
+            batch = self.replay.sample(n, rng)
         window = self.cfg.algo.infer_window
-        return batch, self.replay.sample_recent(n, window, rng) if self.infers and window else None
+        recent = self.replay.sample_recent(n, window, rng) if self.infers and window else None
+        return Draw(batch, recent, rows)
+
+    def beta_at(self, env_steps: int) -> float:
+        """The importance weights' exponent after `env_steps` of the run: replay.beta rising
+        linearly to 1 over replay.beta_steps."""
+        rc = self.cfg.replay
+        progress = min(env_steps / rc.beta_steps, 1.0) if rc.beta_steps else 1.0
+        return rc.beta + (1.0 - rc.beta) * progress
+
+    def prioritize(self, rows: Prioritized, td_error: np.ndarray) -> None:
+        """The drawn rows' new priorities, (|TD error| + epsilon)^alpha; a row overwritten
+        since it was drawn keeps its own."""
+        rc = self.cfg.replay
+        priorities = (np.abs(td_error.astype(np.float64)) + rc.epsilon) ** rc.alpha
+        with self.lock:
+            self.replay.set_priorities(rows, priorities)
 
     def draw(self) -> Draw:
         return self.prefetcher.take() if self.prefetcher is not None else self.sample()

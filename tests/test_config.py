@@ -35,7 +35,11 @@ def test_int_accepted_for_float_but_not_the_reverse() -> None:
     [
         ({"algo": {"lrr": 1}}, r"unknown key 'algo.lrr' \(no key of \[algo\] is close; Algo"),
         ({"nonsense": {}}, r"unknown key 'nonsense' \(known: algo, env, eval, learner, replay,"),
-        ({"replay": {"size": 9}}, r"unknown key 'replay.size' \(known in \[replay\]: capacity\)$"),
+        (
+            {"replay": {"size": 9}},
+            r"unknown key 'replay.size' \(known in \[replay\]: alpha, beta, beta_steps, capacity, "
+            r"epsilon, prioritized\)$",
+        ),
         ({"algo": 3}, r"\[algo\] must be a table"),
         ({"algo": {"gamma": 1.5}}, r"gamma must be in \[0, 1\]"),
         ({"algo": {"hidden": 0}}, r"hidden must be > 0"),

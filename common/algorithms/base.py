@@ -43,6 +43,11 @@ class Batch(NamedTuple):
     recent: Batch | None = None
     """The latest transitions, where a team infers the others' policies (algo.infer_window):
     what the approximations learn from."""
+    weights: torch.Tensor | None = None
+    """replay.prioritized: each joint transition's importance weight [B], by which its rows'
+    critic (or Q) loss terms are weighed; and a kind that reports TD errors sets its
+    TeamLearner.td_error in the update. None: uniform replay, every weight 1 (the plain mean,
+    computed as before)."""
 
 
 BATCH_FIELDS = tuple(f for f in FIELDS if f.tensor is not None)
@@ -70,7 +75,8 @@ def select_rows(batch: Batch, rows: torch.Tensor) -> Batch:
     for f in BATCH_FIELDS:
         column = getattr(batch, f.name)
         values[f.name] = tuple(x[rows] for x in column) if f.per_agent else column[rows]
-    return Batch(**values, next_policy={})
+    weights = None if batch.weights is None else batch.weights[rows]
+    return Batch(**values, next_policy={}, weights=weights)
 
 
 Params = list[dict[str, np.ndarray]]
@@ -208,6 +214,12 @@ class TeamLearner(ABC):
     """Training for one team in the learner."""
 
     trainable: ClassVar[bool] = True
+    reports_td_error: ClassVar[bool] = False
+    """Whether `update`, given a batch with importance weights (Batch.weights), sets td_error:
+    what replay.prioritized needs of every team that trains from replay."""
+    td_error: torch.Tensor | None = None
+    """|TD error| of each joint transition of the last weighted batch [B], detached: the mean
+    over the team's critics (each member's, each twin's) of |Q(x, a) - y|."""
 
     def __init__(self, spec: EnvSpec, team: Team, seed: int, device: torch.device):
         check_options(team)

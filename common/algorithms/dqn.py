@@ -44,9 +44,12 @@ from marl_zenoh.algorithms.base import (
 from marl_zenoh.algorithms.training import (
     lr_scale,
     optimizer_step,
+    row_errors,
     scaled_lrs,
     soft_update,
     stacked,
+    td_error,
+    weighted_mean,
 )
 from marl_zenoh.config import AlgoConfig, ConfigError, bounded
 from marl_zenoh.networks import agent_groups, mlp
@@ -163,21 +166,29 @@ def q_loss(
     y: torch.Tensor,
     segments: Sequence[int],
     hysteresis: float = 1.0,
+    weights: torch.Tensor | None = None,
+    errors: list[torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """Huber(Q_c(o, a_c) - y_c) (delta 1), averaged over the batch and the components.
+    """Huber(Q_c(o, a_c) - y_c) (delta 1), averaged over the batch and the components (each
+    row weighed by `weights`, one per joint transition, where given: prioritized replay).
 
     Huber rather than the square, as in DQN (Mnih et al., 2015): early targets are far off and
     a squared error's gradient grows with them; within 1 of the target it is the square's.
     `y` enters as a constant: the loss moves only the online network. With `hysteresis` < 1,
     the terms whose target lies below Q weigh that much (hysteretic Q-learning: Matignon et
     al., 2007; Omidshafiei et al., 2017): values fall slowly and rise at full speed.
+    `errors`: |Q_c - y_c| averaged over the components, per member and joint transition
+    ([members, B]), is appended to it.
     """
     q_a = taken(q, act, segments)
     y = y.detach()
     per = F.smooth_l1_loss(q_a, y, reduction="none")
     if hysteresis != 1.0:
         per = per * torch.where(y < q_a.detach(), hysteresis, 1.0)
-    loss = per.mean()
+    loss = weighted_mean(per, weights)
+    if errors is not None:
+        rows = len(q_a) if weights is None else len(weights)
+        errors.append(row_errors((q_a - y).abs().mean(dim=-1), rows))
     return loss, {"q_loss": loss.item(), "q": q_a.mean().item(), "target": y.mean().item()}
 
 
@@ -193,7 +204,10 @@ def _per_member(spec: EnvSpec, groups: Sequence[Sequence[int]], cfg: AlgoConfig)
 
 class DQN(TeamLearner):
     """Q networks, their targets and optimisers for one team's agents; `update` is one double
-    DQN step for every member."""
+    DQN step for every member. Prioritized replay: td_error is the mean over the members' Q
+    networks (and a MultiDiscrete action's components) of |Q(o, a) - y|."""
+
+    reports_td_error = True
 
     def __init__(self, spec: EnvSpec, team: Team, seed: int, device: torch.device | str = "cpu"):
         super().__init__(spec, team, seed, torch.device(device))
@@ -238,8 +252,11 @@ class DQN(TeamLearner):
         """The online network's greedy one-hot action on o, per member."""
         return self._greedy(self.q, batch.obs)
 
-    def loss(self, group: int, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
-        """The Q loss of one group, its members' transitions stacked on the batch axis."""
+    def loss(
+        self, group: int, batch: Batch, errors: list[torch.Tensor] | None = None
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """The Q loss of one group, its members' transitions stacked on the batch axis
+        (`errors`: q_loss's)."""
         members = self.groups[group]
         lead = members[0]
         segments = self.spec.agents[lead].segments
@@ -256,7 +273,8 @@ class DQN(TeamLearner):
                 segments,
             )
         q = self.online(lead)(stacked(batch.obs, members))
-        return q_loss(q, stacked(batch.act, members), y, segments, self.cfg.hysteresis)
+        act = stacked(batch.act, members)
+        return q_loss(q, act, y, segments, self.cfg.hysteresis, batch.weights, errors)
 
     def update(
         self, batch: Batch, next_actions: Sequence[torch.Tensor], current: CurrentActions
@@ -264,11 +282,13 @@ class DQN(TeamLearner):
         """One step for every group; the others' actions are not needed (independent
         learners)."""
         metrics: dict[str, float] = {}
+        errors: list[torch.Tensor] | None = [] if batch.weights is not None else None
         for g, members in enumerate(self.groups):
-            loss, m = self.loss(g, batch)
+            loss, m = self.loss(g, batch, errors)
             params = self.online(members[0]).parameters()
             m["q_grad"] = optimizer_step(self.opts[g], loss, params, self.cfg.grad_clip)
             metrics.update({f"{self.labels[g]}/{k}": v for k, v in m.items()})
+        self.td_error = td_error(errors) if errors else None
         soft_update(self.target_q, self.q, self.cfg.tau)
         self.updates += 1
         metrics["lr_scale"] = self.scale

@@ -48,6 +48,7 @@ from marl_zenoh.algorithms.training import (
     scaled_lrs,
     soft_update,
     stacked,
+    td_error,
 )
 from marl_zenoh.config import AlgoConfig, ConfigError, bounded
 from marl_zenoh.exploration import categorical_entropy_target
@@ -332,7 +333,11 @@ def target_entropy(spec: EnvSpec, agent: int, scale: float) -> float:
 
 class SAC(TeamLearner):
     """Actors, twin critics, their targets and temperatures of one team's agents; `update` is
-    one SAC step for each of them."""
+    one SAC step for each of them. Prioritized replay: the critics' losses weigh each row by its
+    importance weight (the actor's and temperature's stay unweighted, as maddpg's actors), and
+    td_error is the mean of |Q - y| over every member's twin critics."""
+
+    reports_td_error = True
 
     def __init__(self, spec: EnvSpec, team: Team, seed: int, device: torch.device | str = "cpu"):
         super().__init__(spec, team, seed, torch.device(device))
@@ -420,6 +425,7 @@ class SAC(TeamLearner):
                 nxt[i] = a
         others = current() if cfg.others_actions == "current" else batch.act
         metrics: dict[str, float] = {}
+        errors: list[torch.Tensor] | None = [] if batch.weights is not None else None
         for g, members in enumerate(self.groups):
             lead, label = members[0], self.labels[g]
             alpha = self.log_alphas[g].detach().exp()
@@ -429,7 +435,7 @@ class SAC(TeamLearner):
             pairs = zip(critic_groups(self.critics), self.critic_opts, strict=True)
             for j, (critics, opts) in enumerate(pairs):
                 critic = self._critic(critics, lead)
-                loss, m = critic_loss(members, batch, critic, y, self.seen)
+                loss, m = critic_loss(members, batch, critic, y, self.seen, errors)
                 m["critic_grad"] = optimizer_step(opts[g], loss, critic.parameters(), cfg.grad_clip)
                 suffix = f"{j + 1}" if j else ""
                 metrics.update({f"{label}/{k}{suffix}": v for k, v in m.items()})
@@ -447,6 +453,7 @@ class SAC(TeamLearner):
             m["alpha"] = float(self.log_alphas[g].detach().exp())
             metrics.update({f"{label}/{k}": v for k, v in m.items()})
         soft_update(self.target_critics, self.critics, cfg.tau)
+        self.td_error = td_error(errors) if errors else None
         self.updates += 1
         metrics["lr_scale"] = self.scale
         return metrics

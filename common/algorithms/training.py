@@ -1,6 +1,7 @@
 """Training helpers the learning kinds share: a group's tensors on one batch axis, a critic's
-inputs and squared-error loss, the soft target update, the learning-rate schedule and one
-clipped optimiser step (each kind's module imports the ones it uses).
+inputs and squared-error loss (weighted, and its TD errors kept, under prioritized replay), the
+soft target update, the learning-rate schedule and one clipped optimiser step (each kind's
+module imports the ones it uses).
 
 Owned by no kind: a kind's module imports these, and this module imports no kind's.
 """
@@ -39,12 +40,41 @@ def critic_loss(
     critic: nn.Module,
     y: torch.Tensor,
     seen: Mapping[int, Sequence[int]],
+    errors: list[torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """(Q_i(x, a) - y_i)^2 on the actions that were taken, averaged over the members."""
+    """(Q_i(x, a) - y_i)^2 on the actions that were taken, averaged over the members (each
+    row weighed by batch.weights, where set). `errors`: |Q_i - y_i| per member and joint
+    transition ([members, B], row_errors) is appended to it."""
     x = critic_view(members, seen, lambda _i, k: batch.obs[k])
     q = critic(x, critic_view(members, seen, lambda _i, k: batch.act[k]))
-    loss = torch.mean((q - y) ** 2)
+    loss = weighted_mean((q - y) ** 2, batch.weights)
+    if errors is not None:
+        errors.append(row_errors(q - y, len(batch.obs[0])))
     return loss, {"critic_loss": loss.item(), "q": q.mean().item(), "target": y.mean().item()}
+
+
+def weighted_mean(terms: torch.Tensor, weights: torch.Tensor | None) -> torch.Tensor:
+    """The mean of a loss's terms, [members * B] or [members * B, C] (members stacked on the
+    batch axis), each weighed by its joint transition's importance weight (Batch.weights,
+    [B]); None: the plain mean."""
+    if weights is None:
+        return terms.mean()
+    w = weights.to(terms.dtype).repeat(terms.shape[0] // weights.shape[0])
+    return (w.view(-1, *[1] * (terms.dim() - 1)) * terms).mean()
+
+
+def row_errors(delta: torch.Tensor, rows: int) -> torch.Tensor:
+    """|delta| of the members stacked on the batch axis ([members * rows]) as [members, rows]:
+    each member's TD error per joint transition, detached, in float32."""
+    return delta.detach().abs().float().reshape(-1, rows)
+
+
+def td_error(parts: Sequence[torch.Tensor]) -> torch.Tensor:
+    """A team's |TD error| per joint transition [B] from its critics' ([k, B] each, k critics
+    or members): their mean. The mean, not the max, so that one critic whose values are still
+    far off (a member whose reward is on another scale, a twin) does not set every row's
+    priority, and a row is replayed by how much it surprises the team's critics on average."""
+    return torch.cat(list(parts)).mean(dim=0)
 
 
 def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:

@@ -1,6 +1,8 @@
 """The critic step of an update: every critic (each twin's, with MATD3) regressed on its target
 y_i, one group at a time or, with the critics stacked (algo.batch_critics), all in one pass that
-gives the same targets, losses and per-critic gradient clipping."""
+gives the same targets, losses and per-critic gradient clipping. Under prioritized replay each
+row's loss term weighs its importance weight (Batch.weights) and every critic's |TD error| per
+row is kept for its priority."""
 
 from __future__ import annotations
 
@@ -12,7 +14,7 @@ from torch import nn
 from marl_zenoh.algorithms.base import Batch
 from marl_zenoh.algorithms.maddpg.losses import backup, critic_input, critic_target, next_picker
 from marl_zenoh.algorithms.maddpg.settings import MADDPGConfig
-from marl_zenoh.algorithms.training import critic_loss, optimizer_step
+from marl_zenoh.algorithms.training import critic_loss, optimizer_step, row_errors
 from marl_zenoh.networks import Critic, CriticStack
 
 
@@ -30,24 +32,26 @@ def critic_step(
     opts: Sequence[Sequence[torch.optim.Optimizer]],
     stack: CriticStack | None,
     target_stack: CriticStack | None,
+    errors: list[torch.Tensor] | None = None,
 ) -> dict[str, float]:
     """One step of every critic; its metrics per group (labels[g]), a twin's suffixed 2.
 
     critics[j][g], targets[j][g], opts[j][g]: twin j's critic of group g (its lead member's),
     that critic's target and optimiser. With `stack` (and `target_stack`) the critics run
-    stacked, critic n = twin * G + g.
+    stacked, critic n = twin * G + g. `errors`: every critic's |Q - y| per member and joint
+    transition is appended to it ([members, B] tensors).
     """
     if stack is not None:
         assert target_stack is not None
         return _stacked_critics(batch, next_actions, inferred, cfg, groups, seen, labels,
-                                len(critics), opts, stack, target_stack)  # fmt: skip
+                                len(critics), opts, stack, target_stack, errors)  # fmt: skip
     metrics: dict[str, float] = {}
     for g, members in enumerate(groups):
         y = critic_target(members, batch, [twin[g] for twin in targets], list(next_actions),
                           seen, cfg.gamma, inferred)  # fmt: skip
         for j, (twin, twin_opts) in enumerate(zip(critics, opts, strict=True)):
             critic = twin[g]
-            loss, m = critic_loss(members, batch, critic, y, seen)
+            loss, m = critic_loss(members, batch, critic, y, seen, errors)
             m["critic_grad"] = optimizer_step(
                 twin_opts[g], loss, critic.parameters(), cfg.grad_clip
             )
@@ -68,6 +72,7 @@ def _stacked_critics(
     opts: Sequence[Sequence[torch.optim.Optimizer]],
     stack: CriticStack,
     target_stack: CriticStack,
+    errors: list[torch.Tensor] | None,
 ) -> dict[str, float]:
     """The loop's critic step (critic_target, critic_loss, optimizer_step per critic) with
     every critic in one stacked pass: the same targets, losses and per-critic clipping."""
@@ -87,7 +92,14 @@ def _stacked_critics(
     x = torch.stack([critic_input(m, seen, lambda _i, k: batch.obs[k],
                                   lambda _i, k: batch.act[k]) for m in groups])  # fmt: skip
     q = stack(per_twin(x))
-    losses = ((q - per_twin(y)) ** 2).mean(dim=1)
+    squared = (q - per_twin(y)) ** 2
+    if batch.weights is None:
+        losses = squared.mean(dim=1)
+    else:  # each stacked row its transition's weight, the members' rows in turn
+        w = batch.weights.to(squared.dtype).repeat(squared.shape[1] // len(batch.weights))
+        losses = (squared * w).mean(dim=1)
+    if errors is not None:  # [critic, members * B] -> [critic * members, B]
+        errors.append(row_errors(q - per_twin(y), len(batch.obs[0])))
     stack.zero_grad()
     losses.sum().backward()
     stack.grads_to_critics()

@@ -33,7 +33,13 @@ from marl_zenoh.algorithms.maddpg.inference import (
 )
 from marl_zenoh.algorithms.maddpg.losses import group_actions
 from marl_zenoh.algorithms.maddpg.settings import MADDPGConfig
-from marl_zenoh.algorithms.training import critic_groups, lr_scale, scaled_lrs, soft_update
+from marl_zenoh.algorithms.training import (
+    critic_groups,
+    lr_scale,
+    scaled_lrs,
+    soft_update,
+    td_error,
+)
 from marl_zenoh.networks import (
     Actor,
     Critic,
@@ -77,7 +83,15 @@ class MADDPG(TeamLearner):
     kind's target actor, random, scripted, frozen: Batch.next_policy) "kl", the true
     KL(pi_j || mu_hat'_ij) for a categorical agent, or "action_mse", the mean squared distance
     between mu_hat'_ij's mean and a deterministic Box policy's action.
+
+    Prioritized replay (Batch.weights set): every critic's loss weighs each row by its
+    importance weight, and td_error is the mean of |Q - y| over the team's critics (each
+    member's, MATD3's twins too). The actor losses stay unweighted: the weights correct the TD
+    updates' bias, which is what Schaul et al. (2016) weigh, and an actor is fitted to its
+    critic on whichever states are drawn.
     """
+
+    reports_td_error = True
 
     def __init__(self, spec: EnvSpec, team: Team, seed: int, device: torch.device | str = "cpu"):
         super().__init__(spec, team, seed, torch.device(device))
@@ -259,14 +273,16 @@ class MADDPG(TeamLearner):
             )
             outside = current() if len(self.members) < self.spec.n_agents else batch.act
             acts = [mine[i] if i in self.pos else outside[i] for i in range(self.spec.n_agents)]
+        errors: list[torch.Tensor] | None = [] if batch.weights is not None else None
         metrics.update(
             critic_step(
                 batch, next_actions, inferred, cfg=cfg, groups=self.groups, seen=self.seen,
                 labels=self.labels, critics=self._leads(self.critics),
                 targets=self._leads(self.target_critics), opts=self.critic_opts,
-                stack=self.stack, target_stack=self.target_stack,
+                stack=self.stack, target_stack=self.target_stack, errors=errors,
             )
         )  # fmt: skip
+        self.td_error = td_error(errors) if errors else None
         if update_actors:
             m, self.stepped = actor_step(
                 batch, acts, cfg=cfg, groups=self.groups, seen=self.seen, actors=self.sub_of,
