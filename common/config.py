@@ -13,6 +13,7 @@ import dataclasses
 import difflib
 import json
 import math
+import re
 import tomllib
 import types
 import typing
@@ -28,6 +29,8 @@ from marl_zenoh.overrides import merge_override, parse_override
 # The most sub-policies per agent: the index travels in one byte and every sub-policy's
 # parameters in each weights message.
 MAX_ENSEMBLE = 64
+# A named function ("package.module:function"), for the fields whose metadata says "named".
+NAMED = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*")
 
 
 def bounded(
@@ -134,6 +137,20 @@ class AlgoConfig:
     epsilon_decay_steps: int = bounded(50_000, ge=0)
     """... reached after this many env steps of the whole run ..."""
     epsilon_decay: str = bounded("linear", choices=("linear", "exponential"))
+    """... along a "linear" or "exponential" path."""
+    expert: str = field(default="", metadata={"named": True})
+    """A hand-written policy that guides early training: "package.module:function", called like
+    a scripted team's function (one observation in, one action out as the env takes it). While
+    exploring, each env's step takes the expert's actions for the whole team instead of the
+    kind's with probability `expert_start`, decaying to `expert_final` over
+    `expert_decay_steps` env steps of the run along `expert_decay`'s path; "" none."""
+    expert_start: float = bounded(0.5, ge=0, le=1)
+    """The chance of the expert's actions at the start ..."""
+    expert_final: float = bounded(0.0, ge=0, le=1)
+    """... and at the end of the schedule ..."""
+    expert_decay_steps: int = bounded(50_000, ge=0)
+    """... reached after this many env steps of the whole run (0: expert_start for ever) ..."""
+    expert_decay: str = bounded("linear", choices=("linear", "exponential"))
     """... along a "linear" or "exponential" path."""
     lr_final_fraction: float = bounded(1.0, gt=0)
     """Learning rates decay linearly to this fraction of their start value ..."""
@@ -404,6 +421,8 @@ def check_value(name: str, value: Any, hint: Any, bounds: Mapping[str, Any] | No
         raise ConfigError(f"{name} must be >= {bounds['ge']}, got {value!r}")
     if "le" in bounds and value > bounds["le"]:
         raise ConfigError(f"{name} must be at most {bounds['le']}, got {value!r}")
+    if bounds.get("named") and value and not NAMED.fullmatch(value):
+        raise ConfigError(f"{name} must look like 'package.module:function', got {value!r}")
     choices = registry.names(trainable=True) if name == "algo.name" else bounds.get("choices")
     if choices and value not in choices:
         shown = ", ".join(c if c else '"" (the default)' for c in choices)
@@ -483,6 +502,9 @@ def _build_team(name: str, data: Any, roster: Mapping[str, Any]) -> TeamConfig:
             declared = f"kind {kind}'s settings, {settings.__name__}, declare them"
             raise unknown_key(f"{where}.{key}", known, where, declared)
         algo[key] = check_value(f"{where}.{key}", value, hints[key], field_bounds(settings)[key])
+    if algo.get("expert") and not registry.get(kind).trainable:
+        raise ConfigError(f"{where}.expert: kind {kind} learns nothing for an expert to guide; "
+                          "algo.expert is for teams of a kind that trains")  # fmt: skip
     return TeamConfig(tuple(agents), kind, algo=types.MappingProxyType(algo), **own)
 
 

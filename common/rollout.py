@@ -15,6 +15,7 @@ from marl_zenoh import wire
 from marl_zenoh.algorithms.base import Params, SubPolicies, TeamPolicy
 from marl_zenoh.algorithms.kinds import policy_for
 from marl_zenoh.config import ConfigError, EnvConfig
+from marl_zenoh.exploration import Experts
 from marl_zenoh.replay import Field, Transitions, blank, build, concat, select
 from marl_zenoh.roster import Team
 from marl_zenoh.specs import AgentSpec, EnvSpec, flatten_obs, left_mid_episode, make_env
@@ -51,9 +52,12 @@ def joint_policy(
     run_seed: int, spec: EnvSpec, teams: list[Team], role: str, sub_policy: int | None = None
 ) -> JointPolicy:
     """Every team's policy for a process acting in `role` (see acting_seeds): the one way
-    every role builds its joint policy."""
+    every role builds it. Its experts (algo.expert) load at once unless it is EVALUATE's."""
     own, shared = acting_seeds(run_seed, role)
-    return JointPolicy(spec, teams, own, sub_policy=sub_policy, run_seed=shared)
+    policy = JointPolicy(spec, teams, own, sub_policy=sub_policy, run_seed=shared)
+    if role != EVALUATE:
+        policy.experts.load()
+    return policy
 
 
 class JointPolicy:
@@ -75,6 +79,8 @@ class JointPolicy:
         self.policies: list[TeamPolicy] = [
             policy_for(spec, team, team_seed(seed, j)) for j, team in enumerate(teams)
         ]
+        seeds = [team_seed(seed, j) for j in range(len(teams))]
+        self.experts = Experts(teams, self.policies, seeds)  # algo.expert, loaded on first use
         if run_seed is not None:  # the seed all of a run's workers share (TeamPolicy)
             for j, policy in enumerate(self.policies):
                 policy.shared_seed = team_seed(run_seed, j)
@@ -116,10 +122,11 @@ class JointPolicy:
         self.version = version
 
     def act(self, obs: list[np.ndarray], explore: bool) -> list[np.ndarray]:
-        """Stored actions [K, act_dim_i] for every agent, from its team's policy."""
+        """Stored actions [K, act_dim_i] for every agent, from its team's policy or expert."""
         out: list[np.ndarray] = [np.empty(0)] * self.spec.n_agents
-        for team, policy in zip(self.teams, self.policies, strict=True):
-            actions = policy.act([obs[i] for i in team.members], explore)
+        for j, (team, policy) in enumerate(zip(self.teams, self.policies, strict=True)):
+            own = [obs[i] for i in team.members]
+            actions = self.experts.apply(j, own, policy.act(own, explore), explore)
             for i, a in zip(team.members, actions, strict=True):
                 out[i] = a
         return out
@@ -133,7 +140,7 @@ class JointPolicy:
             p.set_progress(env_steps)
 
     def exploration(self) -> dict[str, dict[str, float]]:
-        return {t.name: p.exploration() for t, p in zip(self.teams, self.policies, strict=True)}
+        return self.experts.metrics()
 
 
 def env_seeds(seed: int, worker: str, n: int) -> list[int]:

@@ -197,6 +197,19 @@ class TeamPolicy(ABC):
         sub-policy each row acted with. Nothing by default."""
         return {}
 
+    def substituted(  # noqa: B027 (a hook)
+        self,
+        obs: Sequence[np.ndarray],
+        chosen: Sequence[np.ndarray],
+        taken: Sequence[np.ndarray],
+        rows: np.ndarray,
+    ) -> None:
+        """The last `act` chose `chosen` and the env takes `taken` instead in `rows` (a boolean
+        mask over envs; algo.expert's actions, stored form, per member): a kind whose recorded
+        extras or own counts follow the action makes them follow the one taken (ppo's logp,
+        the table kinds' ucb1 counts). Nothing by default: what the other kinds record (the
+        sub-policy that acted) holds for any action."""
+
 
 @runtime_checkable
 class SubPolicies(Protocol):

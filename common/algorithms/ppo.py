@@ -256,6 +256,24 @@ class SampledActors(TeamPolicy):
     def recorded(self) -> dict[str, list[np.ndarray]]:
         return {"logp": self.logp} if self.logp else {}
 
+    def substituted(
+        self,
+        obs: Sequence[np.ndarray],
+        chosen: Sequence[np.ndarray],
+        taken: Sequence[np.ndarray],
+        rows: np.ndarray,
+    ) -> None:
+        """An expert's action taken in `rows` carries the acting policy's log-probability of
+        that action, so the learner's ratio pi / pi_b starts at 1 on it as on the policy's own
+        (the clip then bounds how far one iteration moves toward it)."""
+        if not self.logp:
+            return
+        with torch.no_grad():
+            for actor, o, a, logp in zip(self.actors, obs, taken, self.logp, strict=True):
+                assert isinstance(actor, StochasticActor)
+                raw = actor(torch.from_numpy(np.asarray(o[rows], np.float32)))
+                logp[rows] = actor.log_prob(raw, torch.from_numpy(a[rows])).numpy()
+
 
 class PPO(TeamLearner):
     """The learner of an ippo or mappo team: trained by `learn_from` on the rollout queue's

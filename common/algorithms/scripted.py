@@ -16,13 +16,14 @@ from marl_zenoh.roster import Team
 from marl_zenoh.specs import EnvSpec
 
 
-def load_function(path: str, where: str) -> Callable[[np.ndarray], Any]:
-    """'package.module:function' imported; a one-line ConfigError if it does not import."""
+def load_function(path: str, where: str, key: str = "function") -> Callable[[np.ndarray], Any]:
+    """'package.module:function' imported, named by `where`.`key` (a scripted team's function,
+    an expert); a one-line ConfigError if it does not import."""
     module_name, _, name = path.partition(":")
     if not module_name or not name:
-        raise ConfigError(f"{where}: function {path!r} must look like 'package.module:function'")
+        raise ConfigError(f"{where}: {key} {path!r} must look like 'package.module:function'")
     try:
-        fn = getattr(consent.import_named(module_name, path, f"{where}.function = {path!r}"), name)
+        fn = getattr(consent.import_named(module_name, path, f"{where}.{key} = {path!r}"), name)
     except consent.CodeRefused:
         raise
     except Exception as e:  # an import runs arbitrary module code: any error is the user's

@@ -238,6 +238,22 @@ class TablePolicy(TeamPolicy):
             out.append(one_hot(a, agent.act_dim))
         return out
 
+    def substituted(
+        self,
+        obs: Sequence[np.ndarray],
+        chosen: Sequence[np.ndarray],
+        taken: Sequence[np.ndarray],
+        rows: np.ndarray,
+    ) -> None:
+        """ucb1: the worker's own counts hold the action taken (an expert's), as the learner's
+        will once it has learned from the transition."""
+        if self.cfg.exploration != "ucb1":
+            return
+        for m, (agent, o, c, t) in enumerate(zip(self.agents, obs, chosen, taken, strict=True)):
+            s = state_index(agent, o[rows])
+            np.add.at(self.local[m], (s, np.argmax(c[rows], axis=-1)), -1.0)
+            np.add.at(self.local[m], (s, np.argmax(t[rows], axis=-1)), 1.0)
+
     def _ucb(self, m: int, s: np.ndarray) -> np.ndarray:
         n = self.tables[m]["count"][s] + self.local[m][s]
         total = np.maximum(n.sum(axis=-1, keepdims=True), 1.0)
