@@ -70,7 +70,8 @@ def gymnasium_space(space: Any) -> Any:
 def world_views(world: Any, envs: Any) -> dict[int, Any]:
     """Env j of a VMAS batch in mpe2's names, for each j in `envs`: an object whose
     `world.agents` and `world.landmarks` carry `state.p_pos`, `size`, `adversary`, `goal_a` and
-    `goal_b` (where the scenario has them), so evaluation's task measures read a VMAS env as they read an mpe2 one."""
+    `goal_b` (where the scenario has them), so evaluation's task measures read a VMAS env as
+    they read an mpe2 one."""
     entities = [*world.agents, *world.landmarks]
     pos = [e.state.pos.detach().cpu().numpy() for e in entities]
     index = {id(e): i for i, e in enumerate(entities)}
