@@ -6,12 +6,13 @@ is the maximin mixed strategy of the matrix Q(s, ., .), V(s) that matrix's value
 
     pi(s) = argmax_pi min_o sum_a pi(a) Q(s, a, o),   V(s) = max_pi min_o sum_a pi(a) Q(s, a, o)
 
-solved per state as a linear program (scipy's linprog, HiGHS), or directly where the matrix
-has a saddle point in pure strategies (then every action whose worst case is the value is
-optimal, and pi shares itself among them; an unvisited state's equal values give the uniform
-policy). Each transition moves Q(s, a, o) <- (1 - alpha) Q(s, a, o) + alpha (r + gamma^m V(s')),
-without the bootstrap at a termination; a state whose Q changed is solved again when its V or
-pi is next wanted, so a state is solved at most once per change. It acts by sampling pi.
+solved per state as a linear program (simplex_maximin, a small dense simplex), or directly
+where the matrix has a saddle point in pure strategies (then every action whose worst case is
+the value is optimal, and pi shares itself among them; an unvisited state's equal values give
+the uniform policy). Each transition moves
+Q(s, a, o) <- (1 - alpha) Q(s, a, o) + alpha (r + gamma^m V(s')), without the bootstrap at a
+termination; a state whose Q changed is solved again when its V or pi is next wanted, so a
+state is solved at most once per change. It acts by sampling pi.
 
 Which game is zero-sum, and between whom, the env's factory says (marl_zenoh.envs: a
 `zero_sum` attribute naming the two sides, as the shipped soccer, matching pennies and
@@ -26,7 +27,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from scipy.optimize import linprog
 
 from marl_zenoh.algorithms.tabular import (
     TableLearner,
@@ -43,36 +43,53 @@ from marl_zenoh.roster import Team
 from marl_zenoh.specs import EnvSpec
 
 TOL = 1e-9
+PIVOTS = 1000  # Bland's rule ends long before: a 5 x 5 game takes a handful
 
 
 def maximin(payoff: np.ndarray) -> tuple[np.ndarray, float, bool]:
     """The row player's maximin mixed strategy of the zero-sum matrix game `payoff` [A, O]
     (the row player's gains), the game's value, and whether a linear program was solved (False:
-    a pure saddle point). Where the solver fails, the best pure action's security level."""
+    a pure saddle point)."""
     payoff = np.asarray(payoff, np.float64)
-    rows, cols = payoff.shape
     worst = payoff.min(axis=1)
     lower, upper = float(worst.max()), float(payoff.max(axis=0).min())
     if upper - lower <= TOL * max(1.0, abs(lower)):  # a saddle point in pure strategies
         best = worst >= lower - TOL * max(1.0, abs(lower))
         return best / best.sum(), lower, False
-    # Variables (pi_1 .. pi_A, v): maximise v subject to sum_a pi_a Q[a, o] >= v for every o,
-    # sum pi = 1, pi >= 0.
-    c = np.zeros(rows + 1)
-    c[-1] = -1.0
-    a_ub = np.hstack([-payoff.T, np.ones((cols, 1))])
-    a_eq = np.ones((1, rows + 1))
-    a_eq[0, -1] = 0.0
-    bounds = [(0.0, 1.0)] * rows + [(None, None)]
-    res = linprog(
-        c, A_ub=a_ub, b_ub=np.zeros(cols), A_eq=a_eq, b_eq=[1.0], bounds=bounds, method="highs"
-    )
-    if res.status != 0 or res.x is None:  # not seen: a bounded game always has a solution
-        best = worst >= lower
-        return best / best.sum(), lower, True
-    pi = np.clip(res.x[:rows], 0.0, None)
-    pi /= pi.sum()
+    pi = simplex_maximin(payoff)
     return pi, float((pi @ payoff).min()), True
+
+
+def simplex_maximin(payoff: np.ndarray) -> np.ndarray:
+    """The row player's maximin strategy of `payoff` [A, O] by the simplex method on a dense
+    tableau, Bland's rule against cycling (a state's 5 x 5 game in a fraction of a linear
+    solver's set-up time). With M = payoff shifted to entries >= 1, the column player's
+    program max 1.y s.t. M y <= 1, y >= 0 starts feasible at y = 0; at its optimum the slacks'
+    reduced costs are the row player's x with M^T x >= 1, and pi = x / sum(x)."""
+    rows, cols = payoff.shape
+    t = np.zeros((rows + 1, cols + rows + 1))
+    t[:rows, :cols] = payoff + (1.0 - payoff.min())
+    t[:rows, cols : cols + rows] = np.eye(rows)
+    t[:rows, -1] = 1.0
+    t[-1, :cols] = -1.0
+    basis = list(range(cols, cols + rows))
+    for _ in range(PIVOTS):
+        entering = np.flatnonzero(t[-1, :-1] < -TOL)
+        if not entering.size:
+            break
+        j = int(entering[0])
+        column = t[:rows, j]
+        ok = np.flatnonzero(column > TOL)  # never empty: M > 0 bounds the program
+        ratios = t[ok, -1] / column[ok]
+        tied = ok[ratios <= ratios.min() * (1.0 + TOL) + TOL]
+        i = int(min(tied, key=lambda k: basis[k]))
+        t[i] /= t[i, j]
+        factor = t[:, j].copy()
+        factor[i] = 0.0
+        t -= np.outer(factor, t[i])
+        basis[i] = j
+    x = np.clip(t[-1, cols : cols + rows], 0.0, None)
+    return x / x.sum()
 
 
 def opponents_of(spec: EnvSpec, team: Team) -> tuple[int, ...]:
