@@ -11,6 +11,8 @@ trained as team1_0 (self-play: both sides learn, team1_0 is kept), saved, and pl
 frozen team (kind frozen, its policy sampled as in training, without exploration) against
 team2_0: Random, the scripted `marl_zenoh.envs.soccer:hand_built_team2`, or a QLearning
 challenger trained against the frozen player for --challenger-steps and then played greedily.
+`--players exact` scores the game's exact minimax policy (benchmarks/soccer_exact.py) the same
+way, untrained: what the challenger bar allows.
 "won" is the share of decided games the player won (Littman's measure: a game also ends as a
 draw with probability 0.1 per step, and draws are counted apart); each figure is over --games
 games on fixed seeds. Littman trained 10^6 steps, with alpha decaying from 1 to 0.01 over them
@@ -35,6 +37,7 @@ from marl_zenoh.rollout import VectorEnv
 # Games end by a goal or the draw (0.1 per step); the cut at 100 steps almost never comes.
 BASE = config.from_dict({"env": {"name": "marl_zenoh.envs.soccer:parallel_env", "max_cycles": 100}})
 HAND_BUILT = "marl_zenoh.envs.soccer:hand_built_team2"
+EXACT = "soccer_exact:exact_team1"  # the exact minimax policy (benchmarks/soccer_exact.py)
 ALGO = {"gamma": 0.9}
 
 
@@ -82,16 +85,22 @@ PLAYERS = {
     "MM": (MinimaxQ, True),
     "QR": (QLearning, False),
     "QQ": (QLearning, True),
+    "exact": (None, False),  # not trained: the game's exact minimax policy, for the bar
 }
 
 
 def one_seed(seed: int, args: argparse.Namespace, folder: Path) -> dict[str, Any]:
     out: dict[str, Any] = {}
-    for name, (kind, self_play) in PLAYERS.items():
-        second = learner(kind, args.steps) if self_play else Random()
-        path, train_s = train(learner(kind, args.steps), second, args.steps, seed,
-                              folder / f"{name}_{seed}.pt")  # fmt: skip
-        player = Frozen(path, source="team1_0")
+    for name in args.players:
+        kind, self_play = PLAYERS[name]
+        if kind is None:
+            player: Any = Scripted(EXACT)
+            train_s = 0.0
+        else:
+            second = learner(kind, args.steps) if self_play else Random()
+            path, train_s = train(learner(kind, args.steps), second, args.steps, seed,
+                                  folder / f"{name}_{seed}.pt")  # fmt: skip
+            player = Frozen(path, source="team1_0")
         row: dict[str, Any] = {"train_s": train_s}
         row["random"] = play(player, Random(), args.games, 10_000 + seed)
         row["hand_built"] = play(player, Scripted(HAND_BUILT), args.games, 20_000 + seed)
@@ -111,7 +120,7 @@ def one_seed(seed: int, args: argparse.Namespace, folder: Path) -> dict[str, Any
 def table(results: dict[int, dict[str, Any]]) -> str:
     lines = ["player | vs random | vs hand-built | vs challenger | draws (random/hand/chall.)",
              "---|---|---|---|---"]  # fmt: skip
-    for name in PLAYERS:
+    for name in next(iter(results.values())):
         cells = []
         for opponent in ("random", "hand_built", "challenger"):
             won = [results[s][name][opponent]["won"] for s in results]
@@ -136,20 +145,25 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=300_000, help="training steps per player")
     p.add_argument("--challenger-steps", type=int, default=100_000)
     p.add_argument("--games", type=int, default=2000, help="games per score")
+    p.add_argument("--players", nargs="+", choices=list(PLAYERS), default=list(PLAYERS)[:4])
     p.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     args = p.parse_args()
     results: dict[int, dict[str, Any]] = {}
+
+    def write() -> None:
+        if args.out:
+            args.out.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()},
+                                            "results": results}, indent=1))  # fmt: skip
+
     with tempfile.TemporaryDirectory() as tmp:
         for seed in args.seeds:
             results[seed] = one_seed(seed, args, Path(tmp))
+            write()  # each seed as it ends
     print(
         f"\nseeds {args.seeds}, {args.steps} training steps, {args.challenger_steps} "
         f"challenger steps, {args.games} games per score; won: share of decided games\n"
     )
     print(table(results))
-    if args.out:
-        args.out.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()},
-                                        "results": results}, indent=1))  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -187,7 +187,7 @@ def exact_policy() -> tuple[np.ndarray, np.ndarray]:
     return solved["pi"], solved["pi2"]
 
 
-RNG = np.random.default_rng()
+RNG = np.random.default_rng(0)
 
 
 def _play(obs: np.ndarray, side: int) -> int:
