@@ -221,8 +221,9 @@ class ReplayConfig:
     prioritized: bool = False
     """Prioritized replay (Schaul et al., 2016) for the teams that train from replay: a row is
     drawn with probability p_i^alpha / sum_k p_k^alpha, p_i its last |TD error| (the mean
-    over every critic of every team trained on it) plus `epsilon`, new rows at the largest
-    priority so far; each row's critic loss weighs (N P(i))^-beta, over the batch's largest."""
+    over the teams trained on it of each one's mean over its critics) plus `epsilon`, new rows
+    at the largest priority so far; each row's critic loss weighs (N P(i))^-beta, over the
+    batch's largest."""
     alpha: float = bounded(0.6, ge=0)
     """How strongly priorities skew sampling: 0 is uniform."""
     beta: float = bounded(0.4, ge=0, le=1)
