@@ -16,8 +16,9 @@ way, untrained: what the challenger bar allows.
 "won" is the share of decided games the player won (Littman's measure: a game also ends as a
 draw with probability 0.1 per step, and draws are counted apart); each figure is over --games
 games on fixed seeds. Littman trained 10^6 steps, with alpha decaying from 1 to 0.01 over them
-and exploration 0.2; the budgets here are shorter (the defaults fit a few minutes per seed on
-one core) with the same schedules scaled to the budget.
+and exploration 0.2; the defaults are shorter, with the same schedules scaled to the budget,
+and far from converged: minimax-Q needs about 10^6 steps here (19,000 entries of Q(s, a, o)),
+and a challenger as many to find a player's exploits (docs/results.md runs 10^6 for both).
 """
 
 from __future__ import annotations
