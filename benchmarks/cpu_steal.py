@@ -62,7 +62,7 @@ def versions() -> dict[str, str]:
     from importlib import metadata
 
     out = {}
-    for name in ("mpe2", "pettingzoo", "torch", "numpy", "eclipse-zenoh"):
+    for name in ("mpe2", "vmas", "pettingzoo", "torch", "numpy", "eclipse-zenoh"):
         try:
             out[name] = metadata.version(name)
         except metadata.PackageNotFoundError:

@@ -96,6 +96,8 @@ def peer_classes() -> None:
 def peer_run(a: argparse.Namespace) -> int:
     """One BenchMARL run (in the peer's venv): MAPPO on the scenario until the budget, then a
     last evaluation; its curve to --out."""
+    from importlib import metadata
+
     import torch
     from benchmarl.algorithms import MappoConfig
     from benchmarl.environments import VmasTask
@@ -140,6 +142,8 @@ def peer_run(a: argparse.Namespace) -> int:
         "torch_threads": torch.get_num_threads(),
         "frames_per_batch": exp.on_policy_collected_frames_per_batch,
         "loadavg_end": os.getloadavg(),
+        "versions": {n: metadata.version(n) for n in ("benchmarl", "torchrl", "tensordict",
+                                                       "vmas", "torch")},
     }  # fmt: skip
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(f"RESULT return={curve[-1]['return']:.3f} steps={curve[-1]['steps']}", flush=True)
