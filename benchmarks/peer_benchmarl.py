@@ -183,9 +183,11 @@ def plot(curves: dict[str, list[dict[str, float]]], title: str, path: Path) -> N
         style = {"color": "C0" if label.startswith("this") else "C1", "marker": ".",
                  "alpha": 0.8, "label": label}  # fmt: skip
         axes[0].plot([c["wall_s"] / 60 for c in curve], [c["return"] for c in curve], **style)
-        axes[1].plot([c["steps"] / 1e6 for c in curve], [c["return"] for c in curve], **style)
+        counted = [c for c in curve if c["steps"] > 0]  # the log axis has no 0
+        axes[1].plot([c["steps"] for c in counted], [c["return"] for c in counted], **style)
     axes[0].set_xlabel("wall time (minutes)")
-    axes[1].set_xlabel("env steps (millions)")
+    axes[1].set_xscale("log")  # the two systems' step counts are orders of magnitude apart
+    axes[1].set_xlabel("env steps (log scale)")
     axes[0].set_ylabel("episode return, summed over agents")
     for ax in axes:
         ax.grid(alpha=0.3)
