@@ -5,9 +5,8 @@ hands out the update's rows, and bounds how far the workers may run ahead: they 
 credit up to the smallest such limit of the run's sources (LearnerCore.insert_limit), so no
 source is flooded beyond what it can use. `ReplaySource` serves the off-policy teams: uniform
 (or prioritized) replay held at a samples-per-insert rate, the way Reverb's rate limiter does.
-`RolloutSource`
-serves one on-policy team: a queue of fresh transitions with a staleness bound, each batch
-used for the team's epochs and then dropped.
+`RolloutSource` serves one on-policy team: a queue of fresh transitions with a staleness
+bound, each batch used for the team's epochs and then dropped.
 """
 
 from __future__ import annotations
