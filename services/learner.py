@@ -376,10 +376,13 @@ class Learner:
                 return
 
     def listeners_left(self) -> bool:
-        """Whether a worker's or evaluator's token is still there (True when it cannot tell)."""
+        """Whether a worker's or evaluator's token is still there (True when it cannot tell).
+        The query may wait as long as a repeat's interval: the router's answer, which comes at
+        once on a quiet machine, can take longer than a poll on a loaded one, and a late answer
+        must not read as nobody left."""
         try:
             return any(
-                bus.alive_now(self.session, self.keys.alive_role(role), timeout_s=STOP_POLL_S)
+                bus.alive_now(self.session, self.keys.alive_role(role), timeout_s=STOP_EVERY_S)
                 for role in ("worker", "evaluator")
             )
         except Exception:  # a closing or cut session: repeat as if someone were there

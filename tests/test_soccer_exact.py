@@ -148,3 +148,18 @@ def test_the_minimaxq_update_converges_to_the_exact_q(solved) -> None:
     clear = states[np.abs(solved["v"][states]) > 0.3]
     agree = np.sign(learner.values(0)[clear]) == np.sign(solved["v"][clear])
     assert agree.mean() > 0.8  # 0.87 here; a value of the wrong side's perspective, 0.13
+
+
+@pytest.mark.parametrize("bad", [np.full(5, np.nan), np.eye(5)[0]])
+def test_maximin_falls_back_to_linprog_when_the_simplex_answer_is_unusable(
+    monkeypatch, bad
+) -> None:
+    """A tableau lost in rounding (NaN, or a strategy worse than the best pure action) must not
+    reach the table: maximin then takes HiGHS's answer."""
+    rng = np.random.default_rng(3)
+    payoff = rng.normal(size=(5, 5))
+    payoff[0] = -10.0  # the first action is the worst: the bad answer above plays it
+    monkeypatch.setattr(minimaxq, "simplex_maximin", lambda _p: bad.copy())
+    pi, value, solved = minimaxq.maximin(payoff)
+    assert solved and np.isfinite(pi).all() and pi.sum() == pytest.approx(1.0)
+    assert value == pytest.approx(linprog_value(payoff), abs=1e-7)

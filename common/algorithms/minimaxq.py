@@ -57,7 +57,29 @@ def maximin(payoff: np.ndarray) -> tuple[np.ndarray, float, bool]:
         best = worst >= lower - TOL * max(1.0, abs(lower))
         return best / best.sum(), lower, False
     pi = simplex_maximin(payoff)
-    return pi, float((pi @ payoff).min()), True
+    value = float((pi @ payoff).min()) if np.isfinite(pi).all() else -np.inf
+    if not value >= lower - 1e-7 * max(1.0, abs(lower)):  # worse than the best pure action
+        pi = linprog_maximin(payoff)  # the tableau lost its way in rounding: HiGHS's answer
+        value = float((pi @ payoff).min())
+    return pi, value, True
+
+
+def linprog_maximin(payoff: np.ndarray) -> np.ndarray:
+    """The maximin strategy by scipy's linear programming (HiGHS): max v subject to
+    sum_a pi(a) payoff[a, o] >= v for every o, pi a distribution. The reference the simplex
+    is tested against, and its fallback."""
+    from scipy.optimize import linprog
+
+    rows, cols = payoff.shape
+    cost = np.zeros(rows + 1)
+    cost[-1] = -1.0  # maximise v
+    a_ub = np.hstack([-payoff.T, np.ones((cols, 1))])
+    a_eq = np.append(np.ones(rows), 0.0)[None]
+    bounds = [(0.0, None)] * rows + [(None, None)]
+    out = linprog(cost, A_ub=a_ub, b_ub=np.zeros(cols), A_eq=a_eq, b_eq=[1.0], bounds=bounds,
+                  method="highs")  # fmt: skip
+    pi = np.clip(out.x[:rows], 0.0, None)
+    return pi / pi.sum()
 
 
 def simplex_maximin(payoff: np.ndarray) -> np.ndarray:
@@ -81,7 +103,10 @@ def simplex_maximin(payoff: np.ndarray) -> np.ndarray:
         column = t[:rows, j]
         ok = np.flatnonzero(column > TOL)  # never empty: M > 0 bounds the program
         ratios = t[ok, -1] / column[ok]
-        tied = ok[ratios <= ratios.min() * (1.0 + TOL) + TOL]
+        lowest = ratios.min()
+        tied = ok[ratios <= lowest + TOL * max(1.0, abs(lowest))]
+        if not tied.size:  # NaN in the tableau: maximin falls back to linprog
+            return np.full(rows, np.nan)
         i = int(min(tied, key=lambda k: basis[k]))
         t[i] /= t[i, j]
         factor = t[:, j].copy()
@@ -89,7 +114,7 @@ def simplex_maximin(payoff: np.ndarray) -> np.ndarray:
         t -= np.outer(factor, t[i])
         basis[i] = j
     x = np.clip(t[-1, cols : cols + rows], 0.0, None)
-    return x / x.sum()
+    return x / x.sum() if x.sum() > 0 else np.full(rows, np.nan)
 
 
 def opponents_of(spec: EnvSpec, team: Team) -> tuple[int, ...]:
