@@ -33,6 +33,7 @@ import cpu_steal
 from matches import ASSIGNMENTS, LOWER_IS_BETTER, ROOT, SIDES, pairing, run_label, train
 
 from marl_zenoh import config as config_mod
+from marl_zenoh import config_dump
 from marl_zenoh.config import ConfigError
 
 BOTH = ("maddpg", "maddpg")
@@ -79,7 +80,7 @@ def main() -> int:
     (side_a, _), (side_b, _) = SIDES[a.scenario]
     sides = (side_a, side_b)
     try:
-        base = config_mod.to_dict(config_mod.load(ROOT / "configs" / f"{a.scenario}.toml"))
+        base = config_dump.to_dict(config_mod.load(ROOT / "configs" / f"{a.scenario}.toml"))
         if not a.evaluate_only:
             if ensemble.exists():
                 print(f"{ensemble} exists: pass another --out (or --evaluate-only)",

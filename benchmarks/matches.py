@@ -43,6 +43,7 @@ sys.path.insert(0, str(ROOT))
 import cpu_steal  # noqa: E402  (benchmarks/, beside this script)
 
 from marl_zenoh import config as config_mod  # noqa: E402
+from marl_zenoh import config_dump  # noqa: E402
 from marl_zenoh.config import ConfigError  # noqa: E402
 from marl_zenoh.evaluation import evaluate  # noqa: E402
 from marl_zenoh.rollout import EVALUATE, joint_policy  # noqa: E402
@@ -201,7 +202,7 @@ def main() -> int:
     sides = (side_a, side_b)
     runs = {kinds: out / run_label(kinds) / "run" for kinds in chosen}
     try:
-        base = config_mod.to_dict(config_mod.load(ROOT / "configs" / f"{a.scenario}.toml"))
+        base = config_dump.to_dict(config_mod.load(ROOT / "configs" / f"{a.scenario}.toml"))
         if not a.evaluate_only:
             taken = [str(r) for r in runs.values() if r.exists()]
             if taken:

@@ -29,7 +29,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from marl_zenoh import checkpoint, consent
+from marl_zenoh import checkpoint, config_dump, consent
 from marl_zenoh import config as config_mod
 from marl_zenoh.algorithms import registry
 from marl_zenoh.config import ConfigError, RunConfig
@@ -278,9 +278,9 @@ class MARL:
         **sections: Mapping[str, Any],
     ):
         if isinstance(config, RunConfig):
-            data = config_mod.to_dict(config)
+            data = config_dump.to_dict(config)
         elif config is not None:
-            data = config_mod.to_dict(config_mod.load(config))
+            data = config_dump.to_dict(config_mod.load(config))
         else:
             data = {}
         if env is not None:
@@ -441,7 +441,7 @@ class MARL:
         """The run's config as a TOML file, for the services: `marl up --config FILE --run-dir
         DIR --resume` continues a system saved as DIR/checkpoint.pt."""
         p = Path(path)
-        p.write_text(config_mod.to_toml(self.config))
+        p.write_text(config_dump.to_toml(self.config))
         return p
 
     def close(self) -> None:

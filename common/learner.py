@@ -18,8 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from marl_zenoh import checkpoint, plausible
-from marl_zenoh import config as config_mod
+from marl_zenoh import checkpoint, config_dump, plausible
 from marl_zenoh.algorithms import registry
 from marl_zenoh.algorithms.base import Batch, Params, TeamLearner, settings, to_batch
 from marl_zenoh.algorithms.kinds import learner_for
@@ -217,7 +216,7 @@ class LearnerCore:
         source = self.source.state()
         state = {
             "format": checkpoint.FORMAT,
-            "config": config_mod.to_dict(self.cfg),
+            "config": config_dump.to_dict(self.cfg),
             "spec": self.spec.to_dict(),
             "teams": {lr.team.name: lr.state_dict() for lr in self.learners},
             "policies": {

@@ -17,8 +17,7 @@ from typing import Any, NamedTuple
 
 import torch
 
-from marl_zenoh import bus, codec, control, receive, signing, tblog, wire
-from marl_zenoh import config as config_mod
+from marl_zenoh import bus, codec, config_dump, control, receive, signing, tblog, wire
 from marl_zenoh.compute import describe, torch_threads
 from marl_zenoh.config import ConfigError, RunConfig
 from marl_zenoh.learner import DIVERGED_AFTER, LearnerCore, NonFinite, Schedule
@@ -478,7 +477,7 @@ def run(
         me = incarnation()
         token = claim(session, keys, me)
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "config.json").write_text(json.dumps(config_mod.to_dict(cfg), indent=2))
+        (run_dir / "config.json").write_text(json.dumps(config_dump.to_dict(cfg), indent=2))
         learner = Learner(cfg, keys, run_dir, session, me, token, data_session)
         if not learner.signer.enabled:
             log.warning(

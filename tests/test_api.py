@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from marl_zenoh import DQN, MADDPG, MARL, ConfigError, Frozen, Random, config
+from marl_zenoh import DQN, MADDPG, MARL, ConfigError, Frozen, Random, config, config_dump
 from marl_zenoh.learner import LocalRun
 from marl_zenoh.services.learner import Learner
 from marl_zenoh.specs import env_spec
@@ -200,7 +200,7 @@ def test_a_checkpoint_of_another_env_is_refused(tmp_path: Path) -> None:
 def test_config_round_trips_through_toml() -> None:
     for path in sorted((ROOT / "configs").glob("*.toml")):
         cfg = config.load(path)
-        assert config.from_dict(tomllib.loads(config.to_toml(cfg))) == cfg, path.name
+        assert config.from_dict(tomllib.loads(config_dump.to_toml(cfg))) == cfg, path.name
     assert env_spec(config.load(ROOT / "configs/simple_tag.toml").env).n_agents == 4
 
 

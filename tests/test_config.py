@@ -2,7 +2,7 @@ from pathlib import Path
 
 import pytest
 
-from marl_zenoh import config
+from marl_zenoh import config, config_dump
 from marl_zenoh.config import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -158,7 +158,7 @@ def test_a_saved_config_with_every_kinds_keys_loads_and_a_written_one_is_refused
     """Checkpoints written before each kind had its own settings hold every kind's keys in
     [algo]; reading one drops the keys its kinds lack. A config a person writes is refused
     for such a key, naming the kinds that have it."""
-    old = config.to_dict(config.from_dict({}))
+    old = config_dump.to_dict(config.from_dict({}))
     old["algo"].update({"hysteresis": 1.0, "double_q": True, "alpha_lr": 3e-4,
                         "critic_input": "all", "logit_reg": 1e-3})  # fmt: skip
     cfg = config.from_dict(old, saved=True)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from marl_zenoh import config
+from marl_zenoh import config, config_dump
 from marl_zenoh.algorithms.base import arrays_of, stored
 from marl_zenoh.config import ConfigError
 from marl_zenoh.evaluation import evaluate, task_measure
@@ -154,7 +154,7 @@ def test_in_process_training_is_deterministic() -> None:
     sa, sb = a.core.learners[0].state_dict(), b.core.learners[0].state_dict()
     assert all(torch.equal(sa["critics"][k], sb["critics"][k]) for k in sa["critics"])
     assert [e.ret for e in a.episodes] == [e.ret for e in b.episodes]
-    c = learn(config.from_dict({**config.to_dict(cfg), "seed": 1}), 600, envs=2)
+    c = learn(config.from_dict({**config_dump.to_dict(cfg), "seed": 1}), 600, envs=2)
     assert [e.ret for e in c.episodes] != [e.ret for e in a.episodes]
 
 
@@ -164,10 +164,14 @@ def test_checkpoints_keep_their_action_head(tmp_path: Path) -> None:
     cfg = config.from_dict({"env": {"name": "simple_v3"}, "algo": {"hidden": 8}})
     path = tmp_path / "checkpoint.pt"
     LearnerCore(cfg, env_spec(cfg.env)).save(path)
-    other = config.from_dict({**config.to_dict(cfg), "algo": {"hidden": 8, "box_head": "softmax"}})
+    other = config.from_dict(
+        {**config_dump.to_dict(cfg), "algo": {"hidden": 8, "box_head": "softmax"}}
+    )
     with pytest.raises(ConfigError, match=r"algo\.box_head = 'sigmoid'.*--set algo\.box_head"):
         LearnerCore(other, env_spec(other.env)).load(path)
-    shared = config.from_dict({**config.to_dict(cfg), "algo": {"hidden": 8, "share_params": True}})
+    shared = config.from_dict(
+        {**config_dump.to_dict(cfg), "algo": {"hidden": 8, "share_params": True}}
+    )
     with pytest.raises(ConfigError, match=r"algo\.share_params = False.*share_params=False"):
         LearnerCore(shared, env_spec(shared.env)).load(path)
     state = torch.load(path, weights_only=True)
