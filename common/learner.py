@@ -19,8 +19,7 @@ import numpy as np
 import torch
 
 from marl_zenoh import checkpoint, config_dump, plausible
-from marl_zenoh.algorithms import registry
-from marl_zenoh.algorithms.base import Batch, Params, TeamLearner, settings, to_batch
+from marl_zenoh.algorithms.base import Batch, Params, TeamLearner, data_of, settings, to_batch
 from marl_zenoh.algorithms.kinds import learner_for
 from marl_zenoh.compute import ThreadTuner, autocast, bf16_hardware, learner_device, torch_threads
 from marl_zenoh.config import ConfigError, RolloutConfig, RunConfig
@@ -93,7 +92,7 @@ class LearnerCore:
         self.tuner = ThreadTuner(torch_threads(lc)) if lc.threads == 0 else None
         # Approximations of the others' policies learn from the latest transitions.
         self.infers = any(getattr(learner, "pairs", ()) for learner in self.learners)
-        data = [registry.get(t.kind).data if t.trainable else "" for t in self.teams]
+        data = [data_of(t) for t in self.teams]
         replay_trains = "replay" in data
         if cfg.replay.prioritized:
             check_prioritized(self.learners, data)

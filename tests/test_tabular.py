@@ -363,6 +363,55 @@ def test_a_replay_batch_is_learned_row_by_row() -> None:
     assert metrics["states_visited"] == 1 and learner.seen == 2
 
 
+def test_importance_weights_scale_each_rows_step_and_td_errors_come_back() -> None:
+    roster = {"a": {"agents": ["player_0"], "kind": "qlearning", "alpha": 0.5},
+              "b": {"agents": ["player_1"], "kind": "random"}}  # fmt: skip
+    learner = learner_of(MP, roster, gamma=0.0)
+    obs = [np.ones((2, 1), np.float32)] * 2
+    act = [one_hot_rows([0, 1], 2), one_hot_rows([0, 1], 2)]
+    rew = [np.array([1.0, 1.0], np.float32)] * 2
+    term = [np.zeros(2, bool)] * 2
+    learner.learn(obs, act, rew, obs, term, np.ones(2), weights=np.array([0.0, 0.5]))
+    assert learner.q[0][0].tolist() == [0.0, 0.25]  # weight 0: no step; 0.5: half of alpha
+    assert learner.td_error.tolist() == [1.0, 1.0]
+
+
+def test_learn_from_replay_trains_a_table_on_replay_batches() -> None:
+    """learn_from = "replay": no rollout queue; each update draws algo.batch_size rows."""
+    agents = {"player_0": QLearning(learn_from="replay"), "player_1": QLearning()}
+    keys = {"learner": {"samples_per_insert": 2.0, "learning_starts": 64}}
+    with MARL(config=config.from_dict({"env": {"name": PD}, **keys}), agents=agents, seed=0,
+              algo={"batch_size": 32}) as run:  # fmt: skip
+        run.learn(2000, progress=False)
+        core = run.run.core
+        replayed = core.learners[0]
+        assert list(core.rollouts) == [1] and core.replay_updates > 0
+        assert replayed.seen == 32 * replayed.updates == 32 * core.replay_updates
+        assert core.sampled >= 1.5 * (core.inserted - 64)  # about 2 samples per insert
+        assert last_policy(run, "player_0").tolist() == [[0.0, 1.0]]  # it learned to defect
+
+
+def test_prioritized_replay_needs_a_table_that_learns_from_replay() -> None:
+    table = config.from_dict(
+        {
+            "env": {"name": PD},
+            "replay": {"prioritized": True},
+            "learner": {"learning_starts": 64},
+            "algo": {"batch_size": 32},
+        }
+    )
+    agents = {"player_0": QLearning(), "player_1": QLearning()}
+    with pytest.raises(config.ConfigError, match="no team of this run trains from replay"):
+        MARL(config=table, agents=agents)
+    agents["player_1"] = QLearning(learn_from="replay")
+    with MARL(config=table, agents=agents, seed=0) as run:
+        run.learn(500, progress=False)
+        assert run.run.core.replay.tree is not None and run.run.core.replay_updates > 0
+        assert run.run.core.learners[1].td_error.shape == (32,)
+    with pytest.raises(config.ConfigError, match="learn_from"):
+        config.from_dict({"env": {"name": PD}, "algo": {"name": "qlearning", "learn_from": "x"}})
+
+
 # -- the games -----------------------------------------------------------------------------------
 
 

@@ -128,6 +128,14 @@ def settings(team: Team, cls: type[Settings]) -> Settings:
     return team.algo
 
 
+def data_of(team: Team) -> str:
+    """Where a team learns from: "replay" or "rollout" (its kind's registry.Kind.data, unless
+    its settings choose: the table kinds' learn_from), "" for a team that does not train."""
+    if not team.trainable:
+        return ""
+    return str(getattr(team.algo, "learn_from", "") or registry.get(team.kind).data)
+
+
 def check_options(team: Team) -> None:
     """algo.ensemble and algo.infer_policies only for the kinds that support them (their
     registry entry): a one-line ConfigError otherwise. The kinds that never train ignore

@@ -69,9 +69,14 @@ class TabularConfig(RolloutConfig):
     """... over this many transitions learned from (0: alpha stays constant)."""
     q_init: float = 0.0
     """Every table value at the start (Littman, 1994, starts minimax-Q at 1)."""
+    learn_from: str = bounded("rollout", choices=("rollout", "replay"))
+    """"rollout" (the default): each transition once, in the order it arrived, rollout_rows
+    at a time; "replay": batches of algo.batch_size rows drawn from replay at replay.ratio
+    samples per transition, row by row. Measured on soccer and the matrix games in
+    docs/results.md (benchmarks/table_data.py)."""
     rollout_rows: int = bounded(256, gt=0)
-    """Transitions per learner iteration: each is learned from once, in the order it arrived,
-    and the new tables go out after each iteration."""
+    """learn_from = "rollout": transitions per learner iteration, each learned from once, in
+    the order it arrived; the new tables go out after each iteration."""
     max_lag: int = bounded(8, ge=0)
     """Transitions acted with tables more than this many iterations old are dropped (the
     tables learn off-policy, so this only bounds how far behind a worker may act)."""
@@ -271,6 +276,8 @@ class TableLearner(TeamLearner):
     turn, one row at a time, in the order given: as they arrived (from the rollout queue) or
     as sampled (from replay). Subclasses hold the tables and say how a row changes them."""
 
+    reports_td_error = True
+
     def __init__(self, spec: EnvSpec, team: Team, seed: int, device: torch.device):
         super().__init__(spec, team, seed, device)
         self.cfg = settings(team, TabularConfig)
@@ -325,8 +332,11 @@ class TableLearner(TeamLearner):
         next_obs: Sequence[np.ndarray],
         term: Sequence[np.ndarray],
         steps: np.ndarray,
+        weights: np.ndarray | None = None,
     ) -> dict[str, float]:
-        """Every row in order, for every member; per-agent arguments in spec order."""
+        """Every row in order, for every member; per-agent arguments in spec order. `weights`
+        (prioritized replay): each row's importance weight, scaling alpha for that row; then
+        td_error holds each row's |TD error|, the mean over the members."""
         o = self.opponents(act).tolist()
         discount = self.cfg.gamma ** np.asarray(steps, np.float64)
         columns = []
@@ -341,17 +351,22 @@ class TableLearner(TeamLearner):
                     cont.tolist(),
                 )
             )
-        td_abs = 0.0
+        row_td = np.zeros(len(o))
+        w = [1.0] * len(o) if weights is None else np.asarray(weights, np.float64).tolist()
         alpha = self.alpha()
         for k in range(len(o)):
             for m, (s, a, r, s2, cont) in enumerate(columns):
-                td_abs += abs(self.learn_row(m, s[k], a[k], o[k], r[k], s2[k], cont[k], alpha))
+                step = alpha * w[k]
+                row_td[k] += abs(self.learn_row(m, s[k], a[k], o[k], r[k], s2[k], cont[k], step))
                 self.count[m][s[k], a[k]] += 1.0
             self.seen += 1
             if self.cfg.alpha_decay_steps:
                 alpha = self.alpha()
         self.updates += 1
         rows = max(len(o) * len(columns), 1)
+        td_abs = float(row_td.sum())
+        if weights is not None:
+            self.td_error = torch.as_tensor(row_td / max(len(columns), 1), dtype=torch.float32)
         visited = sum(int((c.sum(axis=-1) > 0).sum()) for c in self.count)
         return {
             "td_abs": td_abs / rows,
@@ -379,6 +394,7 @@ class TableLearner(TeamLearner):
             arrays(batch.next_obs),
             arrays(batch.term),
             batch.steps.detach().cpu().numpy(),
+            None if batch.weights is None else batch.weights.detach().cpu().numpy(),
         )
 
     # -- what others ask -------------------------------------------------------------------
