@@ -16,8 +16,9 @@ from the uniform equilibrium, averaged over the last 1,000 steps).
 Arms: "rollout"; "replay x1", replay batches of the rollout queue's size at one sample per
 transition (as many row updates as rollout's); on soccer also "replay x4", four samples per
 transition with alpha's decay stretched four times so that alpha is the same at equal env
-steps. Replay arms start learning after one batch. Everything runs in this process through
-the library API (marl_zenoh.MARL), one torch thread.
+steps, and (--arms) "rollout 4x", rollout over four times the env steps: as many row updates
+as replay x4, so about its wall time. Replay arms start learning after one batch. Everything
+runs in this process through the library API (marl_zenoh.MARL), one torch thread.
 """
 
 from __future__ import annotations
@@ -47,8 +48,15 @@ def replay_keys(ratio: float, batch: int) -> dict[str, Any]:
     return {"learner": {"samples_per_insert": ratio, "learning_starts": batch}}
 
 
+# Soccer's arms: replay's samples per transition (0: rollout), and the env steps as a multiple
+# of --soccer-steps. "rollout 4x" makes as many row updates as "replay x4" from four times the
+# env steps: the two compared at about equal wall time, learning being most of soccer's cost.
+ARMS = {"rollout": (0.0, 1), "replay x1": (1.0, 1), "replay x4": (4.0, 1), "rollout 4x": (0.0, 4)}
+
+
 def soccer(arm: str, seed: int, steps: int, solved: dict[str, np.ndarray]) -> dict[str, Any]:
-    ratio = {"rollout": 0.0, "replay x1": 1.0, "replay x4": 4.0}[arm]
+    ratio, multiple = ARMS[arm]
+    steps *= multiple
     keys: dict[str, Any] = dict(alpha=1.0, alpha_final=0.01, q_init=1.0, epsilon_start=0.2,
                                 epsilon_final=0.2,
                                 alpha_decay_steps=int(steps * max(ratio, 1)))  # fmt: skip
@@ -108,13 +116,15 @@ def main() -> None:
     p.add_argument("--soccer-steps", type=int, default=200_000)
     p.add_argument("--matrix-steps", type=int, default=100_000)
     p.add_argument("--only", choices=("soccer", "matrix"), default=None)
+    p.add_argument("--arms", nargs="+", choices=list(ARMS), default=list(ARMS)[:3],
+                   help="soccer's arms")  # fmt: skip
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args()
     results: dict[str, Any] = {"soccer": {}, "matrix": {}}
     if args.only != "matrix":
         solved = exact.solve(0.9)
         for seed in args.seeds:
-            for arm in ("rollout", "replay x1", "replay x4"):
+            for arm in args.arms:
                 r = soccer(arm, seed, args.soccer_steps, solved)
                 results["soccer"].setdefault(arm, []).append(r)
                 last = r["readings"][-1]

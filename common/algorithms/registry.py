@@ -170,8 +170,8 @@ register(Kind("human", f"{_ALGO}.human:HumanPolicy", _FIXED, False, ("box", "dis
               summary="A person at the keyboard, through marl play.", interactive=True))
 # fmt: on
 # The table kinds (tabular.py): Discrete or MultiDiscrete observations, Discrete actions; each
-# transition learned from once, in the order it arrived (the rollout queue; their learners also
-# take replay batches, TableLearner.update, but which learns faster is not measured yet).
+# transition learned from once, in the order it arrived (the rollout queue), unless a team sets
+# learn_from = "replay" (measured slower at equal wall time: docs/results.md).
 _TABLES = f"{_ALGO}.tabular:TabularConfig"
 # fmt: off
 register(Kind("qlearning", f"{_ALGO}.qlearning:QTablePolicy", f"{_ALGO}.qlearning:QLearning",

@@ -72,8 +72,8 @@ class TabularConfig(RolloutConfig):
     learn_from: str = bounded("rollout", choices=("rollout", "replay"))
     """"rollout" (the default): each transition once, in the order it arrived, rollout_rows
     at a time; "replay": batches of algo.batch_size rows drawn from replay at replay.ratio
-    samples per transition, row by row. Measured on soccer and the matrix games in
-    docs/results.md (benchmarks/table_data.py)."""
+    samples per transition, row by row. In order learned faster at equal wall time on soccer
+    and the matrix games (benchmarks/table_data.py)."""
     rollout_rows: int = bounded(256, gt=0)
     """learn_from = "rollout": transitions per learner iteration, each learned from once, in
     the order it arrived; the new tables go out after each iteration."""
