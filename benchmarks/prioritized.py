@@ -11,13 +11,16 @@ Each arm's folder is --out/<config>-<arm>-s<seed> (learning.py's curve, GIF and 
 an arm whose summary.json exists is read, not trained again, so an interrupted study resumes.
 Prints one line per arm as it ends, then a Markdown table of every arm's final evaluation
 (return, reach, distance, env steps, updates, wall time, the host's CPU steal) and one of the
-means per config and arm with the seeds' standard deviation, and ends with one line per config:
+means per config and arm with the seeds' standard deviation; writes the rows to
+--out/prioritized.json and every arm's curve to --out/prioritized.png, and ends with one line
+per config:
     RESULT config=<name> uniform=<mean return> prioritized=<mean return> seeds=<n>
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import subprocess
 import sys
@@ -46,6 +49,37 @@ def arm(a: argparse.Namespace, config: str, name: str, seed: int) -> dict[str, A
             return None
     s: dict[str, Any] = json.loads(summary.read_text())
     return s
+
+
+def curve(folder: Path) -> tuple[list[float], list[float]]:
+    """learning.py's curve.csv: evaluation returns against wall seconds."""
+    with (folder / "curve.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    return [float(r["wall_s"]) for r in rows], [float(r["return"]) for r in rows]
+
+
+def plot(a: argparse.Namespace, rows: list[dict[str, Any]]) -> None:
+    """--out/prioritized.png: one panel per config, every arm's curve (the periodic evaluations
+    as a line, the final one as a dot), the arms in two colours."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    configs = list(dict.fromkeys(r["config"] for r in rows))
+    fig, axes = plt.subplots(1, len(configs), figsize=(6 * len(configs), 4), squeeze=False)
+    for ax, config in zip(axes[0], configs, strict=True):
+        for r in (r for r in rows if r["config"] == config):
+            x, y = curve(Path(a.out) / f"{config}-{r['arm']}-s{r['seed']}")
+            colour = "tab:blue" if r["arm"] == "uniform" else "tab:orange"
+            # The last row is the final evaluation, timed by the learner's own clock.
+            ax.plot(x[:-1], y[:-1], color=colour, alpha=0.8, label=f"{r['arm']} s{r['seed']}")
+            ax.plot(x[-1:], y[-1:], "o", color=colour)
+        ax.set(title=config, xlabel="wall seconds", ylabel="evaluation return (summed)")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(Path(a.out) / "prioritized.png", dpi=90)
+    print(f"curves: {Path(a.out) / 'prioritized.png'}")
 
 
 def fmt(x: Any, spec: str) -> str:
@@ -117,6 +151,9 @@ def main() -> int:
                 f"| {config} | {name} | {len(mine)} | {mean(returns):.2f} | "
                 f"{pstdev(returns):.2f} | {shown} | {mean(r['updates'] for r in mine):,.0f} |"
             )
+    (Path(a.out) / "prioritized.json").write_text(json.dumps({"rows": rows}, indent=1))
+    if rows:
+        plot(a, rows)
     print()
     for config, by_arm in means.items():
         n = sum(1 for r in rows if r["config"] == config and r["arm"] == "prioritized")

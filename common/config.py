@@ -385,7 +385,8 @@ def check_prioritized(run: RunConfig) -> None:
         able = ", ".join(k.name for k in registry.kinds() if k.trainable and k.data == "replay")
         raise ConfigError(
             f"replay.prioritized: no team of this run trains from replay (kinds: "
-            f"{', '.join(_trained_kinds(run)) or 'none that train'}); it is for {able}"
+            f"{', '.join(_trained_kinds(run)) or 'none that train'}); it is for {able}, "
+            'and the table kinds with learn_from = "replay"'
         )
 
 

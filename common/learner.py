@@ -361,7 +361,10 @@ def check_prioritized(learners: list[TeamLearner], data: list[str]) -> None:
     report TD errors (TeamLearner.reports_td_error): a one-line ConfigError otherwise."""
     replay = [lr for lr, source in zip(learners, data, strict=True) if source == "replay"]
     if not replay:
-        raise ConfigError("replay.prioritized: no team of this run trains from replay")
+        raise ConfigError(
+            "replay.prioritized: no team of this run trains from replay (on-policy kinds never "
+            'do; a table kind does with learn_from = "replay")'
+        )
     for learner in replay:
         if not learner.reports_td_error:
             raise ConfigError(

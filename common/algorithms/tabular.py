@@ -71,9 +71,9 @@ class TabularConfig(RolloutConfig):
     """Every table value at the start (Littman, 1994, starts minimax-Q at 1)."""
     learn_from: str = bounded("rollout", choices=("rollout", "replay"))
     """"rollout" (the default): each transition once, in the order it arrived, rollout_rows
-    at a time; "replay": batches of algo.batch_size rows drawn from replay at replay.ratio
-    samples per transition, row by row. In order learned faster at equal wall time on soccer
-    and the matrix games (benchmarks/table_data.py)."""
+    at a time; "replay": batches of algo.batch_size rows drawn from replay at
+    learner.samples_per_insert samples per transition, row by row. In order learned faster at
+    equal wall time on soccer and the matrix games (benchmarks/table_data.py)."""
     rollout_rows: int = bounded(256, gt=0)
     """learn_from = "rollout": transitions per learner iteration, each learned from once, in
     the order it arrived; the new tables go out after each iteration."""
