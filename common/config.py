@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import math
 import re
 import tomllib
@@ -195,12 +196,22 @@ class AlgoSection(AlgoConfig):
     kind_keys: Mapping[str, Any] = field(default_factory=dict)
 
 
-def kind_keys() -> dict[str, tuple[Any, Mapping[str, Any], tuple[str, ...]]]:
+KindKeys = dict[str, tuple[Any, Mapping[str, Any], tuple[str, ...]]]
+
+
+def kind_keys() -> KindKeys:
     """The keys trainable kinds add to AlgoConfig: key -> (type, bounds, the kinds that have
     it). Where two kinds declare one key, the first registered gives its type and bounds."""
+    return dict(_kind_keys(registry.kinds()))
+
+
+@functools.lru_cache(maxsize=4)
+def _kind_keys(kinds: tuple[registry.Kind, ...]) -> KindKeys:
+    """kind_keys for this registry (resolving every kind's type hints is most of a config
+    load's time otherwise); a kind registered later makes a new key and a new answer."""
     base = {f.name for f in dataclasses.fields(AlgoConfig)}
-    out: dict[str, tuple[Any, Mapping[str, Any], tuple[str, ...]]] = {}
-    for kind in registry.kinds():
+    out: KindKeys = {}
+    for kind in kinds:
         if not kind.trainable:
             continue
         cls = kind.config_class()
