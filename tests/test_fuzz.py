@@ -130,7 +130,8 @@ def test_fuzz_every_topic(procs, router, client, endpoint, small_config, tmp_pat
                     messages_in=s["messages_in"])  # fmt: skip
         w0 = s["workers"]["w0"]
         fuzz_done = s["messages_in"] - w0["messages"] - w0["hellos"] >= N
-        return s if fuzz_done and counted == s["messages_in"] else None
+        token_refused = s["rejected"].get("bad_name", 0) >= 1  # liveliness comes on its own
+        return s if fuzz_done and token_refused and counted == s["messages_in"] else None
 
     try:
         st = wait_for(learner_counted, 60, "the learner to count every fuzz message")

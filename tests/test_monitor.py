@@ -58,9 +58,15 @@ def test_dashboard_of_a_real_run(procs, router, client, endpoint, small_config, 
         st, metrics = snap["status"], snap["metrics"]
         w0 = (st or {}).get("workers", {}).get("w0", {})
         full = st and st["updates"] > 0 and w0.get("transitions") and st["episodes"] > 0
-        return snap if full and "worker/w0" in metrics and "eval" in metrics else None
+        # A window may pass without a weights broadcast (they go out every few updates).
+        rates = snap["topics"]
+        moving = all(rates.get(t, {}).get("msgs_per_s") for t in ("weights", "transitions"))
+        return snap if full and moving and "worker/w0" in metrics and "eval" in metrics else None
 
-    snap = wait_for(ready, 60, "a snapshot with training, w0's metrics and an evaluation", 0.5)
+    snap = wait_for(
+        ready, 60, "a snapshot with training, weights and transitions moving, w0's metrics and "
+        "an evaluation", 0.5
+    )  # fmt: skip
     text = render(snap)
     assert text.startswith("marl monitor  run default")
     assert "learner training" in text and "env simple_speaker_listener_v4" in text
