@@ -33,12 +33,11 @@ from typing import Any
 import numpy as np
 
 from marl_zenoh import MARL, MinimaxQ, config
-from marl_zenoh.envs import matrix
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import soccer_exact as exact  # noqa: E402
-from wolf_phc import START  # noqa: E402
+import wolf_phc  # noqa: E402
 
 SOCCER = {"env": {"name": "marl_zenoh.envs.soccer:parallel_env", "max_cycles": 100}}
 BATCH = 256  # the table kinds' rollout_rows default
@@ -87,27 +86,15 @@ def soccer(arm: str, seed: int, steps: int, solved: dict[str, np.ndarray]) -> di
     return {"readings": readings}
 
 
-def matrix_game(game: str, arm: str, seed: int, steps: int, every: int = 50) -> dict[str, Any]:
-    sets = [f"seed={seed}"]
+def matrix_game(game: str, arm: str, seed: int, steps: int) -> dict[str, Any]:
+    keys, run_keys = [], ()
     if arm != "rollout":
         rows = 16  # the config's rollout_rows
-        sets += [f"roster.{p}.learn_from=replay" for p in matrix.PLAYERS]
-        sets += ["learner.samples_per_insert=1", f"learner.learning_starts={rows}",
-                 f"algo.batch_size={rows}"]  # fmt: skip
-    cfg = config.load(ROOT / f"configs/{game}_wolf_phc.toml", sets)
-    eq = matrix.EQUILIBRIA[game][0]
-    distances = []
-    started = time.perf_counter()
-    with MARL(config=cfg) as run:
-        learners = run.run.core.learners
-        for learner in learners:
-            learner.pi[0][0] = START[game]
-        for t in range(every, steps + 1, every):
-            run.learn(t, progress=False)
-            distances.append(np.mean([np.abs(lr.pi[0][0] - eq).sum() for lr in learners]))
-    tail = max(1, 1000 // every)
-    return {"last_1000": float(np.mean(distances[-tail:])),
-            "seconds": round(time.perf_counter() - started, 1)}  # fmt: skip
+        keys = ["learn_from=replay"]
+        run_keys = ("learner.samples_per_insert=1", f"learner.learning_starts={rows}",
+                    f"algo.batch_size={rows}")  # fmt: skip
+    r = wolf_phc.run(game, True, seed, steps, 50, keys, run_keys)
+    return {"last_1000": r["last_1000"], "seconds": round(r["seconds"], 1)}
 
 
 def main() -> None:

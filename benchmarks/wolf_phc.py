@@ -31,11 +31,18 @@ START = {"matching_pennies": [0.9, 0.1], "rock_paper_scissors": [0.8, 0.1, 0.1]}
 
 
 def run(
-    game: str, wolf: bool, seed: int, steps: int, every: int, keys: list[str]
+    game: str,
+    wolf: bool,
+    seed: int,
+    steps: int,
+    every: int,
+    keys: list[str],
+    run_keys: tuple[str, ...] = (),
 ) -> dict[str, Any]:
+    """`keys`: settings of both players; `run_keys`: overrides of the rest of the config."""
     both = [f"wolf={str(wolf).lower()}", *keys]
     sets = [f"roster.{p}.{k}" for k in both for p in matrix.PLAYERS]
-    cfg = config.load(ROOT / f"configs/{game}_wolf_phc.toml", [f"seed={seed}", *sets])
+    cfg = config.load(ROOT / f"configs/{game}_wolf_phc.toml", [f"seed={seed}", *sets, *run_keys])
     eq = matrix.EQUILIBRIA[game][0]
     started = time.perf_counter()
     distances = []
