@@ -376,22 +376,13 @@ def check_kind_keys(run: RunConfig) -> None:
             )
 
 
-def _from_replay(name: str, algo: Mapping[str, Any]) -> bool:
-    """Whether a team of this kind and these [algo] keys trains from replay: its kind's
-    registry.Kind.data, unless the kind lets a team choose (the table kinds' learn_from)."""
-    kind = registry.get(name)
-    chooses = {f.name: f for f in dataclasses.fields(kind.config_class())}.get("learn_from")
-    if not kind.trainable or chooses is None:
-        return kind.trainable and kind.data == "replay"
-    return algo.get("learn_from", chooses.default) == "replay"
-
-
 def check_prioritized(run: RunConfig) -> None:
     """replay.prioritized only where some team trains from replay: a one-line ConfigError
     otherwise (the on-policy and table kinds learn from rollouts, and nothing would change)."""
     entries = [(run.algo.name, {}), *((t.kind, t.algo) for t in run.roster.values())]
+    keys = run.algo.kind_keys
     if run.replay.prioritized and not any(
-        _from_replay(kind, {**run.algo.kind_keys, **algo}) for kind, algo in entries
+        registry.get(kind).trains_from_replay({**keys, **algo}) for kind, algo in entries
     ):
         able = ", ".join(k.name for k in registry.kinds() if k.trainable and k.data == "replay")
         raise ConfigError(

@@ -14,7 +14,8 @@ consent.py decides whether it may be imported).
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
 from typing import Any
 
 from marl_zenoh import consent
@@ -67,6 +68,14 @@ class Kind:
     def config_class(self) -> type:
         """Its settings class, imported now."""
         return _load(self.config) if self.trainable else _load(Kind.config)
+
+    def trains_from_replay(self, algo: Mapping[str, Any]) -> bool:
+        """Whether a team of this kind with these [algo] keys trains from replay: `data`, unless
+        the kind lets a team choose (a `learn_from` setting, the table kinds')."""
+        chooses = {f.name: f for f in fields(self.config_class())}.get("learn_from")
+        if not self.trainable or chooses is None:
+            return self.trainable and self.data == "replay"
+        return algo.get("learn_from", chooses.default) == "replay"
 
 
 _KINDS: dict[str, Kind] = {}
